@@ -1,0 +1,215 @@
+"""The MuJoCo plant, its reality gap and the twin: ranges, determinism, latency, round trips, errors."""
+import dataclasses
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+from torchrl_mpc.envs import (
+    OBJECTS,
+    REORIENTATION_ID,
+    ROTATION_ID,
+    DigitalTwin,
+    MujocoPlant,
+    RealityGap,
+    ReorientationEnv,
+    RotationEnv,
+    get_preset,
+    make_gym_env,
+    unpack_measured_state,
+)
+from torchrl_mpc.envs.scene import HOME_QPOS
+
+HW = get_preset("hardware-like")
+
+
+def test_gap_samples_stay_in_their_ranges():
+    rng = np.random.default_rng(0)
+    samples = [HW.sample(rng) for _ in range(500)]
+    for name in ("size_scale", "object_friction", "fingertip_friction", "hand_friction", "gain_scale",
+                 "damping_scale", "init_y_offset"):
+        lo, hi = getattr(HW, name)
+        values = np.array([getattr(s, name) for s in samples])
+        assert values.min() >= lo and values.max() <= hi
+        assert values.max() - values.min() > 0.8 * (hi - lo)  # the range is actually explored
+    masses = np.array([s.object_mass / s.size_scale**3 for s in samples])  # mass before the volume rescale
+    assert masses.min() >= 0.15 and masses.max() <= 0.20
+    latencies = np.array([s.latency_steps for s in samples])
+    assert set(latencies) == {0, 1} and 0.4 < latencies.mean() < 0.6
+
+
+def test_nominal_preset_has_no_gap():
+    sample = get_preset("nominal").sample(np.random.default_rng(0))
+    assert sample.latency_steps == 0 and sample.object_pos_noise == 0 and sample.joint_pos_noise == 0
+    assert sample.object_mass == pytest.approx(0.175) and sample.gain_scale == 1.0
+
+
+def test_plant_applies_the_sample_to_its_model():
+    plant = MujocoPlant("hex45", "hardware-like", seed=3)
+    plant.reset(HOME_QPOS)
+    s, m = plant.sample, plant.model
+    nominal = DigitalTwin("hex45", timestep=0.002).model
+    body = m.body("object").id
+    assert m.body_mass[body] == pytest.approx(s.object_mass)
+    np.testing.assert_allclose(m.actuator_gainprm[:, 0], nominal.actuator_gainprm[:, 0] * s.gain_scale)
+    np.testing.assert_allclose(m.actuator_biasprm[:, 1], nominal.actuator_biasprm[:, 1] * s.gain_scale)
+    dofs = plant.index.joint_dof
+    np.testing.assert_allclose(m.dof_damping[dofs], nominal.dof_damping[dofs] * s.damping_scale)
+    assert m.geom_friction[m.geom("object").id, 0] == pytest.approx(s.object_friction)
+    assert m.geom_friction[m.geom("ff_tip").id, 0] == pytest.approx(s.fingertip_friction)
+    assert m.geom_friction[m.geom("palm").id, 0] == pytest.approx(s.hand_friction)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(object_mass=(0.2, 0.1)), "object_mass"),
+    (dict(object_mass=(-1.0, 0.1)), "object_mass"),
+    (dict(gain_scale=(0.0, 1.0)), "gain_scale"),
+    (dict(object_friction=(0.1,)), "object_friction"),
+    (dict(latency_probs=(0.5, 0.6)), "latency_probs"),
+    (dict(latency_probs=(0.2, 0.2, 0.2, 0.2, 0.2)), "latency_probs"),
+    (dict(joint_pos_noise=-0.1), "joint_pos_noise"),
+])
+def test_out_of_range_gap_parameters_are_rejected(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RealityGap(**kwargs)
+
+
+@pytest.mark.parametrize("factory, match", [
+    (lambda: MujocoPlant("cube"), "valid objects"),
+    (lambda: MujocoPlant("hex45", gap="realistic"), "valid presets"),
+    (lambda: make_gym_env("juggling"), "valid tasks"),
+    (lambda: MujocoPlant("hex45", timestep=0.003), "divide"),
+    (lambda: RotationEnv(direction=0), "direction"),
+    (lambda: RotationEnv(render_mode="human"), "render_mode"),
+])
+def test_bad_names_and_settings_raise_with_the_valid_choices(factory, match):
+    with pytest.raises(ValueError, match=match):
+        factory()
+
+
+def rollout(env, seed, steps=15):
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(123)
+    out = [obs]
+    for _ in range(steps):
+        out.append(env.step(rng.uniform(-0.3, 0.3, size=16))[0])
+    return np.stack(out)
+
+
+def test_seeded_determinism():
+    a = rollout(RotationEnv(), seed=7)
+    b = rollout(RotationEnv(), seed=7)
+    c = rollout(RotationEnv(), seed=8)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_latency_delays_commands_by_one_tick():
+    gap = dataclasses.replace(get_preset("nominal"), latency_probs=(0.0, 1.0))
+    plant = MujocoPlant("hex45", gap, seed=0)
+    plant.reset(HOME_QPOS)
+    first, second = HOME_QPOS + 0.1, HOME_QPOS + 0.2
+    plant.send_joint_targets(first)
+    plant.wait_for_next_tick()
+    np.testing.assert_allclose(plant.data.ctrl, HOME_QPOS)  # still tracking the previous command
+    plant.send_joint_targets(second)
+    plant.wait_for_next_tick()
+    np.testing.assert_allclose(plant.data.ctrl, first)
+    no_delay = MujocoPlant("hex45", "nominal", seed=0)
+    no_delay.reset(HOME_QPOS)
+    no_delay.send_joint_targets(first)
+    no_delay.wait_for_next_tick()
+    np.testing.assert_allclose(no_delay.data.ctrl, first)
+
+
+def test_sensor_noise_on_readings_only():
+    plant = MujocoPlant("hex45", "hardware-like", seed=0)
+    plant.reset(HOME_QPOS)
+    true_q = plant.data.qpos[plant.index.joint_qpos].copy()
+    readings = np.stack([plant.read_joints() for _ in range(400)])
+    assert readings.std(axis=0).mean() == pytest.approx(plant.sample.joint_pos_noise, rel=0.15)
+    np.testing.assert_allclose(readings.mean(axis=0), true_q, atol=3e-3)
+    np.testing.assert_array_equal(plant.data.qpos[plant.index.joint_qpos], true_q)
+
+
+def test_object_rests_in_the_hand_after_reset():
+    for name in OBJECTS:
+        env = RotationEnv(obj=name, gap="hardware-like")
+        env.reset(seed=0)
+        a, v = env.hand.index.object_qpos, env.hand.index.object_dof
+        start = env.hand.data.qpos[a:a + 3].copy()
+        for _ in range(20):
+            *_, terminated, truncated, info = env.step(env.targets_to_action(HOME_QPOS))
+            assert not terminated, name
+        # Hidden state (test only): the object has settled and stays put while the hand holds still.
+        assert np.linalg.norm(env.hand.data.qvel[v:v + 6]) < 0.01, name
+        assert np.linalg.norm(env.hand.data.qpos[a:a + 3] - start) < 0.003, name
+
+
+def test_twin_round_trip_from_the_plant_measurement():
+    env = RotationEnv(gap="nominal")
+    env.reset(seed=0)
+    for _ in range(5):
+        *_, info = env.step(env.targets_to_action(HOME_QPOS) + 0.05)
+    measured = info["measured_state"].astype(np.float64)
+    twin = DigitalTwin("hex45", timestep=0.005)
+    data = twin.make_data()
+    twin.set_state(data, measured)
+    np.testing.assert_allclose(twin.measure(data), measured, atol=1e-6)
+    # With no sensor noise the twin's pose equals the plant's hidden one.
+    plant = env.hand
+    idx = plant.index
+    np.testing.assert_allclose(data.qpos[twin.index.joint_qpos], plant.data.qpos[idx.joint_qpos], atol=1e-6)
+    a = idx.object_qpos
+    np.testing.assert_allclose(data.qpos[twin.index.object_qpos:][:7], plant.data.qpos[a:a + 7], atol=1e-6)
+
+
+def test_twin_rejects_states_that_do_not_fit():
+    twin = DigitalTwin("hex45")
+    data = twin.make_data()
+    with pytest.raises(ValueError, match="62 values"):
+        twin.set_state(data, np.zeros(60))
+    bad = twin.measure(data)
+    bad[36:40] = 0.0  # object quaternion of norm 0
+    with pytest.raises(ValueError, match="quaternion"):
+        twin.set_state(data, bad)
+    bad = twin.measure(data)
+    bad[5] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        twin.set_state(data, bad)
+
+
+def test_twin_timestep_and_object_are_parameters():
+    twin = DigitalTwin("cylinder55", timestep=0.005)
+    assert twin.model.opt.timestep == 0.005
+    assert twin.model.geom_type[twin.index.object_geom] == mujoco.mjtGeom.mjGEOM_MESH
+    assert twin.model.mesh_vertnum[twin.model.geom_dataid[twin.index.object_geom]] == 64  # 32 facets
+
+
+def test_sim_state_is_the_full_physics_state():
+    plant = MujocoPlant("hex45", "nominal", seed=0)
+    plant.reset(HOME_QPOS)
+    size = mujoco.mj_stateSize(plant.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    assert plant.sim_state().shape == (size,)
+
+
+@pytest.mark.parametrize("env_id", [ROTATION_ID, REORIENTATION_ID])
+def test_gymnasium_check_env_passes(env_id):
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make(env_id, gap="nominal")
+    with pytest.warns(UserWarning, match="infinity"):  # unbounded velocities are expected
+        check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_render_rgb_array_and_video(tmp_path):
+    from torchrl_mpc.envs.video import record_episode
+
+    env = ReorientationEnv(gap="nominal", render_mode="rgb_array", render_size=(48, 64), max_episode_steps=4)
+    frame = (env.reset(seed=0), env.render())[1]
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    home = env.targets_to_action(HOME_QPOS)
+    metrics = record_episode(env, lambda obs, info: home, tmp_path / "ep.mp4", seed=0)
+    assert metrics["steps"] == 4 and (tmp_path / "ep.mp4").stat().st_size > 0
+    env.close()

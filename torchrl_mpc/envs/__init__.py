@@ -1,0 +1,58 @@
+"""The simulated Allegro world: plant with a reality gap, digital twin, tasks and the TorchRL factory.
+
+Registered gymnasium ids: ``torchrl_mpc/AllegroRotation-v0`` and ``torchrl_mpc/AllegroReorientation-v0``.
+"""
+import gymnasium as gym
+
+from torchrl_mpc.envs.factory import TASKS, info_spec, make_env, make_gym_env
+from torchrl_mpc.envs.hardware import CONTROL_DT, HandInterface, MujocoPlant
+from torchrl_mpc.envs.measured_state import (
+    MEASURED_STATE_DIM,
+    MEASURED_STATE_KEY,
+    MEASURED_STATE_LAYOUT,
+    pack_measured_state,
+    unpack_measured_state,
+)
+from torchrl_mpc.envs.objects import OBJECTS, ObjectSpec, get_object
+from torchrl_mpc.envs.reality_gap import PRESETS, GapSample, RealityGap, get_preset
+from torchrl_mpc.envs.reorientation import ReorientationEnv
+from torchrl_mpc.envs.rotation import RotationEnv
+from torchrl_mpc.envs.twin import DigitalTwin
+from torchrl_mpc.envs.video import write_video
+
+ROTATION_ID = "torchrl_mpc/AllegroRotation-v0"
+REORIENTATION_ID = "torchrl_mpc/AllegroReorientation-v0"
+
+for _id, _entry in ((ROTATION_ID, "torchrl_mpc.envs.rotation:RotationEnv"),
+                    (REORIENTATION_ID, "torchrl_mpc.envs.reorientation:ReorientationEnv")):
+    if _id not in gym.registry:
+        # The tasks truncate themselves (90 s / 10 s), so no TimeLimit wrapper is added.
+        gym.register(id=_id, entry_point=_entry)
+
+__all__ = [
+    "CONTROL_DT",
+    "DigitalTwin",
+    "GapSample",
+    "HandInterface",
+    "MEASURED_STATE_DIM",
+    "MEASURED_STATE_KEY",
+    "MEASURED_STATE_LAYOUT",
+    "MujocoPlant",
+    "OBJECTS",
+    "ObjectSpec",
+    "PRESETS",
+    "REORIENTATION_ID",
+    "ROTATION_ID",
+    "RealityGap",
+    "ReorientationEnv",
+    "RotationEnv",
+    "TASKS",
+    "get_object",
+    "get_preset",
+    "info_spec",
+    "make_env",
+    "make_gym_env",
+    "pack_measured_state",
+    "unpack_measured_state",
+    "write_video",
+]

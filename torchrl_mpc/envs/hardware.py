@@ -1,0 +1,193 @@
+"""The hardware seam: what task code may ask of a hand rig, and the MuJoCo plant that provides it.
+
+Task code (:mod:`torchrl_mpc.envs.task`) only calls :class:`HandInterface`. A real Allegro rig
+implements the same five methods with its drivers; the :class:`MujocoPlant` implements them with a
+perturbed MuJoCo model (the reality gap of :mod:`torchrl_mpc.envs.reality_gap`).
+"""
+from __future__ import annotations
+
+import abc
+import collections
+
+import mujoco
+import numpy as np
+
+from torchrl_mpc.envs.objects import ObjectSpec, get_object
+from torchrl_mpc.envs.reality_gap import NOMINAL_PARAMS, GapSample, RealityGap, get_preset
+from torchrl_mpc.envs.rotations import quat_from_axis_angle, quat_mul
+from torchrl_mpc.envs.scene import HOME_QPOS, SceneIndex, build_scene, object_rest_pose
+
+__all__ = ["HandInterface", "MujocoPlant", "CONTROL_DT"]
+
+CONTROL_DT = 0.1  # 10 Hz joint-position control, as on the paper's rig
+
+
+class HandInterface(abc.ABC):
+    """What a hand rig must provide to run the tasks, the MPC and the learned policy.
+
+    A real driver (Allegro CAN/ROS driver + motion-capture client) must provide:
+
+    * :meth:`reset` - bring the hand to ``home`` joint targets and have the object placed in the palm
+      (by an operator or a reset routine); return when the object is at rest.
+    * :meth:`send_joint_targets` - 16 joint position targets (rad, ``JOINT_NAMES`` order) to the on-board PD.
+    * :meth:`wait_for_next_tick` - block until the next 10 Hz control tick (the plant advances physics).
+    * :meth:`read_joints` - the 16 encoder positions (rad).
+    * :meth:`read_object_pose` - the object pose from motion capture: position (m, rig frame) and
+      orientation (unit quaternion w, x, y, z) of the object's frame, whose local z is the primary axis.
+
+    Plus :attr:`palm_center` (the palm's inner-face centre in the rig frame, from calibration) and
+    :attr:`time` (seconds since reset, from the rig clock).
+    """
+
+    control_dt: float = CONTROL_DT
+
+    @abc.abstractmethod
+    def reset(self, home: np.ndarray) -> None: ...
+
+    @abc.abstractmethod
+    def send_joint_targets(self, targets: np.ndarray) -> None: ...
+
+    @abc.abstractmethod
+    def wait_for_next_tick(self) -> None: ...
+
+    @abc.abstractmethod
+    def read_joints(self) -> np.ndarray: ...
+
+    @abc.abstractmethod
+    def read_object_pose(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    @property
+    @abc.abstractmethod
+    def palm_center(self) -> np.ndarray: ...
+
+    @property
+    @abc.abstractmethod
+    def time(self) -> float: ...
+
+
+class MujocoPlant(HandInterface):
+    """The "real world": a 2 ms MuJoCo hand whose parameters are drawn from a reality gap each reset.
+
+    Args:
+        obj: object name or :class:`ObjectSpec`.
+        gap: a :class:`RealityGap` or preset name (``"hardware-like"`` by default, ``"nominal"``).
+        seed: seeds the gap draws and the sensor noise.
+
+    Keyword Args:
+        timestep: physics step (s); 0.002 by default, 50 substeps per 10 Hz control step.
+        settle_s: seconds the object is left to come to rest after placement in :meth:`reset`.
+
+    The simulator state is hidden from task code on purpose; :meth:`sim_state` exposes it for debugging.
+
+    Examples:
+        >>> plant = MujocoPlant("hex45", gap="nominal", seed=0)
+        >>> plant.reset(HOME_QPOS)
+        >>> plant.send_joint_targets(HOME_QPOS); plant.wait_for_next_tick()
+        >>> plant.read_joints().shape, round(plant.time, 3)
+        ((16,), 0.1)
+    """
+
+    def __init__(
+        self,
+        obj: str | ObjectSpec = "hex45",
+        gap: str | RealityGap = "hardware-like",
+        seed: int | None = None,
+        *,
+        timestep: float = 0.002,
+        settle_s: float = 0.5,
+    ):
+        self.object = get_object(obj)
+        self.gap = get_preset(gap)
+        self.timestep = timestep
+        self.settle_s = settle_s
+        self.n_substeps = int(round(self.control_dt / timestep))
+        if self.n_substeps < 1 or abs(self.n_substeps * timestep - self.control_dt) > 1e-9:
+            raise ValueError(f"timestep {timestep} must divide the control period {self.control_dt}")
+        self.rng = np.random.default_rng(seed)
+        self.sample: GapSample | None = None
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self._pending: collections.deque = collections.deque()
+        self._t0 = 0.0
+
+    def seed(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    # -- model construction -------------------------------------------------------------------
+    def _build(self, sample: GapSample) -> None:
+        obj = self.object.scaled(sample.size_scale)
+        model = build_scene(
+            obj,
+            timestep=self.timestep,
+            object_friction=sample.object_friction,
+            fingertip_friction=sample.fingertip_friction,
+            hand_friction=sample.hand_friction,
+        )
+        idx = SceneIndex.from_model(model)
+        # The gap's mass is for the nominal object; other objects keep their own nominal mass ratio.
+        mass = sample.object_mass * self.object.mass / NOMINAL_PARAMS["object_mass"]
+        body = idx.object_body
+        model.body_inertia[body] *= mass / model.body_mass[body]
+        model.body_mass[body] = mass
+        model.actuator_gainprm[:, 0] *= sample.gain_scale
+        model.actuator_biasprm[:, 1] *= sample.gain_scale
+        model.dof_damping[idx.joint_dof] *= sample.damping_scale
+        self.model, self.index = model, idx
+        self.data = mujoco.MjData(model)
+
+    # -- HandInterface ------------------------------------------------------------------------
+    def reset(self, home: np.ndarray = HOME_QPOS) -> None:
+        self.sample = self.gap.sample(self.rng)
+        self._build(self.sample)
+        m, d, idx = self.model, self.data, self.index
+        d.qpos[idx.joint_qpos] = home
+        mujoco.mj_forward(m, d)  # site poses for the placement
+        palm_z = d.site_xpos[idx.palm_site][2]
+        pos, quat = object_rest_pose(self.object.scaled(self.sample.size_scale), palm_z, self.sample.init_y_offset)
+        d.qpos[idx.object_qpos : idx.object_qpos + 3] = pos
+        d.qpos[idx.object_qpos + 3 : idx.object_qpos + 7] = quat
+        d.ctrl[:] = home
+        mujoco.mj_step(m, d, nstep=max(1, int(round(self.settle_s / self.timestep))))
+        self._t0 = d.time
+        self._pending = collections.deque([np.array(home, dtype=float)] * self.sample.latency_steps)
+
+    def send_joint_targets(self, targets: np.ndarray) -> None:
+        self._pending.append(np.array(targets, dtype=float))
+
+    def wait_for_next_tick(self) -> None:
+        # The servos track the command sent `latency_steps` ticks ago (or keep the last one if none came).
+        if len(self._pending) > self.sample.latency_steps:
+            self.data.ctrl[:] = self._pending.popleft()
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+
+    def read_joints(self) -> np.ndarray:
+        q = self.data.qpos[self.index.joint_qpos]  # fancy indexing: already a copy
+        if self.sample.joint_pos_noise:
+            q += self.rng.normal(0.0, self.sample.joint_pos_noise, size=q.shape)
+        return q
+
+    def read_object_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        a = self.index.object_qpos
+        pos = self.data.qpos[a : a + 3].copy()
+        quat = self.data.qpos[a + 3 : a + 7].copy()
+        if self.sample.object_pos_noise:
+            pos += self.rng.normal(0.0, self.sample.object_pos_noise, size=3)
+        if self.sample.object_rot_noise:
+            quat = quat_mul(quat_from_axis_angle(self.rng.normal(0.0, self.sample.object_rot_noise, size=3)), quat)
+        return pos, quat / np.linalg.norm(quat)
+
+    @property
+    def palm_center(self) -> np.ndarray:
+        return self.data.site_xpos[self.index.palm_site].copy()
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time - self._t0)
+
+    # -- debugging only -----------------------------------------------------------------------
+    def sim_state(self) -> np.ndarray:
+        """The full physics state (``mjSTATE_FULLPHYSICS``): hidden from tasks, for debugging and tests."""
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state

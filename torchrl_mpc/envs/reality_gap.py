@@ -1,0 +1,182 @@
+"""The reality gap: how the plant differs from the nominal twin the MPC plans with.
+
+A :class:`RealityGap` holds ranges; :meth:`RealityGap.sample` draws one :class:`GapSample` per episode
+from a seeded generator, the way a real rig differs a little every time the object is put back.
+Ranges start from the paper's domain-randomisation table (``shared/notes/paper-settings.md``):
+
+==========================  ======================  ===============================================
+quantity                    ``hardware-like``       note
+==========================  ======================  ===============================================
+object size scale           U[1.00, 1.05]           mass rescaled with volume (paper table)
+object mass                 U[0.15, 0.20] kg        the real object (paper table)
+object sliding friction     U[0.3, 0.5]             paper table
+fingertip sliding friction  U[0.5, 0.8]             paper table
+other hand geoms friction   U[0.1, 0.3]             paper table
+joint position-gain scale   U[0.6, 1.2]             paper table (Allegro PD gains)
+joint damping scale         U[0.7, 1.3]             ours: the table randomises gains only
+command latency             0 or 1 control step     ours: P(1 step) = 0.5
+initial object y offset     U[-0.01, 0.01] m        paper table
+object position noise       sigma 0.002 m           ours: motion capture is mm-accurate
+object orientation noise    sigma 0.01 rad          ours: axis-angle perturbation
+joint position noise        sigma 0.005 rad         ours: encoder + calibration error
+==========================  ======================  ===============================================
+
+The paper's observation-noise sigmas (0.01 m, 0.05 rad, ...) are inflated on purpose for sim-to-real
+robustness of its PPO baseline; they are far above what a mocap rig measures, so the plant uses the
+smaller sensor-level values above (the PPO baseline keeps the paper's table for its own randomisation).
+Velocities are not noised separately: they are finite differences of the noisy readings, as on a rig.
+
+The ``nominal`` preset has every range collapsed to the twin's value and no noise or latency.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Tuple
+
+import numpy as np
+
+__all__ = ["RealityGap", "GapSample", "PRESETS", "get_preset", "NOMINAL_PARAMS"]
+
+Range = Tuple[float, float]
+
+# The twin's parameters (the centre of the hardware-like ranges where the paper gives one).
+NOMINAL_PARAMS = dict(
+    size_scale=1.0,
+    object_mass=0.175,
+    object_friction=0.4,
+    fingertip_friction=0.65,
+    hand_friction=0.2,
+    gain_scale=1.0,
+    damping_scale=1.0,
+)
+
+# Physically meaningful bounds: ranges outside them are rejected (they would be typos, not gaps).
+_ALLOWED: dict[str, Range] = dict(
+    size_scale=(0.5, 2.0),
+    object_mass=(0.01, 2.0),
+    object_friction=(0.0, 3.0),
+    fingertip_friction=(0.0, 3.0),
+    hand_friction=(0.0, 3.0),
+    gain_scale=(0.1, 10.0),
+    damping_scale=(0.1, 10.0),
+    init_y_offset=(-0.03, 0.03),
+)
+_MAX_LATENCY_STEPS = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class GapSample:
+    """One episode's plant parameters (all fields plain floats / ints)."""
+
+    size_scale: float
+    object_mass: float
+    object_friction: float
+    fingertip_friction: float
+    hand_friction: float
+    gain_scale: float
+    damping_scale: float
+    latency_steps: int
+    init_y_offset: float
+    object_pos_noise: float
+    object_rot_noise: float
+    joint_pos_noise: float
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class RealityGap:
+    """Ranges (low, high) sampled uniformly per episode, plus sensor-noise sigmas and latency odds.
+
+    Keyword Args:
+        size_scale, object_mass, object_friction, fingertip_friction, hand_friction, gain_scale,
+            damping_scale, init_y_offset: ``(low, high)`` uniform ranges.
+        latency_probs: probabilities of a command latency of 0, 1, ... control steps.
+        object_pos_noise (m), object_rot_noise (rad), joint_pos_noise (rad): Gaussian sigmas per reading.
+
+    Examples:
+        >>> gap = get_preset("hardware-like")
+        >>> sample = gap.sample(np.random.default_rng(0))
+        >>> 0.15 <= sample.object_mass <= 0.20
+        True
+    """
+
+    size_scale: Range = (1.0, 1.0)
+    object_mass: Range = (0.175, 0.175)
+    object_friction: Range = (0.4, 0.4)
+    fingertip_friction: Range = (0.65, 0.65)
+    hand_friction: Range = (0.2, 0.2)
+    gain_scale: Range = (1.0, 1.0)
+    damping_scale: Range = (1.0, 1.0)
+    init_y_offset: Range = (0.0, 0.0)
+    latency_probs: Tuple[float, ...] = (1.0,)
+    object_pos_noise: float = 0.0
+    object_rot_noise: float = 0.0
+    joint_pos_noise: float = 0.0
+
+    def __post_init__(self):
+        for name, (lo_ok, hi_ok) in _ALLOWED.items():
+            value = getattr(self, name)
+            if len(value) != 2 or not (lo_ok <= value[0] <= value[1] <= hi_ok):
+                raise ValueError(
+                    f"RealityGap.{name}={value!r} is invalid: need low <= high within [{lo_ok}, {hi_ok}]"
+                )
+        probs = np.asarray(self.latency_probs, dtype=float)
+        if (
+            probs.ndim != 1
+            or not 1 <= len(probs) <= _MAX_LATENCY_STEPS + 1
+            or (probs < 0).any()
+            or abs(probs.sum() - 1) > 1e-6
+        ):
+            raise ValueError(
+                f"RealityGap.latency_probs={self.latency_probs!r} is invalid: need 1 to "
+                f"{_MAX_LATENCY_STEPS + 1} non-negative probabilities (latency 0, 1, ... steps) summing to 1"
+            )
+        for name in ("object_pos_noise", "object_rot_noise", "joint_pos_noise"):
+            if not 0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"RealityGap.{name}={getattr(self, name)!r} is invalid: need a sigma in [0, 1]")
+
+    def sample(self, rng: np.random.Generator) -> GapSample:
+        """Draw one episode's parameters; the mass is drawn, then rescaled with the size (volume)."""
+        draw = {name: float(rng.uniform(*getattr(self, name))) for name in _ALLOWED}
+        draw["object_mass"] *= draw["size_scale"] ** 3
+        latency = int(rng.choice(len(self.latency_probs), p=np.asarray(self.latency_probs) / sum(self.latency_probs)))
+        return GapSample(
+            latency_steps=latency,
+            object_pos_noise=self.object_pos_noise,
+            object_rot_noise=self.object_rot_noise,
+            joint_pos_noise=self.joint_pos_noise,
+            **draw,
+        )
+
+
+PRESETS: dict[str, RealityGap] = {
+    "nominal": RealityGap(),
+    "hardware-like": RealityGap(
+        size_scale=(1.0, 1.05),
+        object_mass=(0.15, 0.20),
+        object_friction=(0.3, 0.5),
+        fingertip_friction=(0.5, 0.8),
+        hand_friction=(0.1, 0.3),
+        gain_scale=(0.6, 1.2),
+        damping_scale=(0.7, 1.3),
+        init_y_offset=(-0.01, 0.01),
+        latency_probs=(0.5, 0.5),
+        object_pos_noise=0.002,
+        object_rot_noise=0.01,
+        joint_pos_noise=0.005,
+    ),
+}
+
+
+def get_preset(name_or_gap: str | RealityGap) -> RealityGap:
+    """Look a preset up by name (``nominal``, ``hardware-like``) or pass a :class:`RealityGap` through."""
+    if isinstance(name_or_gap, RealityGap):
+        return name_or_gap
+    try:
+        return PRESETS[name_or_gap]
+    except KeyError:
+        raise ValueError(
+            f"unknown reality-gap preset {name_or_gap!r}; valid presets: {sorted(PRESETS)} (or pass a RealityGap)"
+        ) from None

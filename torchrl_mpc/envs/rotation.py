@@ -1,0 +1,60 @@
+"""Continuous in-hand rotation of the object about its primary axis (the paper's main task).
+
+Reward, per 10 Hz step (paper: lambda_psi = 20, lambda_tau = -0.3, bonus 200, drop -50)::
+
+    r_t = 20 * (psi_t - psi_{t-1}) - 0.3 + 200 * I_succ        (r_t = -50 on a drop, which terminates)
+
+``psi`` is the unwrapped cumulative rotation about the primary axis since reset, positive in the
+desired direction, measured from the (noisy) motion-capture orientation as on the rig. Success is a
+full 2*pi: it terminates the episode, unless ``continuous=True``, where the episode runs on, every
+further full rotation earns the bonus again, and ``rotations`` counts them (long evaluations).
+The episode is truncated after ``max_episode_steps`` (900 = 90 s).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from torchrl_mpc.envs.task import HandTaskEnv
+
+__all__ = ["RotationEnv"]
+
+
+class RotationEnv(HandTaskEnv):
+    """Rotate the object about its primary axis; see the module docstring for the reward.
+
+    Keyword Args:
+        continuous: keep the episode running after a full rotation and count rotations.
+        direction: ``+1`` or ``-1``, the sign of rotation about the object's local +z that counts as progress.
+        **kwargs: :class:`~torchrl_mpc.envs.task.HandTaskEnv` arguments (``obj``, ``gap``, ``hand``, ...).
+
+    Examples:
+        >>> env = RotationEnv(gap="nominal")
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape, info["measured_state"].shape
+        ((60,), (62,))
+        >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    """
+
+    def __init__(self, *, continuous: bool = False, direction: float = 1.0, **kwargs):
+        if direction not in (1, -1):
+            raise ValueError(f"direction must be +1 or -1, got {direction}")
+        self.continuous = continuous
+        self.direction = float(direction)
+        super().__init__(**kwargs)
+
+    def _reset_task(self) -> None:
+        self.rotations = 0
+
+    def _task_reward(self) -> tuple[float, bool, bool]:
+        reward = self.reward_scale * (self.psi - self.psi_prev) + self.time_penalty
+        completed = max(int(math.floor(self.psi / (2 * math.pi))), 0)
+        success = completed > self.rotations
+        self.rotations = max(self.rotations, completed)
+        if success:
+            reward += self.success_bonus
+        return reward, success, success and not self.continuous
+
+    def _task_info(self) -> dict:
+        return {"rotations": np.array(self.rotations, dtype=np.int64)}

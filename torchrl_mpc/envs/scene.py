@@ -1,0 +1,126 @@
+"""Compose the MuJoCo model of the hand plus one object, and index what the tasks read.
+
+The plant and the twin are built by the same function, so they differ only in the parameters passed
+(object size and mass, friction, gains, damping, timestep): that difference *is* the reality gap.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from importlib import resources
+
+import mujoco
+import numpy as np
+
+from torchrl_mpc.envs.objects import ObjectSpec, add_object, get_object
+
+__all__ = [
+    "HAND_XML",
+    "JOINT_NAMES",
+    "FINGERTIP_SITES",
+    "HOME_QPOS",
+    "SceneIndex",
+    "build_scene",
+    "object_rest_pose",
+    "joint_limits",
+]
+
+HAND_XML = resources.files("torchrl_mpc.envs") / "assets" / "allegro_right.xml"
+
+JOINT_NAMES = tuple(f"{finger}j{i}" for finger in ("ff", "mf", "rf", "th") for i in range(4))
+FINGERTIP_SITES = ("ff_tip", "mf_tip", "rf_tip", "th_tip")
+
+# A cradle: fingers curled so their tips hover over the object's finger-side top edge, thumb raised
+# on the wrist side, so an object lying across the palm rests in the pocket between them.
+HOME_QPOS = np.array(
+    [0.0, 0.9, 0.9, 0.9] * 3 + [1.30, 0.60, 0.40, 0.40],
+    dtype=np.float64,
+)
+
+# Object at rest: primary axis along the knuckle line (world y), a flat face down on the palm.
+_OBJECT_REST_X = 0.025  # world x of the axis: over the palm, next to the knuckles
+# local z -> world -y, local +y -> world up: positive rotation about local z rolls the top towards
+# the fingertips (world -x), the direction finger flexion drives.
+_OBJECT_REST_QUAT = (math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0)
+
+
+def object_rest_pose(obj: ObjectSpec, palm_surface_z: float, y_offset: float = 0.0):
+    """Nominal placement (pos, quat) of ``obj`` resting on the palm, before the settle phase."""
+    return (
+        np.array([_OBJECT_REST_X, y_offset, palm_surface_z + obj.rest_height + 0.002]),
+        np.array(_OBJECT_REST_QUAT),
+    )
+
+
+def build_scene(
+    obj: str | ObjectSpec = "hex45",
+    *,
+    timestep: float = 0.002,
+    object_friction: float = 0.4,
+    fingertip_friction: float = 0.65,
+    hand_friction: float = 0.2,
+) -> mujoco.MjModel:
+    """Compile the hand with ``obj`` lying in it.
+
+    Args:
+        obj: an object name from :data:`torchrl_mpc.envs.objects.OBJECTS` or an :class:`ObjectSpec`.
+        timestep: physics step (s); the plant uses 2 ms, a twin may use 5 ms.
+        object_friction, fingertip_friction, hand_friction: sliding friction coefficients.
+    """
+    obj = get_object(obj)
+    if not timestep > 0:
+        raise ValueError(f"timestep must be > 0, got {timestep}")
+    spec = mujoco.MjSpec.from_file(str(HAND_XML))
+    spec.option.timestep = timestep
+    for geom in spec.geoms:
+        if geom.name.endswith("_tip"):
+            geom.friction[0] = fingertip_friction
+        else:
+            geom.friction[0] = hand_friction
+    palm_surface_z = 0.3 + 0.0111  # palm body height + inner-face offset (see the XML)
+    pos, quat = object_rest_pose(obj, palm_surface_z)
+    add_object(spec, obj, pos=pos, quat=quat, friction=object_friction)
+    return spec.compile()
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneIndex:
+    """Addresses into ``MjData`` that the tasks and the MPC use (computed once per model)."""
+
+    joint_qpos: np.ndarray  # (16,) qpos addresses of the hand joints, in JOINT_NAMES order
+    joint_dof: np.ndarray  # (16,) dof addresses of the hand joints
+    object_qpos: int  # first of the object's 7 qpos (pos, quat wxyz)
+    object_dof: int  # first of the object's 6 dofs (lin vel world, ang vel local)
+    object_body: int
+    object_geom: int
+    palm_site: int
+    tip_sites: np.ndarray  # (4,)
+    joint_low: np.ndarray
+    joint_high: np.ndarray
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel) -> "SceneIndex":
+        joints = [model.joint(name) for name in JOINT_NAMES]
+        obj_joint = model.joint("object")
+        return cls(
+            joint_qpos=np.array([j.qposadr[0] for j in joints]),
+            joint_dof=np.array([j.dofadr[0] for j in joints]),
+            object_qpos=int(obj_joint.qposadr[0]),
+            object_dof=int(obj_joint.dofadr[0]),
+            object_body=int(model.body("object").id),
+            object_geom=int(model.geom("object").id),
+            palm_site=int(model.site("palm_center").id),
+            tip_sites=np.array([model.site(name).id for name in FINGERTIP_SITES]),
+            joint_low=np.array([j.range[0] for j in joints]),
+            joint_high=np.array([j.range[1] for j in joints]),
+        )
+
+
+@functools.lru_cache(maxsize=1)
+def joint_limits() -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) of the 16 hand joints in ``JOINT_NAMES`` order, read from the hand model."""
+    model = mujoco.MjModel.from_xml_path(str(HAND_XML))
+    ranges = np.array([model.joint(name).range for name in JOINT_NAMES])
+    ranges.setflags(write=False)
+    return ranges[:, 0], ranges[:, 1]

@@ -1,0 +1,251 @@
+"""Shared machinery of the hand tasks: action mapping, measurement, observation, drops, rendering.
+
+A task is a :class:`gymnasium.Env` that talks to a :class:`~torchrl_mpc.envs.hardware.HandInterface`
+only, so the same task code would run on a real rig. Subclasses define the reward and termination.
+
+Action: ``a`` in [-1, 1]^16 maps linearly to joint position targets inside the joint limits
+(``-1`` -> lower limit, ``+1`` -> upper limit). Out-of-range actions are clipped; a wrong shape or a
+non-finite value raises ``ValueError``.
+
+Drop rule: the object counts as dropped when its measured centre falls below the palm's inner face
+(it has left the hand over an edge) or moves more than ``drop_radius`` (0.10 m) from the palm centre.
+A drop terminates the episode with reward -50 and is counted in ``drops`` (cumulative for the env's
+lifetime: on a rig each drop costs a manual reset).
+"""
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+
+from torchrl_mpc.envs.hardware import HandInterface, MujocoPlant
+from torchrl_mpc.envs.measured_state import MEASURED_STATE_KEY, MEASURED_STATE_LAYOUT, angular_velocity, pack_measured_state
+from torchrl_mpc.envs.objects import ObjectSpec
+from torchrl_mpc.envs.reality_gap import RealityGap
+from torchrl_mpc.envs.rotations import twist_angle
+from torchrl_mpc.envs.scene import HOME_QPOS, joint_limits
+
+__all__ = ["HandTaskEnv", "ROTATION_OBS_DIM", "obs_slices"]
+
+ROTATION_OBS_DIM = 60
+# Observation layout of the paper (order matters: the policy and the tests rely on it).
+_OBS_FIELDS = (
+    ("joint_pos", 16),
+    ("object_pos_rel_palm", 3),
+    ("object_quat", 4),
+    ("psi", 1),
+    ("psi_prev", 1),
+    ("joint_vel", 16),
+    ("object_linvel", 3),
+    ("prev_action", 16),
+)
+
+
+def obs_slices() -> dict[str, slice]:
+    """Names of the 60 rotation-observation entries (the reorientation task appends ``goal``)."""
+    out, offset = {}, 0
+    for name, size in _OBS_FIELDS:
+        out[name] = slice(offset, offset + size)
+        offset += size
+    return out
+
+
+class HandTaskEnv(gym.Env):
+    """Base class of the Allegro tasks (see the module docstring for actions and drops).
+
+    Keyword Args:
+        obj: object name or :class:`~torchrl_mpc.envs.objects.ObjectSpec` (``hex45`` by default).
+        gap: reality-gap preset or :class:`~torchrl_mpc.envs.reality_gap.RealityGap` (``hardware-like``).
+        hand: a :class:`HandInterface`; by default a :class:`MujocoPlant` built from ``obj`` and ``gap``.
+        max_episode_steps: truncation horizon in control steps.
+        drop_radius: see the drop rule.
+        render_mode: ``None`` or ``"rgb_array"``.
+        render_size: (height, width) of rendered frames.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    reward_scale = 20.0  # lambda_psi of the paper (also used for the heading progress)
+    time_penalty = -0.3  # lambda_tau
+    success_bonus = 200.0
+    drop_penalty = -50.0
+
+    def __init__(
+        self,
+        *,
+        obj: str | ObjectSpec = "hex45",
+        gap: str | RealityGap = "hardware-like",
+        hand: HandInterface | None = None,
+        max_episode_steps: int = 900,
+        drop_radius: float = 0.10,
+        render_mode: str | None = None,
+        render_size: tuple[int, int] = (240, 320),
+    ):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+        self.hand = hand if hand is not None else MujocoPlant(obj, gap)
+        self.render_mode = render_mode
+        self.render_size = render_size
+        self.max_episode_steps = max_episode_steps
+        self.drop_radius = drop_radius
+        self.joint_low, self.joint_high = joint_limits()
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(16,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self.obs_dim,), dtype=np.float32)
+        self.drops = 0
+        self._renderer = None
+
+    obs_dim = ROTATION_OBS_DIM
+
+    # -- action mapping -------------------------------------------------------------------------
+    def action_to_targets(self, action: np.ndarray) -> np.ndarray:
+        return self.joint_low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (self.joint_high - self.joint_low)
+
+    def targets_to_action(self, targets: np.ndarray) -> np.ndarray:
+        return 2.0 * (np.asarray(targets) - self.joint_low) / (self.joint_high - self.joint_low) - 1.0
+
+    def _check_action(self, action) -> np.ndarray:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (16,):
+            raise ValueError(f"action must have shape (16,) (one value in [-1, 1] per joint), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action contains non-finite values: {action}")
+        return np.clip(action, -1.0, 1.0)
+
+    # -- measurement ----------------------------------------------------------------------------
+    def _read(self, command: np.ndarray) -> None:
+        """Read the rig and update the measured state, finite-difference velocities included."""
+        q = self.hand.read_joints()
+        pos, quat = self.hand.read_object_pose()
+        dt = self.hand.control_dt
+        if self._prev_reading is None:
+            qvel, linvel, angvel = np.zeros(16), np.zeros(3), np.zeros(3)
+        else:
+            q_prev, pos_prev, quat_prev = self._prev_reading
+            qvel, linvel, angvel = (q - q_prev) / dt, (pos - pos_prev) / dt, angular_velocity(quat_prev, quat, dt)
+        self._prev_reading = (q, pos, quat)
+        self.measured = pack_measured_state(
+            time=self.hand.time,
+            joint_pos=q,
+            joint_vel=qvel,
+            object_pos=pos,
+            object_quat=quat,
+            object_linvel=linvel,
+            object_angvel=angvel,
+            last_command=command,
+        )
+        if self._quat_ref is None:  # psi is measured from the pose at reset
+            self._quat_ref = quat
+        twist = twist_angle(self._quat_ref, quat)
+        # Unwrap: psi accumulates the wrapped change of the twist angle (|step| < pi at 10 Hz).
+        delta = (twist - self._twist_prev + math.pi) % (2 * math.pi) - math.pi
+        self._twist_prev = twist
+        self.psi_prev, self.psi = self.psi, self.psi + self.direction * delta
+
+    def _dropped(self) -> bool:
+        pos = self._prev_reading[1]
+        palm = self.hand.palm_center
+        return bool(pos[2] < palm[2] or np.linalg.norm(pos - palm) > self.drop_radius)
+
+    def _observation(self) -> np.ndarray:
+        q, pos, quat = self._prev_reading
+        m = self.measured
+        return np.concatenate(
+            [
+                q,
+                pos - self.hand.palm_center,
+                quat,
+                [self.psi, self.psi_prev],
+                m[MEASURED_STATE_LAYOUT["joint_vel"]],
+                m[MEASURED_STATE_LAYOUT["object_linvel"]],
+                self.prev_action,
+            ]
+        ).astype(np.float32)
+
+    # -- gymnasium API --------------------------------------------------------------------------
+    direction = 1.0  # sign of psi: +1 counts rotation about the object's local +z as progress
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None and isinstance(self.hand, MujocoPlant):
+            self.hand.seed(seed)
+        self.hand.reset(HOME_QPOS)
+        self.steps = 0
+        self.psi = self.psi_prev = 0.0
+        self._twist_prev = 0.0
+        self._quat_ref = None
+        self._prev_reading = None
+        self.prev_action = self.targets_to_action(HOME_QPOS)
+        self._read(HOME_QPOS)
+        self._reset_task()
+        return self._task_observation(), self._info(dropped=False, success=False)
+
+    def step(self, action):
+        action = self._check_action(action)
+        targets = self.action_to_targets(action)
+        self.hand.send_joint_targets(targets)
+        self.hand.wait_for_next_tick()
+        self.steps += 1
+        self._read(targets)
+        self.prev_action = action  # the observation carries the action just executed
+        dropped = self._dropped()
+        reward, success, terminated = self._task_reward()
+        if dropped:
+            reward, terminated = self.drop_penalty, True
+            self.drops += 1
+        truncated = not terminated and self.steps >= self.max_episode_steps
+        return (
+            self._task_observation(),
+            float(reward),
+            bool(terminated),
+            bool(truncated),
+            self._info(dropped=dropped, success=success),
+        )
+
+    def _info(self, *, dropped: bool, success: bool) -> dict:
+        # gymnasium info -> TorchRL keys through GymWrapper's info reader: numpy values only.
+        return {
+            MEASURED_STATE_KEY: self.measured.astype(np.float32),
+            "psi": np.array(self.psi, dtype=np.float32),
+            "dropped": np.array(dropped),
+            "success": np.array(success),
+            "drops": np.array(self.drops, dtype=np.int64),
+            **self._task_info(),
+        }
+
+    # -- subclass hooks -------------------------------------------------------------------------
+    def _reset_task(self) -> None:
+        pass
+
+    def _task_observation(self) -> np.ndarray:
+        return self._observation()
+
+    def _task_reward(self) -> tuple[float, bool, bool]:
+        raise NotImplementedError
+
+    def _task_info(self) -> dict:
+        return {}
+
+    # -- rendering ------------------------------------------------------------------------------
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if not isinstance(self.hand, MujocoPlant):
+            raise RuntimeError("rendering needs the MuJoCo plant (a real rig has cameras of its own)")
+        import mujoco
+
+        model = self.hand.model
+        if self._renderer is None or self._renderer_model is not model:
+            if self._renderer is not None:
+                self._renderer.close()
+            self._renderer = mujoco.Renderer(model, *self.render_size)
+            self._renderer_model = model
+        self._renderer.update_scene(self.hand.data, camera="front")
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
