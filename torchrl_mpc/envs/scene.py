@@ -24,6 +24,8 @@ __all__ = [
     "build_scene",
     "object_rest_pose",
     "joint_limits",
+    "action_to_targets",
+    "targets_to_action",
 ]
 
 HAND_XML = resources.files("torchrl_mpc.envs") / "assets" / "allegro_right.xml"
@@ -124,3 +126,15 @@ def joint_limits() -> tuple[np.ndarray, np.ndarray]:
     ranges = np.array([model.joint(name).range for name in JOINT_NAMES])
     ranges.setflags(write=False)
     return ranges[:, 0], ranges[:, 1]
+
+
+def action_to_targets(action: np.ndarray) -> np.ndarray:
+    """Map actions in [-1, 1]^16 (clipped) linearly to joint targets: -1 -> lower, +1 -> upper limit."""
+    low, high = joint_limits()
+    return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+
+
+def targets_to_action(targets: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`action_to_targets` (not clipped)."""
+    low, high = joint_limits()
+    return 2.0 * (np.asarray(targets) - low) / (high - low) - 1.0

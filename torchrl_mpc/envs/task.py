@@ -24,7 +24,7 @@ from torchrl_mpc.envs.measured_state import MEASURED_STATE_KEY, MEASURED_STATE_L
 from torchrl_mpc.envs.objects import ObjectSpec
 from torchrl_mpc.envs.reality_gap import RealityGap
 from torchrl_mpc.envs.rotations import twist_angle
-from torchrl_mpc.envs.scene import HOME_QPOS, joint_limits
+from torchrl_mpc.envs.scene import HOME_QPOS, action_to_targets, joint_limits, targets_to_action
 
 __all__ = ["HandTaskEnv", "ROTATION_OBS_DIM", "obs_slices"]
 
@@ -99,11 +99,8 @@ class HandTaskEnv(gym.Env):
     obs_dim = ROTATION_OBS_DIM
 
     # -- action mapping -------------------------------------------------------------------------
-    def action_to_targets(self, action: np.ndarray) -> np.ndarray:
-        return self.joint_low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (self.joint_high - self.joint_low)
-
-    def targets_to_action(self, targets: np.ndarray) -> np.ndarray:
-        return 2.0 * (np.asarray(targets) - self.joint_low) / (self.joint_high - self.joint_low) - 1.0
+    action_to_targets = staticmethod(action_to_targets)
+    targets_to_action = staticmethod(targets_to_action)
 
     def _check_action(self, action) -> np.ndarray:
         action = np.asarray(action, dtype=np.float64)

@@ -1,0 +1,86 @@
+"""The MPC on the hardware-like plant: success, drops, speed, plan latency and planner efficiency.
+
+Each attempt is one rotation episode (until a full 2*pi, a drop, or the 90 s timeout) of the
+TorchRL env from ``make_env`` driven by :class:`~torchrl_mpc.modules.MPCPolicy` through
+``env.rollout``; every attempt draws a new reality gap. Speed is 360 deg over the time to success,
+averaged over successful attempts. Efficiency is the time inside MuJoCo's rollout over the whole
+plan time (the Python around the physics must be thin).
+
+Targets (issue 3): 20/20 without a drop, speed >= 10 deg/s, p95 plan <= 100 ms, efficiency >= 0.8.
+
+    python benchmarks/mpc.py [--attempts 20] [--seed 0]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_mpc.envs import make_env
+from torchrl_mpc.modules import MPCPolicy
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--attempts", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--gap", default="hardware-like")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "mpc.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    env = make_env("rotation", gap=args.gap, seed=args.seed)
+    mpc = MPCPolicy("hex45", seed=args.seed)
+    attempts, plan_ms, physics_ms = [], [], []
+    start = time.perf_counter()
+    for k in range(args.attempts):
+        t0 = time.perf_counter()
+        td = env.rollout(900, mpc, break_when_any_done=True)
+        nxt = td["next"]
+        steps = td.shape[0]
+        success, dropped = bool(nxt["success"][-1]), bool(nxt["dropped"][-1])
+        plan_ms.extend(td["mpc_plan_ms"].tolist())
+        physics_ms.extend(td["mpc_physics_ms"].tolist())
+        attempts.append(
+            dict(success=success, dropped=dropped, steps=steps, psi_deg=float(np.degrees(nxt["psi"][-1])),
+                 speed_deg_s=360.0 / (steps / 10) if success else None, wall_s=time.perf_counter() - t0,
+                 safe_actions=int(td["mpc_safe_action"].sum()))
+        )
+        print(f"attempt {k + 1}/{args.attempts}: {attempts[-1]}", flush=True)
+    successes = sum(a["success"] for a in attempts)
+    drops = sum(a["dropped"] for a in attempts)
+    speeds = [a["speed_deg_s"] for a in attempts if a["success"]]
+    plan = np.array(plan_ms)
+    result = dict(
+        attempts=args.attempts,
+        successes=successes,
+        drops=drops,
+        speed_deg_s=float(np.mean(speeds)) if speeds else 0.0,
+        plan_ms_p50=float(np.percentile(plan, 50)),
+        plan_ms_p95=float(np.percentile(plan, 95)),
+        efficiency=float(np.sum(physics_ms) / np.sum(plan_ms)),
+        wall_s=time.perf_counter() - start,
+        mpc_settings=dict(horizon=mpc.primitives.horizon, num_samples=mpc.cem.num_samples,
+                          num_elites=mpc.cem.num_elites, iterations=mpc.cem.iterations,
+                          twin_timestep=mpc.twin.timestep, max_progress_rad=float(mpc.max_progress)),
+        gap=args.gap,
+        machine=f"{platform.machine()}, {os.cpu_count()} cores",
+        per_attempt=attempts,
+        targets=dict(successes=args.attempts, drops=0, speed_deg_s=10.0, plan_ms_p95=100.0, efficiency=0.8),
+    )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(
+        f"mpc_success: {successes}/{args.attempts} speed_deg_s: {result['speed_deg_s']:.1f} "
+        f"plan_ms_p95: {result['plan_ms_p95']:.1f} efficiency: {result['efficiency']:.2f}"
+    )
+
+
+if __name__ == "__main__":
+    main()

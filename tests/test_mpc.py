@@ -1,0 +1,271 @@
+"""The MPC: CEM and twin rollouts on a tiny point-mass model, and the hand MPC as a TorchRL policy."""
+import mujoco
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_mpc.envs import DigitalTwin, MEASURED_STATE_DIM, make_env
+from torchrl_mpc.envs.rotations import quat_from_axis_angle, quat_mul, twist_angle, axis_heading
+from torchrl_mpc.modules import CEM, GaitPrimitives, MPCPolicy, StateLayout, TwinRollout, heading, rotation_progress
+
+POINT_MASS = """
+<mujoco>
+  <option timestep="0.01"/>
+  <worldbody>
+    <body name="mass">
+      <joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
+      <joint name="y" type="slide" axis="0 1 0" damping="0.5"/>
+      <geom type="sphere" size="0.05" mass="1"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="x" gear="1" ctrlrange="-1 1"/>
+    <motor joint="y" gear="1" ctrlrange="-1 1"/>
+  </actuator>
+</mujoco>
+"""
+GOAL = np.array([0.2, -0.15])  # reachable within 1 s at |u| <= 1 N
+
+
+@pytest.fixture(scope="module")
+def point_mass():
+    model = mujoco.MjModel.from_xml_string(POINT_MASS)
+    roll = TwinRollout(model, control_dt=0.1, nthread=2)
+    yield model, roll
+    roll.close()
+
+
+def point_mass_cost(model, roll, horizon=10):
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    state0 = roll.get_state(data)
+    lay = roll.layout
+
+    def cost(thetas):
+        states, diverged = roll.rollout(state0, thetas.reshape(len(thetas), horizon, 2))
+        pos = states[:, -1, lay.qpos:lay.qpos + 2]
+        return np.where(diverged, np.inf, np.linalg.norm(pos - GOAL, axis=1))
+
+    return cost
+
+
+def test_state_layout_matches_mj_get_state(point_mass):
+    model, roll = point_mass
+    data = mujoco.MjData(model)
+    data.qpos[:] = [0.1, 0.2]
+    data.qvel[:] = [0.3, 0.4]
+    data.time = 1.5
+    state = roll.get_state(data)
+    lay = roll.layout
+    assert state[lay.time] == 1.5
+    np.testing.assert_array_equal(state[lay.qpos:lay.qpos + 2], [0.1, 0.2])
+    np.testing.assert_array_equal(state[lay.qvel:lay.qvel + 2], [0.3, 0.4])
+
+
+def test_rollout_holds_controls_and_returns_control_boundaries(point_mass):
+    model, roll = point_mass
+    data = mujoco.MjData(model)
+    state0 = roll.get_state(data)
+    controls = np.zeros((2, 3, 2))
+    controls[1, :, 0] = 1.0
+    states, diverged = roll.rollout(state0, controls)
+    assert states.shape == (2, 3, roll.layout.size) and not diverged.any()
+    np.testing.assert_allclose(states[:, :, roll.layout.time], [[0.1, 0.2, 0.3]] * 2, atol=1e-9)
+    assert states[1, -1, roll.layout.qpos] > 0.03 and states[0, -1, roll.layout.qpos] == 0.0
+
+
+def test_diverged_rollouts_are_flagged(point_mass):
+    model, roll = point_mass
+    data = mujoco.MjData(model)
+    state0 = roll.get_state(data)
+    state0[roll.layout.qvel] = 1e12  # MuJoCo's divergence check stops this rollout
+    states, diverged = roll.rollout(state0, np.zeros((1, 3, 2)))
+    assert diverged.all()
+
+
+def test_cem_beats_random_sampling_at_equal_budget(point_mass):
+    model, roll = point_mass
+    cost = point_mass_cost(model, roll)
+    low, high = np.full(20, -1.0), np.full(20, 1.0)
+    cem = CEM(low, high, num_samples=32, num_elites=4, iterations=6, std_init=0.5, std_min=0.02, seed=0)
+    _, cem_cost, _ = cem.optimize(cost, np.zeros(20))
+    rng = np.random.default_rng(0)
+    random_best = cost(rng.uniform(low, high, size=(32 * 6, 20))).min()
+    assert cem_cost < 0.5 * random_best
+
+
+def test_cem_keeps_the_warm_start_and_rejects_non_finite_costs():
+    cem = CEM(np.full(3, -1.0), np.full(3, 1.0), num_samples=8, num_elites=2, iterations=1, seed=0)
+    mean = np.array([0.2, -0.1, 0.3])
+    candidates = cem.sample(mean, cem.std_init)
+    np.testing.assert_array_equal(candidates[0], mean)  # the warm start is always evaluated
+    best, cost, _ = cem.optimize(lambda x: np.full(len(x), np.inf), mean)
+    assert cost == np.inf
+    best, cost, _ = cem.optimize(lambda x: np.where(np.arange(len(x)) == 0, 1.0, np.inf), mean)
+    np.testing.assert_array_equal(best, mean)
+    assert cost == 1.0
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(num_samples=4, num_elites=5), "num_elites"),
+    (dict(num_samples=1), "num_samples"),
+    (dict(iterations=0), "iterations"),
+    (dict(std_min=0.5, std_init=0.1), "std_min"),
+])
+def test_cem_rejects_bad_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        CEM(np.zeros(2), np.ones(2), **kwargs)
+
+
+def test_vectorised_angles_match_the_task_definitions():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q0 = rng.normal(size=4)
+        q0 /= np.linalg.norm(q0)
+        q = quat_mul(q0, quat_from_axis_angle(rng.normal(size=3) * 0.5))
+        assert rotation_progress(q0, q[None, None])[0, 0] == pytest.approx(twist_angle(q0, q), abs=1e-9)
+        assert heading(q[None])[0] == pytest.approx(axis_heading(q), abs=1e-9)
+
+
+def test_primitives_shapes_bounds_and_shift():
+    prim = GaitPrimitives(horizon=5, num_knots=3)
+    theta = np.random.default_rng(0).uniform(prim.low, prim.high, size=(4, prim.dim))
+    q = prim.targets(theta, phase=0.3)
+    assert q.shape == (4, 5, 16)
+    assert (q >= prim.joint_low - 1e-12).all() and (q <= prim.joint_high + 1e-12).all()
+    shifted = prim.shift(theta[0])
+    # Shifting by one step re-samples the residual trajectory one step later.
+    res = theta[0, prim.num_gait:].reshape(3, 16)
+    new = shifted[prim.num_gait:].reshape(3, 16)
+    np.testing.assert_allclose(new[0], 0.5 * res[0] + 0.5 * res[1])  # knot 0 at step 0 -> step 1 of 2
+    np.testing.assert_allclose(new[-1], res[-1])  # the last knot is held
+    np.testing.assert_array_equal(shifted[:prim.num_gait], theta[0, :prim.num_gait])
+    with pytest.raises(ValueError, match="horizon"):
+        GaitPrimitives(horizon=0)
+
+
+# -- the hand MPC as a TorchRL policy -------------------------------------------------------------
+TINY = dict(horizon=2, num_samples=4, num_elites=2, iterations=1)
+
+
+@pytest.fixture(scope="module")
+def twin():
+    return DigitalTwin("hex45")
+
+
+@pytest.fixture(scope="module")
+def measured():
+    env = make_env("rotation", gap="nominal", seed=0)
+    return env.reset()
+
+
+def call(mpc, td):
+    return mpc(td.clone())
+
+
+def test_mpc_action_in_spec_and_foreign_keys_untouched(twin, measured):
+    mpc = MPCPolicy(twin, seed=0, **TINY)
+    td = measured.clone()
+    td["my_key"] = torch.arange(3.0)
+    out = mpc(td)
+    assert mpc.spec["action"].is_in(out["action"])
+    assert torch.equal(out["my_key"], torch.arange(3.0))
+    assert torch.equal(out["observation"], measured["observation"])
+    assert not out["mpc_safe_action"].item() and out["mpc_plan_ms"].item() > 0
+
+
+def test_mpc_seeded_determinism(twin, measured):
+    def two_steps(seed):
+        mpc = MPCPolicy(twin, seed=seed, w_prior=0.0, **{**TINY, "num_samples": 8})
+        return torch.stack([call(mpc, measured)["action"] for _ in range(2)]), mpc
+
+    a, mpc_a = two_steps(3)
+    b, _ = two_steps(3)
+    assert torch.equal(a, b)
+    # Another seed draws other candidates.
+    other = MPCPolicy(twin, seed=4, **TINY)
+    mean, std = mpc_a.primitives.default_mean(), mpc_a.cem.std_init
+    assert not np.allclose(MPCPolicy(twin, seed=3, **TINY).cem.sample(mean, std), other.cem.sample(mean, std))
+
+
+def test_mpc_warm_start_and_reset_on_is_init(twin, measured):
+    mpc = MPCPolicy(twin, seed=0, **TINY)
+    calls = []
+    optimize = mpc.cem.optimize
+
+    def recording(cost_fn, mean, std=None):
+        out = optimize(cost_fn, mean, std)
+        calls.append((mean.copy(), out[0].copy()))
+        return out
+
+    mpc.cem.optimize = recording
+    td = measured.clone()
+    td["is_init"] = torch.tensor([True])
+    mpc(td)
+    state = mpc._states[0]
+    assert state.phase > 0 and state.std is not None
+    np.testing.assert_array_equal(calls[0][0], mpc.primitives.default_mean())
+    np.testing.assert_array_equal(state.mean, mpc.primitives.shift(calls[0][1]))
+    td["is_init"] = torch.tensor([False])
+    mpc(td)
+    assert mpc._states[0] is state
+    np.testing.assert_array_equal(calls[1][0], mpc.primitives.shift(calls[0][1]))  # warm start
+    td["is_init"] = torch.tensor([True])
+    mpc(td)
+    assert mpc._states[0] is not state  # a new episode starts a fresh plan
+
+
+def test_mpc_batched_envs_keep_separate_plans(twin):
+    env = make_env("rotation", gap="nominal", seed=0, num_envs=2)
+    mpc = MPCPolicy(twin, seed=0, **TINY)
+    td = env.rollout(2, mpc)
+    assert td["action"].shape == (2, 2, 16) and len(mpc._states) == 2
+
+
+def test_mpc_all_diverged_holds_the_current_targets(twin, measured, monkeypatch):
+    mpc = MPCPolicy(twin, seed=0, **TINY)
+    monkeypatch.setattr(mpc.rollout, "rollout", lambda s, c: (np.zeros((len(c), c.shape[1], s.shape[0])), np.ones(len(c), bool)))
+    out = call(mpc, measured)
+    assert out["mpc_safe_action"].item() and out["mpc_diverged"].item() == 1.0
+    held = measured["measured_state"][-16:].double().numpy()
+    from torchrl_mpc.envs.scene import targets_to_action
+    np.testing.assert_allclose(out["action"].numpy(), np.clip(targets_to_action(held), -1, 1), atol=1e-6)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(num_samples=4, num_elites=8), "num_elites"),
+    (dict(horizon=0), "horizon"),
+    (dict(task="juggle"), "task"),
+])
+def test_mpc_rejects_bad_settings(twin, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MPCPolicy(twin, **{**TINY, **kwargs})
+
+
+def test_mpc_rejects_missing_or_misfit_measured_state(twin, measured):
+    mpc = MPCPolicy(twin, seed=0, **TINY)
+    with pytest.raises(KeyError, match="measured_state"):
+        mpc(TensorDict({"observation": torch.zeros(60)}, []))
+    with pytest.raises(ValueError, match=str(MEASURED_STATE_DIM)):
+        mpc(TensorDict({"measured_state": torch.zeros(50)}, []))
+    bad = measured.clone()
+    bad["measured_state"][36:40] = 0.0  # not a quaternion
+    with pytest.raises(ValueError, match="quaternion"):
+        mpc(bad)
+
+
+def test_reorientation_mpc_needs_the_goal(twin, measured):
+    mpc = MPCPolicy(twin, task="reorientation", seed=0, **TINY)
+    with pytest.raises(KeyError, match="goal"):
+        mpc(measured.clone())
+    env = make_env("reorientation", gap="nominal", seed=0)
+    td = env.rollout(2, mpc)
+    assert td["action"].shape == (2, 16)
+
+
+@pytest.mark.slow
+def test_one_rotation_attempt_on_the_hand():
+    env = make_env("rotation", gap="hardware-like", seed=0)
+    td = env.rollout(900, MPCPolicy("hex45", seed=0), break_when_any_done=True)
+    assert bool(td["next", "success"][-1]) and not td["next", "dropped"].any()

@@ -1,0 +1,155 @@
+"""A policy module that alternates two controllers by chunks: the paper's MPC guidance.
+
+:class:`ChunkedMixturePolicy` wraps any two TensorDict policies (the learned actor and the MPC). At
+the start of a chunk, per env, it draws who acts for the next ``L`` steps with the schedule's
+policy probability; an episode reset (``is_init``) starts a new chunk; once ``k >= K`` the MPC is
+never called again, even mid-chunk. Every step carries ``controller`` (0 policy, 1 MPC).
+
+It is a plain policy, so TorchRL's stock ``Collector`` drives it (assigning ``collector.policy``
+mid-run has no effect, so the mixing has to live inside the policy), and chunks span batch
+boundaries. Only the rows each controller owns are passed to it, with ``env_id`` set so a stateful
+controller (the MPC's warm start) keeps one state per env; a new MPC chunk is passed
+``is_init=True`` so the MPC starts it from its prior instead of a plan that is a chunk old.
+The schedule state (step counter, per-env chunks, random generator) is in ``state_dict``.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded, Composite
+
+from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC, POLICY, ChunkSchedule
+
+__all__ = ["ChunkedMixturePolicy"]
+
+
+class ChunkedMixturePolicy(TensorDictModuleBase):
+    """Run ``policy`` or ``mpc`` per env, in chunks, with a ramping policy probability.
+
+    Args:
+        policy: the learned policy (any TensorDict module writing ``action``).
+        mpc: the scaffold controller (same action space).
+        schedule: a :class:`ChunkSchedule`.
+
+    Keyword Args:
+        spec: output spec (``action`` at least); ``controller`` is added. Giving it lets a
+            collector skip its probing call (which would otherwise plan with the MPC).
+        seed: seeds the chunk draws.
+        action_key, is_init_key: tensordict keys.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> zeros = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 2), ["observation"], ["action"])
+        >>> ones = TensorDictModule(lambda obs: torch.ones(*obs.shape[:-1], 2), ["observation"], ["action"])
+        >>> mix = ChunkedMixturePolicy(zeros, ones, ChunkSchedule(p0=0.0, ramp_steps=10, chunk_length=4), seed=0)
+        >>> td = mix(TensorDict({"observation": torch.zeros(3, 5)}, [3]))
+        >>> td["controller"].shape, int(mix.steps)
+        (torch.Size([3]), 3)
+    """
+
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        mpc: TensorDictModuleBase,
+        schedule: ChunkSchedule,
+        *,
+        spec: Composite | None = None,
+        seed: int | None = None,
+        action_key="action",
+        is_init_key="is_init",
+    ):
+        super().__init__()
+        self.policy, self.mpc, self.schedule = policy, mpc, schedule
+        self.action_key, self.is_init_key = action_key, is_init_key
+        self.in_keys = list(dict.fromkeys(list(policy.in_keys) + list(mpc.in_keys)))
+        self.out_keys = list(dict.fromkeys(list(policy.out_keys) + list(mpc.out_keys) + [CONTROLLER_KEY]))
+        if spec is not None:
+            spec = spec.clone()
+            spec[CONTROLLER_KEY] = Bounded(POLICY, MPC, shape=(), dtype=torch.int64)
+        self._spec = spec
+        self.generator = torch.Generator()
+        if seed is not None:
+            self.generator.manual_seed(seed)
+        self.register_buffer("steps", torch.zeros((), dtype=torch.int64))
+        self.register_buffer("chunk_controller", torch.zeros(0, dtype=torch.int64))
+        self.register_buffer("chunk_remaining", torch.zeros(0, dtype=torch.int64))
+
+    @property
+    def spec(self):
+        return self._spec
+
+    # -- schedule state ----------------------------------------------------------------------
+    def get_extra_state(self):
+        return {"generator": self.generator.get_state()}
+
+    def set_extra_state(self, state):
+        self.generator.set_state(state["generator"])
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Per-env buffers are sized by the batch they last saw: resize before copying.
+        for name in ("chunk_controller", "chunk_remaining"):
+            key = prefix + name
+            if key in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[key]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    @staticmethod
+    def _zeros(key, n, like: torch.Tensor) -> torch.Tensor:
+        return torch.zeros((n, *like.shape[1:]), dtype=like.dtype, device=like.device)
+
+    @property
+    def mpc_fraction(self) -> float:
+        """Current probability that a new chunk goes to the MPC."""
+        return 1.0 - self.schedule.policy_prob(int(self.steps))
+
+    # -- acting -------------------------------------------------------------------------------
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch_shape = tensordict.batch_size
+        flat = tensordict.reshape(-1)
+        n = flat.shape[0]
+        if self.chunk_remaining.numel() != n:
+            self.chunk_remaining = torch.zeros(n, dtype=torch.int64)
+            self.chunk_controller = torch.zeros(n, dtype=torch.int64)
+        is_init = flat.get(self.is_init_key, None)
+        is_init = torch.zeros(n, dtype=torch.bool) if is_init is None else is_init.reshape(n, -1).any(-1).cpu()
+        step = int(self.steps)
+        new_chunk = is_init | (self.chunk_remaining <= 0)
+        draws = torch.rand(n, generator=self.generator)
+        drawn = torch.where(draws < self.schedule.policy_prob(step), POLICY, MPC)
+        self.chunk_controller = torch.where(new_chunk, drawn, self.chunk_controller)
+        self.chunk_remaining = torch.where(new_chunk, self.schedule.chunk_length, self.chunk_remaining)
+        if self.schedule.mpc_done(step):
+            self.chunk_controller = torch.full_like(self.chunk_controller, POLICY)
+        controller = self.chunk_controller.clone()
+        self.chunk_remaining -= 1
+        self.steps += n
+
+        inputs = set(flat.keys(include_nested=True, leaves_only=True))
+        out = flat.clone(False)
+        for who, module in ((POLICY, self.policy), (MPC, self.mpc)):
+            rows = (controller == who).nonzero().squeeze(-1)
+            if rows.numel() == 0:
+                continue
+            sub = flat[rows].clone(False)
+            sub.set("env_id", rows)
+            if who == MPC:
+                sub.set(self.is_init_key, (new_chunk | is_init)[rows].reshape(-1, 1))
+            sub = module(sub)
+            for key in sub.keys(include_nested=True, leaves_only=True):
+                if key == "env_id" or (key in inputs and key != self.action_key):
+                    continue  # inputs pass through untouched
+                value = sub.get(key)
+                if key not in out.keys(include_nested=True):
+                    out.set(key, self._zeros(key, n, value))
+                out.get(key)[rows] = value
+        # Keys only one controller writes (e.g. MPC diagnostics) exist on every step, zero elsewhere,
+        # so that consecutive steps stack.
+        if self._spec is not None:
+            for key, leaf in self._spec.items(include_nested=True, leaves_only=True):
+                if key != CONTROLLER_KEY and key not in out.keys(include_nested=True):
+                    out.set(key, torch.zeros((n, *leaf.shape), dtype=leaf.dtype, device=flat.device))
+        out.set(CONTROLLER_KEY, controller.to(flat.device))
+        tensordict.update(out.reshape(batch_shape))
+        return tensordict
