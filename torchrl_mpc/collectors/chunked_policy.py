@@ -128,6 +128,7 @@ class ChunkedMixturePolicy(TensorDictModuleBase):
 
         inputs = set(flat.keys(include_nested=True, leaves_only=True))
         out = flat.clone(False)
+        fresh = set()  # outputs get new tensors: writing into an input's tensor would alter old steps
         for who, module in ((POLICY, self.policy), (MPC, self.mpc)):
             rows = (controller == who).nonzero().squeeze(-1)
             if rows.numel() == 0:
@@ -141,14 +142,15 @@ class ChunkedMixturePolicy(TensorDictModuleBase):
                 if key == "env_id" or (key in inputs and key != self.action_key):
                     continue  # inputs pass through untouched
                 value = sub.get(key)
-                if key not in out.keys(include_nested=True):
+                if key not in fresh:
                     out.set(key, self._zeros(key, n, value))
+                    fresh.add(key)
                 out.get(key)[rows] = value
         # Keys only one controller writes (e.g. MPC diagnostics) exist on every step, zero elsewhere,
         # so that consecutive steps stack.
         if self._spec is not None:
             for key, leaf in self._spec.items(include_nested=True, leaves_only=True):
-                if key != CONTROLLER_KEY and key not in out.keys(include_nested=True):
+                if key != CONTROLLER_KEY and key not in fresh:
                     out.set(key, torch.zeros((n, *leaf.shape), dtype=leaf.dtype, device=flat.device))
         out.set(CONTROLLER_KEY, controller.to(flat.device))
         tensordict.update(out.reshape(batch_shape))
