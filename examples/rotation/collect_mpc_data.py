@@ -1,0 +1,105 @@
+"""Stage 1: collect MPC demonstrations into the fixed offline buffer.
+
+Runs the MPC on the hardware-like plant until ``collect.num_trajectories`` episodes have each made a
+full 2*pi rotation. Every transition is labelled with the RL reward of the task (not the MPC cost)
+and carries observation, action, reward, next observation, done flags, ``controller`` (1 = MPC),
+``episode_id``, ``episode_return`` and the recorded next action (for Soft-SARSA). Failed attempts
+(drop, timeout) are counted in the summary but not kept.
+
+Writes ``<run_dir>/mpc_data/buffer`` (a TorchRL replay-buffer dump) and ``summary.json``. The buffer
+is saved after every kept episode, so a stopped run resumes where it was (``resume=true``, default).
+
+    python examples/rotation/collect_mpc_data.py collect.num_trajectories=20
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from torchrl_mpc.collectors import MPC
+from torchrl_mpc.data import add_next_action, load_replay_buffer, save_replay_buffer
+from utils import label_episode, make_buffer, make_mpc, make_train_env, select_transitions, write_json
+
+
+@hydra.main(config_path="config", config_name="collect", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    c = cfg.collect
+    if c.num_trajectories < 1 or c.max_attempts < c.num_trajectories:
+        raise ValueError(
+            f"need collect.num_trajectories >= 1 and collect.max_attempts >= num_trajectories, got "
+            f"{c.num_trajectories} and {c.max_attempts}"
+        )
+    out = Path(cfg.run_dir) / "mpc_data"
+    progress_path = out / "progress.json"
+    buffer = make_buffer(c.capacity)
+    progress = dict(attempts=[], kept=0)
+    if cfg.get("resume", True) and progress_path.exists() and (out / "buffer").exists():
+        import json
+
+        progress = json.loads(progress_path.read_text())
+        load_replay_buffer(buffer, out / "buffer")
+        print(f"resuming: {progress['kept']} trajectories kept after {len(progress['attempts'])} attempts")
+
+    # Each attempt gets its own env seed, so a resumed run draws the gaps it would have drawn.
+    mpc = make_mpc(cfg)
+    start = time.perf_counter()
+    bar = tqdm(total=c.num_trajectories, initial=progress["kept"], desc="MPC trajectories", unit="traj")
+    while progress["kept"] < c.num_trajectories and len(progress["attempts"]) < c.max_attempts:
+        attempt = len(progress["attempts"])
+        env = make_train_env(cfg, seed_offset=1000 * attempt)
+        t0 = time.perf_counter()
+        td = env.rollout(cfg.env.max_steps, mpc, break_when_any_done=True)
+        env.close()
+        nxt = td["next"]
+        success = bool(nxt["success"][-1])
+        record = dict(
+            success=success,
+            dropped=bool(nxt["dropped"][-1]),
+            steps=td.shape[0],
+            return_=float(nxt["reward"].sum()),
+            speed_deg_s=float(np.degrees(nxt["psi"][-1].item())) / (td.shape[0] / 10),
+            plan_ms=td["mpc_plan_ms"].tolist(),
+            wall_s=time.perf_counter() - t0,
+        )
+        if success:
+            label_episode(td, controller=MPC, episode_id=progress["kept"])
+            add_next_action(td, traj_key=None, time_dim=0)
+            buffer.extend(select_transitions(td))
+            save_replay_buffer(buffer, out / "buffer")
+            progress["kept"] += 1
+            bar.update(1)
+        progress["attempts"].append(record)
+        write_json(progress_path, progress)
+        bar.set_postfix(success=success, steps=record["steps"], speed=f"{record['speed_deg_s']:.1f}")
+    bar.close()
+
+    attempts = progress["attempts"]
+    plan = np.concatenate([a["plan_ms"] for a in attempts]) if attempts else np.zeros(1)
+    kept = [a for a in attempts if a["success"]]
+    summary = dict(
+        trajectories=progress["kept"],
+        attempts=len(attempts),
+        successes=len(kept),
+        drops=sum(a["dropped"] for a in attempts),
+        transitions=len(buffer),
+        speed_deg_s=float(np.mean([360.0 / (a["steps"] / 10) for a in kept])) if kept else 0.0,
+        mean_return=float(np.mean([a["return_"] for a in kept])) if kept else 0.0,
+        online_minutes=sum(a["steps"] for a in attempts) / 600.0,
+        plan_ms_p50=float(np.percentile(plan, 50)),
+        plan_ms_p95=float(np.percentile(plan, 95)),
+        wall_s_this_run=time.perf_counter() - start,
+        config=dict(env=dict(cfg.env), mpc=dict(cfg.mpc), seed=cfg.seed),
+    )
+    write_json(out / "summary.json", summary)
+    print({k: v for k, v in summary.items() if k != "config"})
+    if progress["kept"] < c.num_trajectories:
+        raise SystemExit(f"only {progress['kept']} of {c.num_trajectories} trajectories after {len(attempts)} attempts")
+
+
+if __name__ == "__main__":
+    main()

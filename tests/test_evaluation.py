@@ -1,0 +1,53 @@
+"""The evaluation protocol on a scripted rig with known answers."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+
+from conftest import PALM, REST_POS, ScriptedHand, rolled
+from torchrl_mpc.collectors import evaluate_continuous, evaluate_rotation
+from torchrl_mpc.envs import make_env
+
+HOLD = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])
+
+
+def scripted_env(step_rad, n=400, drop_at=None, **kwargs):
+    poses = [(REST_POS, rolled(step_rad * k)) for k in range(n)]
+    if drop_at is not None:
+        poses[drop_at] = (PALM - np.array([0, 0, 0.01]), rolled(0.0))
+    return make_env("rotation", hand=ScriptedHand(poses), **kwargs)
+
+
+def test_success_rate_and_speed():
+    env = scripted_env(2 * math.pi / 20 + 1e-4)  # a full rotation in 20 steps = 2 s
+    metrics = evaluate_rotation(env, HOLD, episodes=3)
+    assert metrics["success_rate"] == 1.0 and metrics["eval_drops"] == 0
+    assert metrics["rotation_speed_deg_s"] == pytest.approx(180.0)
+    assert metrics["eval_steps"] == 60
+
+
+def test_failures_count_no_speed():
+    env = scripted_env(0.01, max_episode_steps=30)
+    metrics = evaluate_rotation(env, HOLD, episodes=2)
+    assert metrics == pytest.approx(dict(success_rate=0.0, rotation_speed_deg_s=0.0, eval_drops=0,
+                                         eval_return=metrics["eval_return"], eval_steps=60))
+    dropping = scripted_env(0.01, drop_at=5)
+    assert evaluate_rotation(dropping, HOLD, episodes=1)["eval_drops"] == 1
+
+
+def test_continuous_run_times_each_rotation():
+    env = scripted_env(2 * math.pi / 10 + 1e-4, continuous=True)
+    metrics = evaluate_continuous(env, HOLD, rotations=3, max_steps=1000)
+    assert metrics["rotations"] == 3 and not metrics["dropped"] and metrics["steps"] == 30
+    np.testing.assert_allclose(metrics["rotation_durations_s"], [1.0, 1.0, 1.0])
+    assert metrics["speed_deg_s"] == pytest.approx(360.0)
+
+
+def test_bad_arguments():
+    env = scripted_env(0.1)
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate_rotation(env, HOLD, episodes=0)
+    with pytest.raises(ValueError, match="rotations"):
+        evaluate_continuous(env, HOLD, rotations=0, max_steps=10)

@@ -1,0 +1,75 @@
+"""The paper's evaluation protocol: policy-only episodes, success and rotation speed.
+
+:func:`evaluate_rotation` runs ``episodes`` episodes (5 in the paper) of a policy alone, with its
+deterministic action (the tanh of the Gaussian mean for the SAC actor), on an env that is *not* the
+training env, so evaluation steps and drops never count as training steps or training drops.
+Success is a full 2*pi within the env's horizon (90 s) without a drop; ``rotation_speed_deg_s`` is the
+mean over successful episodes of 360 deg over the time to success.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+__all__ = ["evaluate_rotation", "evaluate_continuous"]
+
+
+def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 900) -> dict:
+    """Policy-only rotation episodes; returns success_rate, rotation_speed_deg_s, eval_drops, eval_return."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    successes, speeds, drops, returns, steps = 0, [], 0, [], []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            td = env.rollout(max_steps, policy, break_when_any_done=True)
+            nxt = td["next"]
+            n = td.shape[-1]
+            success, dropped = bool(nxt["success"][-1]), bool(nxt["dropped"][-1])
+            successes += success
+            drops += dropped
+            if success:
+                speeds.append(360.0 / (n / 10.0))
+            returns.append(float(nxt["reward"].sum()))
+            steps.append(n)
+    return dict(
+        success_rate=successes / episodes,
+        rotation_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0,
+        eval_drops=drops,
+        eval_return=float(np.mean(returns)),
+        eval_steps=int(np.sum(steps)),
+    )
+
+
+def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int) -> dict:
+    """One long policy-only run (the env must be built with ``continuous=True``).
+
+    Runs until ``rotations`` full rotations, a drop, or ``max_steps``; returns the rotations done,
+    whether it dropped, the mean speed and the duration of each rotation (s, for speed-over-time plots).
+    """
+    if rotations < 1 or max_steps < 1:
+        raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
+    completed_at, steps, dropped, done = [], 0, False, 0
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        while steps < max_steps and len(completed_at) < rotations:
+            td = env.step(policy(td))
+            steps += 1
+            nxt = td["next"]
+            if int(nxt["rotations"]) > done:
+                done = int(nxt["rotations"])
+                completed_at.append(steps)
+            if bool(nxt["done"].any()):
+                dropped = bool(nxt["dropped"])
+                break
+            td = step_mdp(td)
+    durations = np.diff(np.concatenate([[0], completed_at])) / 10.0
+    return dict(
+        rotations=len(completed_at),
+        dropped=dropped,
+        steps=steps,
+        speed_deg_s=360.0 * len(completed_at) / (completed_at[-1] / 10.0) if completed_at else 0.0,
+        rotation_durations_s=durations.tolist(),
+        target_rotations=rotations,
+    )
