@@ -9,7 +9,7 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")  # quiet TorchRL's storage 
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_mpc.collectors import CONTROLLER_KEY
 from torchrl_mpc.envs import DigitalTwin, make_env
@@ -45,8 +45,10 @@ def make_mpc(cfg, obj=None) -> MPCPolicy:
                      target_speed_deg_s=m.target_speed_deg_s, seed=cfg.seed)
 
 
-def make_buffer(capacity: int, batch_size: int | None = None, sampler=None) -> TensorDictReplayBuffer:
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=batch_size, sampler=sampler)
+def make_buffer(capacity: int, batch_size: int | None = None, sampler=None) -> ReplayBuffer:
+    # A plain ReplayBuffer: a TensorDictReplayBuffer would store an extra "index" key, and the
+    # offline and online buffers must hold identical keys.
+    return ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=batch_size, sampler=sampler)
 
 
 def select_transitions(td: TensorDictBase) -> TensorDictBase:
@@ -69,3 +71,77 @@ def label_episode(td: TensorDictBase, *, controller: int, episode_id: int) -> Te
     td.set("episode_id", torch.full((steps,), episode_id, dtype=torch.int64))
     td.set("episode_return", td["next", "reward"].sum().expand(steps).clone().reshape(steps))
     return td
+
+
+# -- learner ----------------------------------------------------------------------------------
+def make_learner(cfg, observation_dim: int = 60, action_dim: int = 16):
+    """Actor, critic ensemble and the online SAC loss (which owns critics, targets and alpha)."""
+    from torchrl_mpc.modules import make_actor, make_critic
+    from torchrl_mpc.objectives import EnsembleSACLoss
+
+    torch.manual_seed(cfg.seed)
+    n = cfg.network
+    actor = make_actor(observation_dim, action_dim, num_cells=tuple(n.num_cells))
+    critic = make_critic(observation_dim, action_dim, num_cells=tuple(n.num_cells), ensemble_size=n.ensemble_size)
+    s = cfg.sac
+    loss = EnsembleSACLoss(actor, critic, gamma=s.gamma, tau=s.tau, alpha_init=s.alpha_init,
+                           target_entropy=s.target_entropy, sub_sample_len=s.sub_sample_len)
+    return actor, loss
+
+
+def load_mpc_buffer(run_dir, capacity: int = 100_000) -> ReplayBuffer:
+    """The fixed offline buffer written by collect_mpc_data.py (clear error if it is missing)."""
+    from torchrl_mpc.data import load_replay_buffer
+
+    path = Path(run_dir) / "mpc_data" / "buffer"
+    if not path.exists() and not path.with_name("buffer.old").exists():
+        raise FileNotFoundError(
+            f"no MPC dataset at {path}: run examples/rotation/collect_mpc_data.py run_dir={run_dir} first "
+            "(or turn offline replay R and pretraining P off)"
+        )
+    return load_replay_buffer(make_buffer(capacity), path)
+
+
+def linear_warmup(optimizer, steps: int):
+    """LambdaLR that ramps the learning rate linearly from ~0 to its value over ``steps`` updates."""
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: min(1.0, (k + 1) / max(steps, 1)))
+
+
+def make_logger(cfg, out_dir: Path, name: str):
+    """A TorchRL logger: CSV files (``<out_dir>/logs/<name>/scalars/*.csv``) or an offline wandb run."""
+    from torchrl.record.loggers import CSVLogger, WandbLogger
+
+    backend = cfg.logger.backend
+    if backend == "csv":
+        return CSVLogger(exp_name=name, log_dir=str(Path(out_dir) / "logs"))
+    if backend == "wandb":
+        return WandbLogger(exp_name=name, offline=True, save_dir=str(Path(out_dir) / "logs"), project="torchrl_mpc")
+    raise ValueError(f"logger.backend must be 'csv' or 'wandb', got {backend!r}")
+
+
+class MetricsTable:
+    """One tidy CSV of rows (appended and flushed per row, so a stopped run keeps what it logged)."""
+
+    def __init__(self, path: Path, resume: bool = False):
+        import csv
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._csv = csv
+        self.fields = None
+        if resume and self.path.exists():
+            with self.path.open() as f:
+                header = f.readline().strip()
+            self.fields = header.split(",") if header else None
+        elif self.path.exists():
+            self.path.unlink()
+
+    def append(self, row: dict) -> None:
+        new = self.fields is None
+        if new:
+            self.fields = list(row)
+        with self.path.open("a", newline="") as f:
+            writer = self._csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            if new:
+                writer.writeheader()
+            writer.writerow(row)

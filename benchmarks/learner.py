@@ -1,0 +1,307 @@
+"""Milliseconds per full online SAC update: this project's learner vs stock TorchRL ``REDQLoss``.
+
+A full update is what the online phase runs ``update-to-data ratio`` times per env step: one minibatch of
+256 transitions, the actor loss, the loss of all 10 critics (targets from 2 random target critics) and the
+temperature loss, one backward, one Adam step over actor + critics + alpha, and the Polyak target update.
+Both learners use the paper's network sizes (actor 60 -> 256 -> 256 -> 2x16, critics 76 -> 256 -> 256 -> 1,
+LayerNorm + tanh), the paper's settings (gamma 0.995, alpha 0.05, target entropy -16, tau 0.01, l2 critic
+loss, Adam lrs 3e-4 / 3e-5 / 1e-4) and identical initial weights, in the same process, measured in
+interleaved blocks so that load from other processes hits both alike. Warm-up updates are excluded and the
+median over blocks is reported.
+
+Real time: at the paper's update-to-data ratio of 8 and 10 Hz control, the learner must do 80 updates per
+second of robot time, i.e. 12.5 ms per update.
+
+    python benchmarks/learner.py            # writes benchmarks/results/learner.json
+    python benchmarks/learner.py --quick    # a few seconds, for smoke tests
+
+Last line: ``update_ms: X stock_ms: Y speedup: Z``.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+os.environ.setdefault("RL_WARNINGS", "False")
+
+import torch
+from tensordict import TensorDict
+
+from torchrl.modules import ValueOperator
+from torchrl.objectives import REDQLoss, SoftUpdate
+
+from torchrl_mpc.modules.actor import make_actor
+from torchrl_mpc.modules.critic import make_critic
+from torchrl_mpc.objectives import EnsembleSACLoss, SoftSARSALoss
+from torchrl_mpc.runtime import configure_cpu_learner
+
+REALTIME_MS = 1000.0 / (10 * 8)  # 10 Hz control x update-to-data ratio 8
+OBS_DIM, ACT_DIM = 60, 16
+
+
+def make_batches(n: int, batch_size: int, seed: int = 0) -> list[TensorDict]:
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(n):
+        out.append(TensorDict({
+            "observation": torch.randn(batch_size, OBS_DIM, generator=g),
+            "action": torch.rand(batch_size, ACT_DIM, generator=g) * 2 - 1,
+            "next": {
+                "observation": torch.randn(batch_size, OBS_DIM, generator=g),
+                "action": torch.rand(batch_size, ACT_DIM, generator=g) * 2 - 1,
+                "reward": torch.randn(batch_size, 1, generator=g),
+                "terminated": torch.rand(batch_size, 1, generator=g) < 0.01,
+                "done": torch.rand(batch_size, 1, generator=g) < 0.01,
+            },
+            "next_action_valid": torch.ones(batch_size, dtype=torch.bool),
+        }, [batch_size]))
+    return out
+
+
+def adam(actor_params, critic_params, alpha_params, fused: bool):
+    # The paper's learning rates; the actor's 200k-update warm-up is a scheduler, not timed here.
+    groups = [
+        {"params": list(actor_params), "lr": 3e-4},
+        {"params": list(critic_params), "lr": 3e-5},
+        {"params": list(alpha_params), "lr": 1e-4},
+    ]
+    groups = [g for g in groups if g["params"]]
+    return torch.optim.Adam(groups, fused=fused)
+
+
+def build_ours(actor, critic, fused: bool, matmul_dtype=None):
+    # Paper defaults: gamma .995, alpha .05, target entropy -16, tau .01, l2 critic loss, 2 of 10 targets.
+    loss = EnsembleSACLoss(actor, critic, matmul_dtype=matmul_dtype)
+    optim = adam(loss.actor_network_params.values(True, True), loss.qvalue_network_params.values(True, True),
+                 [loss.log_alpha], fused)
+
+    def update(batch):
+        optim.zero_grad(set_to_none=True)
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        optim.step()
+        loss.update_target_params()
+
+    return update
+
+
+def build_critic_only(actor, critic, fused: bool):
+    """One critic update of the online loss (no actor/alpha): the unit REDQ/RLPD repeat UTD times per step."""
+    loss = EnsembleSACLoss(actor, critic)
+    optim = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=3e-5, fused=fused)
+
+    def update(batch):
+        optim.zero_grad(set_to_none=True)
+        loss.qvalue_loss(batch)[0].backward()
+        optim.step()
+        loss.update_target_params()
+
+    return update
+
+
+def build_actor_only(actor, critic, fused: bool):
+    """The actor + temperature part alone (REDQ/RLPD do it once per env step, after UTD critic updates)."""
+    loss = EnsembleSACLoss(actor, critic)
+    optim = adam(loss.actor_network_params.values(True, True), [], [loss.log_alpha], fused)
+
+    def update(batch):
+        optim.zero_grad(set_to_none=True)
+        loss_actor, meta = loss.actor_loss(batch)
+        (loss_actor + loss.alpha_loss(meta["log_prob"])[0]).backward()
+        optim.step()
+
+    return update
+
+
+def build_sarsa(actor, critic, fused: bool):
+    sac = EnsembleSACLoss(actor, critic)
+    loss = SoftSARSALoss(sac)
+    optim = torch.optim.Adam(loss.parameters(), lr=3e-5, fused=fused)
+
+    def update(batch):
+        optim.zero_grad(set_to_none=True)
+        loss(batch)["loss_qvalue"].backward()
+        optim.step()
+        loss.update_target_params()
+
+    return update
+
+
+class _Concat(torch.nn.Module):
+    """(observation, action) -> net(cat): the plain single critic that stock losses expect."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, observation, action):
+        return self.net(torch.cat([observation, action], -1))
+
+
+def build_stock(actor, critic, fused: bool):
+    # Ten independent plain critics with the same weights as our ensemble (REDQLoss stacks them itself).
+    members = [ValueOperator(_Concat(m), in_keys=["observation", "action"]) for m in critic.module.to_modules()]
+    loss = REDQLoss(
+        actor, members, num_qvalue_nets=len(members), sub_sample_len=2,
+        loss_function="l2", alpha_init=0.05, min_alpha=1e-6, max_alpha=1e6, target_entropy=-float(ACT_DIM),
+    )
+    loss.make_value_estimator(gamma=0.995)
+    updater = SoftUpdate(loss, tau=0.01)
+    optim = adam(loss.actor_network_params.values(True, True), loss.qvalue_network_params.values(True, True),
+                 [loss.log_alpha], fused)
+
+    def update(batch):
+        optim.zero_grad(set_to_none=True)
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        optim.step()
+        updater.step()
+
+    return update
+
+
+def _proc_stat() -> list[int] | None:
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except OSError:
+        return None
+
+
+def _self_cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def _other_busy_fraction(before, after, self_cpu_s: float, wall_s: float) -> float | None:
+    """Share of the machine's CPU time used by other processes (or stolen) while timing: a noise flag."""
+    if before is None or after is None:
+        return None
+    delta = [b - a for a, b in zip(before, after)]
+    hz = os.sysconf("SC_CLK_TCK")
+    total = sum(delta[:8]) / hz
+    busy = (total - (delta[3] + delta[4]) / hz)  # minus idle and iowait
+    return round(max(0.0, busy - self_cpu_s) / max(total, 1e-9), 3)
+
+
+def time_blocks(updates: dict, batches, *, warmup: int, blocks: int, block_len: int) -> dict:
+    """Per-update ms for each learner: interleaved blocks, median over blocks."""
+    per_block = {name: [] for name in updates}
+    i = 0
+    for name, fn in updates.items():
+        for _ in range(warmup):
+            fn(batches[i % len(batches)])
+            i += 1
+    for _ in range(blocks):
+        for name, fn in updates.items():
+            t0 = time.perf_counter()
+            for _ in range(block_len):
+                fn(batches[i % len(batches)])
+                i += 1
+            per_block[name].append((time.perf_counter() - t0) * 1000.0 / block_len)
+    return {
+        name: {
+            "median_ms": statistics.median(v),
+            "min_ms": min(v),
+            "max_ms": max(v),
+            "blocks": len(v),
+            "block_len": block_len,
+        }
+        for name, v in per_block.items()
+    }
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (the machine has 2 cores)")
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--blocks", type=int, default=12)
+    parser.add_argument("--block-len", type=int, default=10)
+    parser.add_argument("--no-fused-adam", action="store_true", help="foreach Adam instead of fused Adam (both learners)")
+    parser.add_argument("--no-tune", action="store_true",
+                        help="skip torchrl_mpc.runtime.configure_cpu_learner (malloc thresholds, denormal flush)")
+    parser.add_argument("--quick", action="store_true", help="tiny run for smoke tests (numbers not meaningful)")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "learner.json")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.warmup, args.blocks, args.block_len = 2, 2, 2
+    # Same process for every learner, so the process settings apply to stock REDQLoss too.
+    tuning = {} if args.no_tune else configure_cpu_learner()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    fused = not args.no_fused_adam
+
+    actor = make_actor(OBS_DIM, ACT_DIM)
+    critic = make_critic(OBS_DIM, ACT_DIM)
+    # Identical starting weights for every learner; each gets its own copy to train.
+    learners = {
+        "ours": build_ours(copy.deepcopy(actor), copy.deepcopy(critic), fused),
+        "stock": build_stock(copy.deepcopy(actor), copy.deepcopy(critic), fused),
+        "ours_bf16": build_ours(copy.deepcopy(actor), copy.deepcopy(critic), fused, torch.bfloat16),
+        "critic_only": build_critic_only(copy.deepcopy(actor), copy.deepcopy(critic), fused),
+        "actor_only": build_actor_only(copy.deepcopy(actor), copy.deepcopy(critic), fused),
+        "sarsa": build_sarsa(copy.deepcopy(actor), copy.deepcopy(critic), fused),
+    }
+    batches = make_batches(8, args.batch_size)
+    stat0, cpu0, wall0 = _proc_stat(), _self_cpu_s(), time.perf_counter()
+    timings = time_blocks(learners, batches, warmup=args.warmup, blocks=args.blocks, block_len=args.block_len)
+    other_busy = _other_busy_fraction(stat0, _proc_stat(), _self_cpu_s() - cpu0, time.perf_counter() - wall0)
+    ours, stock = timings["ours"]["median_ms"], timings["stock"]["median_ms"]
+    result = {
+        "update_ms": round(ours, 3),
+        "stock_ms": round(stock, 3),
+        "speedup": round(stock / ours, 3),
+        "bf16_update_ms": round(timings["ours_bf16"]["median_ms"], 3),
+        "bf16_speedup": round(stock / timings["ours_bf16"]["median_ms"], 3),
+        "critic_only_update_ms": round(timings["critic_only"]["median_ms"], 3),
+        "actor_only_update_ms": round(timings["actor_only"]["median_ms"], 3),
+        # REDQ's Algorithm 1 / RLPD: UTD critic updates, then one actor + alpha update, per env step.
+        "redq_env_step_ms": round(8 * timings["critic_only"]["median_ms"] + timings["actor_only"]["median_ms"], 3),
+        "redq_env_step_budget_ms": 100.0,
+        "sarsa_update_ms": round(timings["sarsa"]["median_ms"], 3),
+        "realtime_budget_ms": REALTIME_MS,
+        "realtime_fraction": round(REALTIME_MS / ours, 3),
+        "batch_size": args.batch_size,
+        "threads": args.threads,
+        "fused_adam": fused,
+        "process_tuning": tuning,
+        "other_processes_cpu_fraction": other_busy,
+        "quick": args.quick,
+        "timings": timings,
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "what": "ms per full online update (actor + 10 critics + alpha + Adam + Polyak), paper sizes",
+    }
+    if not args.quick:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        os.replace(tmp, args.out)
+    print(json.dumps({k: v for k, v in result.items() if k != "timings"}, indent=2))
+    if other_busy is not None and other_busy > 0.1:
+        print(f"WARNING: other processes used {other_busy:.0%} of the CPU while timing; with 2 intra-op "
+              "threads on 2 shared cores the numbers are not representative, rerun on an idle machine")
+    bf16 = timings["ours_bf16"]["median_ms"]
+    print(f"bf16 matmuls (opt-in): {bf16:.2f} ms ({stock / bf16:.2f}x stock); "
+          f"critic-only update {timings['critic_only']['median_ms']:.2f} ms; "
+          f"Soft-SARSA update {timings['sarsa']['median_ms']:.2f} ms")
+    print(f"REDQ-style env step (8 critic updates + 1 actor/alpha update): {result['redq_env_step_ms']:.1f} ms "
+          f"of a 100 ms budget at 10 Hz")
+    print(f"realtime: {REALTIME_MS:.1f} ms budget at UTD 8 and 10 Hz; ours {ours:.1f} ms "
+          f"({ours - REALTIME_MS:+.1f} ms, {REALTIME_MS / ours:.2f}x of real time)")
+    print(f"update_ms: {ours:.2f} stock_ms: {stock:.2f} speedup: {stock / ours:.2f}")
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)

@@ -1,0 +1,5 @@
+# No Pretrain: R + G
+name: no_pretrain
+replay: true                 # R: 30 % of every minibatch from the fixed MPC buffer
+pretrain: false               # P: start from the BC actor and Soft-SARSA critics
+guidance: true               # G: the MPC runs chunks of online collection while its share decays

@@ -1,0 +1,5 @@
+# Replay Only: R
+name: replay_only
+replay: true                 # R: 30 % of every minibatch from the fixed MPC buffer
+pretrain: false               # P: start from the BC actor and Soft-SARSA critics
+guidance: false               # G: the MPC runs chunks of online collection while its share decays

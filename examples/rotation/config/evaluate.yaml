@@ -1,0 +1,42 @@
+# Stage 4: evaluate the trained policy (and optionally the MPC) on fresh plant episodes; plot the curves.
+defaults:
+  - ablation: full            # which online run to evaluate: online/<ablation>_seed<seed>
+  - _self_
+
+run_dir: runs/rotation
+seed: 0
+
+env:
+  task: rotation
+  obj: hex45
+  gap: hardware-like
+  max_steps: 900
+
+network:
+  num_cells: [256, 256]
+  ensemble_size: 10
+
+sac:                          # only to rebuild the learner from its checkpoint
+  gamma: 0.995
+  tau: 0.01
+  alpha_init: 0.05
+  target_entropy: -16
+  sub_sample_len: 2
+
+evaluate:
+  episodes: 20                # rotation episodes for the learned policy (paper: 20 rotations)
+  mpc_episodes: 0             # the same for the MPC (0: skip; it is slow)
+  seed_offset: 20000          # evaluation plants are seeded apart from training and periodic evals
+
+mpc:
+  horizon: 6
+  num_samples: 24
+  num_elites: 4
+  iterations: 1
+  target_speed_deg_s: 10.0
+  twin_timestep: 0.005
+
+hydra:
+  run:
+    dir: ${run_dir}/hydra/evaluate
+  output_subdir: null

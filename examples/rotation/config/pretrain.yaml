@@ -1,0 +1,35 @@
+# Stage 2: pretrain the actor by behaviour cloning and the critics by Soft-SARSA on the MPC data.
+run_dir: runs/rotation        # reads <run_dir>/mpc_data, writes <run_dir>/pretrain
+seed: 0
+
+network:
+  num_cells: [256, 256]       # hidden layers of actor and of each critic (tanh + LayerNorm)
+  ensemble_size: 10           # critics in the ensemble
+
+sac:                          # shared with the online stage: the Soft-SARSA critics become SAC's
+  gamma: 0.995                # discount
+  tau: 0.01                   # Polyak factor of the target critics
+  alpha_init: 0.05            # initial SAC temperature (auto-tuned online)
+  target_entropy: -16         # -action_dim
+  sub_sample_len: 2           # target critics drawn per backup (min over them)
+
+pretrain:
+  batch_size: 256
+  bc_steps: 12000             # behaviour-cloning gradient steps (paper: 12,000)
+  bc_lr: 3.0e-3               # Adam learning rate of BC
+  bc_std: 0.3                 # constant std of the actor after BC (mean-only BC)
+  action_eps: 0.02            # demo actions clipped to [-1+eps, 1-eps] before arctanh
+  return_temperature: 20.0    # episode sampling: softmax(return / temperature); returns span tens
+  top_k: null                 # only the top-K episodes by return (null: all)
+  sarsa_steps: 50000          # Soft-SARSA gradient steps (paper: 50,000)
+  sarsa_lr: 3.0e-5            # Adam learning rate of the critics (no warm-up)
+  alpha_eff: 0.02             # fixed entropy temperature of the Soft-SARSA backup
+  log_every: 500              # steps between metric rows
+
+logger:
+  backend: csv                # csv | wandb (offline mode, no account needed)
+
+hydra:
+  run:
+    dir: ${run_dir}/hydra/pretrain
+  output_subdir: null

@@ -1,0 +1,68 @@
+# Stage 3: online SAC (10-critic ensemble) with mixed replay and MPC-guided collection.
+defaults:
+  - ablation: full            # full | no_pretrain | guidance_only | no_guidance | replay_only | rl_only
+  - _self_
+
+run_dir: runs/rotation        # reads mpc_data/ and pretrain/, writes online/<ablation>_seed<seed>/
+seed: 0
+resume: true                  # continue from the run's checkpoint when there is one
+
+env:
+  task: rotation
+  obj: hex45
+  gap: hardware-like          # the plant ("real world")
+  max_steps: 900              # 90 s episodes
+
+network:                      # must match the pretraining checkpoint
+  num_cells: [256, 256]
+  ensemble_size: 10
+
+sac:
+  gamma: 0.995
+  tau: 0.01
+  alpha_init: 0.05
+  target_entropy: -16
+  sub_sample_len: 2           # min over 2 random target critics (REDQ-style)
+
+optim:
+  actor_lr: 3.0e-4
+  actor_warmup_updates: 200000  # linear lr warm-up of the actor (paper)
+  critic_lr: 3.0e-5
+  alpha_lr: 1.0e-4
+
+online:
+  total_steps: 27000          # online env steps (27,000 = 45 simulated online minutes)
+  frames_per_batch: 50        # env steps per collection batch (updates follow each batch)
+  utd: 8                      # gradient updates per env step (paper: 8)
+  batch_size: 256
+  offline_ratio: 0.3          # share of each minibatch from the MPC buffer (when R is on)
+  learning_starts: 256        # online rows needed before updates start when R is off
+  replay_capacity: 1000000
+
+schedule:                     # MPC guidance (when G is on): policy probability p0 -> 1 over K steps
+  p0: 0.5
+  ramp_steps: 6000            # K (10 online minutes)
+  chunk_length: 40            # L
+
+mpc:
+  horizon: 6
+  num_samples: 24
+  num_elites: 4
+  iterations: 1
+  target_speed_deg_s: 10.0
+  twin_timestep: 0.005
+
+eval:
+  every_steps: 600            # evaluate every simulated online minute
+  episodes: 5                 # policy-only episodes per evaluation (paper: 5)
+  max_steps: 900              # 90 s
+
+checkpoint_every_steps: 600
+
+logger:
+  backend: csv                # csv | wandb (offline)
+
+hydra:
+  run:
+    dir: ${run_dir}/hydra/train_${ablation.name}_seed${seed}
+  output_subdir: null

@@ -1,0 +1,72 @@
+"""Smoke runs of the rotation pipeline's stage scripts, as subprocesses with tiny sizes."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).parents[1] / "examples" / "rotation"
+TINY_TRAIN = [
+    "online.frames_per_batch=20", "online.utd=1", "online.batch_size=32", "online.learning_starts=20",
+    "eval.every_steps=20", "eval.episodes=1", "eval.max_steps=10", "schedule.ramp_steps=30",
+    "schedule.chunk_length=5", "checkpoint_every_steps=20", "mpc.horizon=2", "mpc.num_samples=4",
+    "mpc.num_elites=2", "network.num_cells=[32,32]",
+]
+
+
+def run(script, *args, check=True):
+    proc = subprocess.run([sys.executable, str(EXAMPLES / script), *args], cwd=EXAMPLES,
+                          capture_output=True, text=True, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("tiny")
+    run("run_all.py", "--scale", "tiny", "--run-dir", str(run_dir))
+    return run_dir
+
+
+def test_every_stage_runs_and_writes_its_outputs(tiny_run):
+    summary = json.loads((tiny_run / "mpc_data" / "summary.json").read_text())
+    assert summary["trajectories"] == 1 and summary["successes"] == 1
+    assert (tiny_run / "pretrain" / "learner.pt").exists()
+    online = tiny_run / "online" / "full_seed0"
+    rows = (online / "evaluations.csv").read_text().splitlines()
+    assert rows[0].startswith("online_steps,online_minutes,wall_s") and len(rows) == 1 + 3  # steps 0, 20, 40
+    assert json.loads((online / "summary.json").read_text())["online_steps"] == 40
+    assert "policy" in json.loads((online / "final.json").read_text())
+    assert (tiny_run / "curves.png").stat().st_size > 0
+
+
+def test_training_resumes_from_its_checkpoint(tiny_run):
+    run("train_online.py", f"run_dir={tiny_run}", "online.total_steps=60", *TINY_TRAIN)
+    online = tiny_run / "online" / "full_seed0"
+    summary = json.loads((online / "summary.json").read_text())
+    assert summary["online_steps"] == 60 and summary["updates"] == 60
+    steps = [int(line.split(",")[0]) for line in (online / "evaluations.csv").read_text().splitlines()[1:]]
+    assert steps == [0, 20, 40, 60]  # one continuous curve across the stop
+
+
+def test_incompatible_checkpoint_is_refused(tiny_run):
+    proc = run("train_online.py", f"run_dir={tiny_run}", "online.total_steps=80",
+               *[a for a in TINY_TRAIN if not a.startswith("network")], check=False)
+    assert proc.returncode != 0 and "checkpoint was written with network" in proc.stderr + proc.stdout
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["schedule.chunk_length=0"], "chunk_length"),
+    (["schedule.p0=1.5"], "p0"),
+    (["online.offline_ratio=1.0"], "offline_ratio"),
+])
+def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):
+    proc = run("train_online.py", f"run_dir={tmp_path}", *overrides, check=False)
+    assert proc.returncode != 0 and message in proc.stderr + proc.stdout
+
+
+def test_missing_mpc_dataset_is_a_clear_error(tmp_path):
+    proc = run("train_online.py", f"run_dir={tmp_path}", "ablation=no_pretrain", check=False)
+    assert proc.returncode != 0 and "collect_mpc_data.py" in proc.stderr + proc.stdout

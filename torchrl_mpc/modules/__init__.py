@@ -1,0 +1,29 @@
+"""Policy-side modules: the MPC (CEM over gait primitives on the digital twin) and the learner's networks."""
+from torchrl_mpc.modules.cem import CEM
+from torchrl_mpc.modules.costs import GraspCost, heading, predicted_drop, rotation_progress
+from torchrl_mpc.modules.mpc import MPCPolicy
+from torchrl_mpc.modules.primitives import GAIT_NAMES, GaitPrimitives
+from torchrl_mpc.modules.twin_rollout import StateLayout, TwinRollout
+
+# --- learning: SAC actor and critic ensemble (actor.py, critic.py) ---
+from torchrl_mpc.modules.actor import GaussianActorNet, make_actor, set_constant_std
+from torchrl_mpc.modules.critic import EnsembleMLP, make_critic
+
+__all__ = [
+    "CEM",
+    "GAIT_NAMES",
+    "GaitPrimitives",
+    "GraspCost",
+    "MPCPolicy",
+    "StateLayout",
+    "TwinRollout",
+    "heading",
+    "predicted_drop",
+    "rotation_progress",
+    # learning
+    "EnsembleMLP",
+    "GaussianActorNet",
+    "make_actor",
+    "make_critic",
+    "set_constant_std",
+]

@@ -1,0 +1,60 @@
+"""Process-level CPU settings that make the learner fast on a small CPU (call once, at the start of a script).
+
+Measured on this project's 2-core machine with ``benchmarks/learner.py`` (one full SAC update, paper sizes):
+
+- glibc ``malloc`` returns large freed blocks (the critics' ``[10, 256, 256]`` activations are 2.6 MB each)
+  to the OS, so every update page-faults them back in: about 6,000 minor page faults per update, and
+  20-30 % of its time. Raising the mmap and trim thresholds keeps them in the heap: about 0 faults.
+- Denormal floats are slow on x86 and can appear in saturated tanh gradients; flushing them to zero is
+  numerically irrelevant for training.
+
+Nothing here changes results beyond denormal flushing; it is opt-in because it is process-global.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import sys
+
+import torch
+
+__all__ = ["configure_cpu_learner"]
+
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+
+
+def configure_cpu_learner(
+    *,
+    num_threads: int | None = None,
+    flush_denormal: bool = True,
+    tune_malloc: bool = True,
+    mmap_threshold: int = 32 * 1024 * 1024,
+    trim_threshold: int = 1 << 30,
+) -> dict:
+    """Apply the settings above; returns what was applied.
+
+    Keyword Args:
+        num_threads (int, optional): ``torch.set_num_threads``. Defaults to ``None`` (unchanged).
+        flush_denormal (bool): ``torch.set_flush_denormal(True)``. Defaults to ``True``.
+        tune_malloc (bool): glibc ``mallopt`` of the mmap and trim thresholds (Linux/glibc only; a
+            no-op elsewhere). Defaults to ``True``.
+        mmap_threshold (int): blocks above this size are mmapped. Defaults to 32 MiB (glibc's maximum).
+        trim_threshold (int): free heap kept before trimming. Defaults to 1 GiB.
+    """
+    applied: dict = {}
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+        applied["num_threads"] = num_threads
+    if flush_denormal:
+        applied["flush_denormal"] = bool(torch.set_flush_denormal(True))
+    if tune_malloc and sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and bool(
+                libc.mallopt(_M_TRIM_THRESHOLD, trim_threshold)
+            )
+        except (OSError, AttributeError):  # not glibc (e.g. musl): leave malloc alone
+            ok = False
+        applied["tune_malloc"] = ok
+    return applied
