@@ -8,7 +8,7 @@ import pytest
 
 EXAMPLES = Path(__file__).parents[1] / "examples" / "rotation"
 TINY_TRAIN = [
-    "online.frames_per_batch=20", "online.utd=1", "online.batch_size=32", "online.learning_starts=20",
+    "online.frames_per_batch=20", "online.utd=1", "online.actor_every=1", "online.batch_size=32", "online.learning_starts=20",
     "eval.every_steps=20", "eval.episodes=1", "eval.max_steps=10", "schedule.ramp_steps=30",
     "schedule.chunk_length=5", "checkpoint_every_steps=20", "mpc.horizon=2", "mpc.num_samples=4",
     "mpc.num_elites=2", "network.num_cells=[32,32]",
@@ -46,7 +46,7 @@ def test_training_resumes_from_its_checkpoint(tiny_run):
     run("train_online.py", f"run_dir={tiny_run}", "online.total_steps=60", *TINY_TRAIN)
     online = tiny_run / "online" / "full_seed0"
     summary = json.loads((online / "summary.json").read_text())
-    assert summary["online_steps"] == 60 and summary["updates"] == 60
+    assert summary["online_steps"] == 60 and summary["updates"] == 60 and summary["actor_updates"] == 60
     steps = [int(line.split(",")[0]) for line in (online / "evaluations.csv").read_text().splitlines()[1:]]
     assert steps == [0, 20, 40, 60]  # one continuous curve across the stop
 

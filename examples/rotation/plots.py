@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-PANELS = (("success_rate", "success rate (5 eval episodes)"),
+PANELS = (("success_rate", "success rate (eval episodes)"),
           ("rotation_speed_deg_s", "rotation speed (deg/s)"),
           ("drops", "cumulative training drops"))
 
@@ -43,6 +43,9 @@ def plot_runs(run_dir: Path, out: Path) -> Path | None:
                 ax.fill_between(x, y.min(0), y.max(0), color=line.get_color(), alpha=0.2)
             ax.set_xlabel("online minutes (env steps / 10 Hz)")
             ax.set_ylabel(label)
+    axes[0].set_ylim(-0.05, 1.05)
+    for ax in axes[1:]:
+        ax.set_ylim(bottom=0)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -30,6 +30,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from tqdm import tqdm
 
 from torchrl_mpc.collectors import CONTROLLER_KEY, POLICY, ChunkedMixturePolicy, ChunkSchedule, evaluate_rotation
+from torchrl_mpc.runtime import configure_cpu_learner
 from torchrl_mpc.data import (
     MixedReplayBuffer,
     add_next_action,
@@ -61,8 +62,8 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
     for key in ("total_steps", "frames_per_batch", "batch_size"):
         if cfg.online[key] < 1:
             raise ValueError(f"online.{key} must be >= 1, got {cfg.online[key]}")
-    if cfg.online.utd < 0:
-        raise ValueError(f"online.utd must be >= 0, got {cfg.online.utd}")
+    if cfg.online.utd < 0 or cfg.online.actor_every < 1:
+        raise ValueError(f"need online.utd >= 0 and online.actor_every >= 1, got {cfg.online.utd}, {cfg.online.actor_every}")
     a = cfg.ablation
     if a.replay or a.pretrain:
         if not (run_dir / "mpc_data" / "buffer").exists():
@@ -110,6 +111,7 @@ def train(cfg: DictConfig) -> dict:
     run_dir = Path(cfg.run_dir)
     check_config(cfg, run_dir)
     a, o = cfg.ablation, cfg.online
+    configure_cpu_learner()  # flush denormals, keep malloc from returning buffers (benchmarks/learner.py)
     out = run_dir / "online" / f"{a.name}_seed{cfg.seed}"
     ckpt_path, buffer_path = out / "checkpoint.pt", out / "replay"
     resuming = bool(cfg.resume) and ckpt_path.exists()
@@ -152,7 +154,7 @@ def train(cfg: DictConfig) -> dict:
                                batch_size=o.batch_size, online_capacity=o.replay_capacity,
                                min_online=None if a.replay else o.learning_starts)
 
-    counters = dict(online_steps=0, updates=0, drops=0, episodes=0, mpc_steps=0, wall_s=0.0, next_eval=0,
+    counters = dict(online_steps=0, updates=0, actor_updates=0, drops=0, episodes=0, mpc_steps=0, wall_s=0.0, next_eval=0,
                     next_checkpoint=cfg.checkpoint_every_steps)
     if resuming:
         compatible(torch.load(ckpt_path, weights_only=True)["config"], cfg, keys=RESUME_KEYS)
@@ -184,6 +186,28 @@ def train(cfg: DictConfig) -> dict:
             logger.log_scalar(key, float(value), step=counters["online_steps"])
         bar.set_postfix(success=row["success_rate"], speed=f"{row['rotation_speed_deg_s']:.0f}", drops=row["drops"])
 
+    def update(batch) -> dict:
+        """One critic update; every ``actor_every``-th also updates the actor and alpha (REDQ's schedule)."""
+        loss_q, _ = sac_loss.qvalue_loss(batch)
+        optimizers["critic"].zero_grad(set_to_none=True)
+        loss_q.backward()
+        optimizers["critic"].step()
+        sac_loss.update_target_params()
+        counters["updates"] += 1
+        out = dict(loss_qvalue=loss_q.item())
+        if counters["updates"] % o.actor_every == 0:
+            loss_pi, meta = sac_loss.actor_loss(batch)
+            loss_alpha, _ = sac_loss.alpha_loss(meta["log_prob"])
+            for key in ("actor", "alpha"):
+                optimizers[key].zero_grad(set_to_none=True)
+            (loss_pi + loss_alpha).backward()
+            optimizers["actor"].step()
+            optimizers["alpha"].step()
+            actor_warmup.step()
+            counters["actor_updates"] += 1
+            out.update(loss_actor=loss_pi.item(), loss_alpha=loss_alpha.item(), alpha=sac_loss.alpha.item())
+        return out
+
     remaining = o.total_steps - counters["online_steps"]
     last_losses = dict(loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"), alpha=float("nan"))
     bar = tqdm(total=o.total_steps, initial=counters["online_steps"], desc=f"online {a.name}", unit="step",
@@ -214,17 +238,7 @@ def train(cfg: DictConfig) -> dict:
 
             if replay.can_sample():
                 for _ in range(o.utd * steps):
-                    td = sac_loss(replay.sample())
-                    loss = td["loss_actor"] + td["loss_qvalue"] + td["loss_alpha"]
-                    for opt in optimizers.values():
-                        opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    for opt in optimizers.values():
-                        opt.step()
-                    actor_warmup.step()
-                    sac_loss.update_target_params()
-                    counters["updates"] += 1
-                last_losses = {k: float(td[k].detach()) for k in last_losses}
+                    last_losses.update(update(replay.sample()))
             counters["wall_s"] = time.perf_counter() - start
             if counters["online_steps"] >= counters["next_eval"]:
                 evaluate()

@@ -1,10 +1,10 @@
 # Hydra overrides per stage for run_all.py --scale NAME.
 small:                        # the README's main job: about 10 minutes on 2 CPU cores
   collect: [collect.num_trajectories=5]
-  pretrain: [pretrain.bc_steps=2000, pretrain.sarsa_steps=1500, pretrain.log_every=250]
-  train: [online.total_steps=1200, online.utd=1, eval.every_steps=300, eval.episodes=2,
-          eval.max_steps=300, schedule.ramp_steps=800, checkpoint_every_steps=300]
-  evaluate: [evaluate.episodes=3, evaluate.mpc_episodes=1, env.max_steps=300]
+  pretrain: [pretrain.bc_steps=2000, pretrain.sarsa_steps=3000, pretrain.log_every=250]
+  train: [online.total_steps=1800, online.utd=4, online.actor_every=4, eval.every_steps=600,
+          eval.episodes=3, schedule.ramp_steps=1200, checkpoint_every_steps=600]
+  evaluate: [evaluate.episodes=5, evaluate.mpc_episodes=2]
 paper:                        # the paper's settings (hours on this machine: the learner dominates)
   collect: []
   pretrain: []
@@ -14,7 +14,7 @@ tiny:                         # smoke test of every stage (tests/test_examples.p
   collect: [collect.num_trajectories=1, collect.max_attempts=3]
   pretrain: [pretrain.bc_steps=20, pretrain.sarsa_steps=20, pretrain.log_every=10, pretrain.batch_size=32,
              "network.num_cells=[32,32]"]
-  train: [online.total_steps=40, online.frames_per_batch=20, online.utd=1, online.batch_size=32,
+  train: [online.total_steps=40, online.frames_per_batch=20, online.utd=1, online.actor_every=1, online.batch_size=32,
           online.learning_starts=20, eval.every_steps=20, eval.episodes=1, eval.max_steps=10,
           schedule.ramp_steps=30, schedule.chunk_length=5, checkpoint_every_steps=20,
           mpc.horizon=2, mpc.num_samples=4, mpc.num_elites=2, "network.num_cells=[32,32]"]

@@ -33,7 +33,9 @@ optim:
 online:
   total_steps: 27000          # online env steps (27,000 = 45 simulated online minutes)
   frames_per_batch: 50        # env steps per collection batch (updates follow each batch)
-  utd: 8                      # gradient updates per env step (paper: 8)
+  utd: 8                      # critic updates per env step (paper: 8)
+  actor_every: 8              # one actor + alpha update per this many critic updates (REDQ / RLPD:
+                              # once per env step at UTD 8); 1 updates the actor with every critic step
   batch_size: 256
   offline_ratio: 0.3          # share of each minibatch from the MPC buffer (when R is on)
   learning_starts: 256        # online rows needed before updates start when R is off
