@@ -7,6 +7,7 @@ resumed or skipped by the stages themselves (the collection keeps its trajectori
 checkpoint).
 
     python examples/rotation/run_all.py --scale small --ablation full --seed 0 --run-dir runs/demo
+    python examples/rotation/run_all.py --scale paper --run-dir runs/rotation train:online.total_steps=9000
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import yaml
 
 HERE = Path(__file__).parent
 ABLATIONS = sorted(p.stem for p in (HERE / "config" / "ablation").glob("*.yaml"))
+STAGE_KEYS = ("collect", "pretrain", "train", "evaluate")
 
 
 def main() -> None:
@@ -30,7 +32,9 @@ def main() -> None:
     parser.add_argument("--ablation", default="full", choices=ABLATIONS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run-dir", default="runs/demo")
-    parser.add_argument("overrides", nargs="*", help="extra hydra overrides for every stage (key=value)")
+    parser.add_argument("overrides", nargs="*",
+                        help="extra hydra overrides: key=value for every stage, or stage:key=value for one "
+                             "stage (collect, pretrain, train, evaluate), e.g. train:online.total_steps=9000")
     args = parser.parse_args()
     ablation = yaml.safe_load((HERE / "config" / "ablation" / f"{args.ablation}.yaml").read_text())
     run_dir = str(Path(args.run_dir).absolute())
@@ -44,7 +48,9 @@ def main() -> None:
     start = time.perf_counter()
     for script, key in stages:
         extra = [f"ablation={args.ablation}"] if key in ("train", "evaluate") else []
-        cmd = [sys.executable, str(HERE / script), *common, *extra, *scales[args.scale][key], *args.overrides]
+        mine = [o.split(":", 1)[1] for o in args.overrides if o.startswith(f"{key}:")]
+        shared = [o for o in args.overrides if o.split(":", 1)[0] not in STAGE_KEYS]
+        cmd = [sys.executable, str(HERE / script), *common, *extra, *scales[args.scale][key], *shared, *mine]
         print(f"\n=== {script} ({time.perf_counter() - start:.0f} s) ===", flush=True)
         subprocess.run(cmd, check=True, cwd=HERE)
     run = Path(run_dir) / "online" / f"{args.ablation}_seed{args.seed}"
