@@ -17,13 +17,13 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torchrl.data import ReplayBuffer
 from tqdm import tqdm
 
 from torchrl_mpc.data import ReturnWeightedEpisodeSampler, save_learner_state
 from torchrl_mpc.objectives import BCPretrainLoss, SoftSARSALoss
-from utils import load_mpc_buffer, make_learner, make_logger, write_json
+from utils import fingerprint, load_mpc_buffer, make_learner, make_logger, write_json
 
 
 def pretrain(cfg: DictConfig) -> dict:
@@ -67,7 +67,7 @@ def pretrain(cfg: DictConfig) -> dict:
             logger.log_scalar("q_mean", td["state_action_value"].mean().item(), step=p.bc_steps + step)
 
     save_learner_state(out / "learner.pt", actor=actor, sac_loss=sac_loss,
-                       config={k: OmegaConf.to_container(cfg[k]) for k in ("network", "sac")})
+                       config=fingerprint(cfg))
     summary = dict(bc_steps=p.bc_steps, sarsa_steps=p.sarsa_steps, wall_s=time.perf_counter() - start,
                    transitions=len(mpc_data))
     write_json(out / "summary.json", summary)

@@ -48,6 +48,7 @@ from utils import (
     make_mpc,
     make_train_env,
     select_transitions,
+    fingerprint,
     write_json,
 )
 
@@ -76,14 +77,6 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
 
 
 RESUME_KEYS = ("network", "sac", "ablation", "online", "schedule")
-
-
-def fingerprint(cfg: DictConfig, keys=RESUME_KEYS) -> dict:
-    """The settings a checkpoint must share with the run that loads it (total_steps may grow)."""
-    out = {key: OmegaConf.to_container(cfg[key]) for key in keys}
-    if "online" in out:
-        out["online"].pop("total_steps")
-    return out
 
 
 def compatible(saved: dict, cfg: DictConfig, keys=("network", "sac")) -> None:
@@ -172,7 +165,7 @@ def train(cfg: DictConfig) -> dict:
             ckpt_path, actor=actor, sac_loss=sac_loss, actor_warmup=actor_warmup,
             **{f"optim_{k}": v for k, v in optimizers.items()}, **({"schedule": policy} if a.guidance else {}),
             counters=dict(counters), rng=rng_state(),
-            config=fingerprint(cfg),
+            config=fingerprint(cfg, RESUME_KEYS),
         )
 
     def evaluate() -> None:

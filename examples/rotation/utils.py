@@ -145,3 +145,13 @@ class MetricsTable:
             if new:
                 writer.writeheader()
             writer.writerow(row)
+
+
+def fingerprint(cfg, keys=("network", "sac")) -> dict:
+    """The settings a checkpoint must share with the run that loads it (``online.total_steps`` may grow)."""
+    from omegaconf import OmegaConf
+
+    out = {key: OmegaConf.to_container(cfg[key]) for key in keys}
+    if "online" in out:
+        out["online"].pop("total_steps")
+    return out
