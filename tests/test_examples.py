@@ -70,3 +70,14 @@ def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):
 def test_missing_mpc_dataset_is_a_clear_error(tmp_path):
     proc = run("train_online.py", f"run_dir={tmp_path}", "ablation=no_pretrain", check=False)
     assert proc.returncode != 0 and "collect_mpc_data.py" in proc.stderr + proc.stdout
+
+
+def test_results_doc_is_generated_from_the_logged_runs(tiny_run, tmp_path):
+    run("make_results.py", "--run-dir", str(tiny_run), "--docs-dir", str(tmp_path))
+    doc = (tmp_path / "results.md").read_text()
+    assert "| full_seed0 |" in doc and "7.4" in doc  # our row beside the paper's figure
+    assert (tmp_path / "results" / "runs" / "full_seed0" / "evaluations.csv").exists()
+    assert (tmp_path / "results" / "curves.png").stat().st_size > 0
+    # Regenerating from the copied files alone gives the same document.
+    run("make_results.py", "--from-docs", "--docs-dir", str(tmp_path))
+    assert (tmp_path / "results.md").read_text() == doc
