@@ -6,6 +6,7 @@ import pytest
 
 from conftest import PALM, REST_POS, ScriptedHand, rolled, yawed
 from torchrl_mpc.envs import ReorientationEnv, RotationEnv
+from torchrl_mpc.envs.scene import joint_limits
 from torchrl_mpc.envs.task import obs_slices
 
 HOLD = np.zeros(16)
@@ -146,7 +147,7 @@ def test_out_of_range_actions_are_clipped_to_joint_limits():
     env = rotation_env([0.0, 0.0])
     env.reset()
     env.step(np.full(16, 5.0))
-    np.testing.assert_allclose(env.hand.sent[-1], env.joint_high)
+    np.testing.assert_allclose(env.hand.sent[-1], joint_limits()[1])
     np.testing.assert_allclose(env.targets_to_action(env.action_to_targets(np.linspace(-1, 1, 16))), np.linspace(-1, 1, 16))
 
 

@@ -24,7 +24,7 @@ from torchrl_mpc.envs.measured_state import MEASURED_STATE_KEY, MEASURED_STATE_L
 from torchrl_mpc.envs.objects import ObjectSpec
 from torchrl_mpc.envs.reality_gap import RealityGap
 from torchrl_mpc.envs.rotations import twist_angle
-from torchrl_mpc.envs.scene import HOME_QPOS, action_to_targets, joint_limits, targets_to_action
+from torchrl_mpc.envs.scene import HOME_QPOS, action_to_targets, targets_to_action
 
 __all__ = ["HandTaskEnv", "ROTATION_OBS_DIM", "obs_slices"]
 
@@ -69,6 +69,8 @@ class HandTaskEnv(gym.Env):
     time_penalty = -0.3  # lambda_tau
     success_bonus = 200.0
     drop_penalty = -50.0
+    obs_dim = ROTATION_OBS_DIM  # subclasses with extra observation entries override it
+    direction = 1.0  # sign of psi: +1 counts rotation about the object's local +z as progress
 
     def __init__(
         self,
@@ -90,13 +92,10 @@ class HandTaskEnv(gym.Env):
         self.render_size = render_size
         self.max_episode_steps = max_episode_steps
         self.drop_radius = drop_radius
-        self.joint_low, self.joint_high = joint_limits()
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(16,), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self.obs_dim,), dtype=np.float32)
         self.drops = 0
         self._renderer = None
-
-    obs_dim = ROTATION_OBS_DIM
 
     # -- action mapping -------------------------------------------------------------------------
     action_to_targets = staticmethod(action_to_targets)
@@ -161,7 +160,6 @@ class HandTaskEnv(gym.Env):
         ).astype(np.float32)
 
     # -- gymnasium API --------------------------------------------------------------------------
-    direction = 1.0  # sign of psi: +1 counts rotation about the object's local +z as progress
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
