@@ -147,13 +147,15 @@ def train(cfg: DictConfig) -> dict:
                                batch_size=o.batch_size, online_capacity=o.replay_capacity,
                                min_online=None if a.replay else o.learning_starts)
 
+    # Everything with a state_dict that a checkpoint saves and a resume restores.
+    learner_state = dict(actor=actor, sac_loss=sac_loss, actor_warmup=actor_warmup,
+                         **{f"optim_{k}": v for k, v in optimizers.items()},
+                         **({"schedule": policy} if a.guidance else {}))
     counters = dict(online_steps=0, updates=0, actor_updates=0, drops=0, episodes=0, mpc_steps=0, wall_s=0.0, next_eval=0,
                     next_checkpoint=cfg.checkpoint_every_steps)
     if resuming:
         compatible(torch.load(ckpt_path, weights_only=True)["config"], cfg, keys=RESUME_KEYS)
-        rest = load_learner_state(ckpt_path, actor=actor, sac_loss=sac_loss, actor_warmup=actor_warmup,
-                                  **{f"optim_{k}": v for k, v in optimizers.items()},
-                                  **({"schedule": policy} if a.guidance else {}))
+        rest = load_learner_state(ckpt_path, **learner_state)
         counters.update(rest["counters"])
         set_rng_state(rest["rng"])
         load_replay_buffer(replay, buffer_path)
@@ -161,12 +163,8 @@ def train(cfg: DictConfig) -> dict:
 
     def checkpoint() -> None:
         save_replay_buffer(replay, buffer_path)
-        save_learner_state(
-            ckpt_path, actor=actor, sac_loss=sac_loss, actor_warmup=actor_warmup,
-            **{f"optim_{k}": v for k, v in optimizers.items()}, **({"schedule": policy} if a.guidance else {}),
-            counters=dict(counters), rng=rng_state(),
-            config=fingerprint(cfg, RESUME_KEYS),
-        )
+        save_learner_state(ckpt_path, **learner_state, counters=dict(counters), rng=rng_state(),
+                           config=fingerprint(cfg, RESUME_KEYS))
 
     def evaluate() -> None:
         metrics = evaluate_rotation(eval_env, actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)

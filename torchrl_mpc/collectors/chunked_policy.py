@@ -96,7 +96,7 @@ class ChunkedMixturePolicy(TensorDictModuleBase):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @staticmethod
-    def _zeros(key, n, like: torch.Tensor) -> torch.Tensor:
+    def _zeros(n: int, like: torch.Tensor) -> torch.Tensor:
         return torch.zeros((n, *like.shape[1:]), dtype=like.dtype, device=like.device)
 
     @property
@@ -143,7 +143,7 @@ class ChunkedMixturePolicy(TensorDictModuleBase):
                     continue  # inputs pass through untouched
                 value = sub.get(key)
                 if key not in fresh:
-                    out.set(key, self._zeros(key, n, value))
+                    out.set(key, self._zeros(n, value))
                     fresh.add(key)
                 out.get(key)[rows] = value
         # Keys only one controller writes (e.g. MPC diagnostics) exist on every step, zero elsewhere,
