@@ -31,10 +31,30 @@ def test_success_rate_and_speed():
 def test_failures_count_no_speed():
     env = scripted_env(0.01, max_episode_steps=30)
     metrics = evaluate_rotation(env, HOLD, episodes=2)
-    assert metrics == pytest.approx(dict(success_rate=0.0, rotation_speed_deg_s=0.0, eval_drops=0,
-                                         eval_return=metrics["eval_return"], eval_steps=60))
+    assert metrics["speeds_deg_s"] == []
+    assert {k: v for k, v in metrics.items() if k != "speeds_deg_s"} == pytest.approx(dict(
+        success_rate=0.0, rotation_speed_deg_s=0.0, eval_drops=0, eval_return=metrics["eval_return"],
+        eval_steps=60, trials=2, successes=0))
     dropping = scripted_env(0.01, drop_at=5)
     assert evaluate_rotation(dropping, HOLD, episodes=1)["eval_drops"] == 1
+
+
+def test_until_successes_stops_at_the_nth_success():
+    # Alternate a failing (dropping) and a succeeding episode: 3 successes take 6 trials.
+    class Alternating:
+        def __init__(self):
+            self.envs = [scripted_env(0.01, drop_at=5), scripted_env(2 * math.pi / 20 + 1e-4)]
+            self.calls = 0
+
+        def rollout(self, *args, **kwargs):
+            self.calls += 1
+            return self.envs[self.calls % 2 == 0].rollout(*args, **kwargs)
+
+    metrics = evaluate_rotation(Alternating(), HOLD, episodes=10, until_successes=3)
+    assert metrics["trials"] == 6 and metrics["successes"] == 3 and metrics["success_rate"] == 0.5
+    assert metrics["eval_drops"] == 3 and metrics["speeds_deg_s"] == pytest.approx([180.0] * 3)
+    with pytest.raises(ValueError, match="until_successes"):
+        evaluate_rotation(Alternating(), HOLD, episodes=2, until_successes=3)
 
 
 def test_continuous_run_times_each_rotation():

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 EXAMPLES = Path(__file__).parents[1] / "examples" / "rotation"
 TINY_TRAIN = [
@@ -39,6 +40,8 @@ def test_every_stage_runs_and_writes_its_outputs(tiny_run):
     assert rows[0].startswith("online_steps,online_minutes,wall_s") and len(rows) == 1 + 3  # steps 0, 20, 40
     assert json.loads((online / "summary.json").read_text())["online_steps"] == 40
     assert "policy" in json.loads((online / "final.json").read_text())
+    snapshot = torch.load(online / "snapshot_step20.pt", weights_only=True)  # tiny scale: snapshot_steps=[20]
+    assert snapshot["counters"]["online_steps"] == 20 and "actor" in snapshot
     assert (tiny_run / "curves.png").stat().st_size > 0
 
 
@@ -61,6 +64,7 @@ def test_incompatible_checkpoint_is_refused(tiny_run):
     (["schedule.chunk_length=0"], "chunk_length"),
     (["schedule.p0=1.5"], "p0"),
     (["online.offline_ratio=1.0"], "offline_ratio"),
+    (["snapshot_steps=[12025]"], "snapshot_steps"),
 ])
 def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):
     proc = run("train_online.py", f"run_dir={tmp_path}", *overrides, check=False)
@@ -81,3 +85,24 @@ def test_results_doc_is_generated_from_the_logged_runs(tiny_run, tmp_path):
     # Regenerating from the copied files alone gives the same document.
     run("make_results.py", "--from-docs", "--docs-dir", str(tmp_path))
     assert (tmp_path / "results.md").read_text() == doc
+
+
+PPO = Path(__file__).parents[1] / "examples" / "ppo_baseline" / "train_ppo.py"
+TINY_PPO = ["ppo.num_envs=2", "ppo.rollout_steps=8", "evaluate.until_successes=1", "evaluate.max_trials=2",
+            "env.max_steps=10", "network.num_cells=[16,16]", "checkpoint_every_updates=1"]
+
+
+def test_ppo_baseline_trains_resumes_and_evaluates_in_sim_and_on_the_plant(tmp_path):
+    run("../ppo_baseline/train_ppo.py", f"run_dir={tmp_path}", "ppo.total_frames=16", *TINY_PPO)
+    run("../ppo_baseline/train_ppo.py", f"run_dir={tmp_path}", "ppo.total_frames=32", *TINY_PPO)
+    final = json.loads((tmp_path / "final.json").read_text())
+    assert final["training"]["frames"] == 32 and final["training"]["updates"] == 2
+    for where in ("sim", "plant"):
+        assert 1 <= final[where]["trials"] <= 2 and final[where]["eval_steps"] >= 1
+    rows = (tmp_path / "training.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows[1:]] == [16, 32]  # one curve across the stop
+
+
+def test_ppo_bad_settings_fail_before_any_work(tmp_path):
+    proc = run("../ppo_baseline/train_ppo.py", f"run_dir={tmp_path}", "evaluate.until_successes=50", check=False)
+    assert proc.returncode != 0 and "until_successes" in proc.stderr + proc.stdout

@@ -2,8 +2,8 @@
 
 Loads the actor from ``<run_dir>/online/<ablation>_seed<seed>/checkpoint.pt``, runs
 ``evaluate.episodes`` policy-only rotation episodes (deterministic actor) on plants seeded apart from
-training, times the policy's and the MPC's decision latency, writes ``final.json`` next to the
-checkpoint and the training-curve figure ``<run_dir>/curves.png`` over every online run in ``run_dir``.
+training, times the policy's and the MPC's decision latency, writes ``final.json`` (``evaluate.output``)
+next to the checkpoint and the training-curve figure ``<run_dir>/curves.png`` over every online run in ``run_dir``.
 
     python examples/rotation/evaluate.py ablation=full evaluate.episodes=20 evaluate.mpc_episodes=20
 """
@@ -40,9 +40,10 @@ def evaluate(cfg: DictConfig) -> dict:
     if e.episodes < 1 or e.mpc_episodes < 0:
         raise ValueError(f"need evaluate.episodes >= 1 and mpc_episodes >= 0, got {e.episodes}, {e.mpc_episodes}")
     run = Path(cfg.run_dir) / "online" / f"{cfg.ablation.name}_seed{cfg.seed}"
-    ckpt = run / "checkpoint.pt"
+    ckpt = run / e.checkpoint
     if not ckpt.exists():
-        raise FileNotFoundError(f"no checkpoint at {ckpt}: run train_online.py ablation={cfg.ablation.name} first")
+        raise FileNotFoundError(f"no checkpoint at {ckpt}: run train_online.py ablation={cfg.ablation.name} first "
+                                "(snapshot_step<N>.pt files exist for the steps in train's snapshot_steps)")
     actor, sac_loss = make_learner(cfg)
     load_learner_state(ckpt, actor=actor, sac_loss=sac_loss)
     env = make_train_env(cfg, seed_offset=e.seed_offset)
@@ -57,7 +58,8 @@ def evaluate(cfg: DictConfig) -> dict:
             result["speed_ratio_policy_over_mpc"] = (
                 result["policy"]["rotation_speed_deg_s"] / result["mpc"]["rotation_speed_deg_s"]
             )
-    write_json(run / "final.json", result)
+    result["checkpoint"] = e.checkpoint
+    write_json(run / e.output, result)
     plot_runs(Path(cfg.run_dir), Path(cfg.run_dir) / "curves.png")
     return result
 

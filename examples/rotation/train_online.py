@@ -63,6 +63,9 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
     for key in ("total_steps", "frames_per_batch", "batch_size"):
         if cfg.online[key] < 1:
             raise ValueError(f"online.{key} must be >= 1, got {cfg.online[key]}")
+    if any(k % cfg.online.frames_per_batch for k in cfg.snapshot_steps):
+        raise ValueError(f"snapshot_steps {list(cfg.snapshot_steps)} must be multiples of online.frames_per_batch "
+                         f"({cfg.online.frames_per_batch}): snapshots are taken between collection batches")
     if cfg.online.utd < 0 or cfg.online.actor_every < 1:
         raise ValueError(f"need online.utd >= 0 and online.actor_every >= 1, got {cfg.online.utd}, {cfg.online.actor_every}")
     a = cfg.ablation
@@ -166,8 +169,15 @@ def train(cfg: DictConfig) -> dict:
         save_learner_state(ckpt_path, **learner_state, counters=dict(counters), rng=rng_state(),
                            config=fingerprint(cfg, RESUME_KEYS))
 
+    def snapshot() -> None:
+        # The learner as it was at a chosen online step (e.g. 20 minutes, for the extended evaluation).
+        step = counters["online_steps"]
+        save_learner_state(out / f"snapshot_step{step}.pt", actor=actor, sac_loss=sac_loss,
+                           config=fingerprint(cfg), counters=dict(counters))
+
     def evaluate() -> None:
         metrics = evaluate_rotation(eval_env, actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)
+        metrics.pop("speeds_deg_s")  # per-episode list: the table keeps scalars
         row = dict(online_steps=counters["online_steps"], online_minutes=counters["online_steps"] / 600.0,
                    wall_s=counters["wall_s"], updates=counters["updates"], drops=counters["drops"],
                    mpc_fraction=policy.mpc_fraction if a.guidance else 0.0,
@@ -214,6 +224,7 @@ def train(cfg: DictConfig) -> dict:
         traj_offset = counters["episodes"]  # the new collector numbers trajectories from 0 again
         for batch in collector:
             steps = batch.numel()
+            prev = counters["online_steps"]
             if not a.guidance:
                 batch.set(CONTROLLER_KEY, torch.full(batch.shape, POLICY, dtype=torch.int64))
             traj = batch["collector", "traj_ids"] + traj_offset
@@ -234,6 +245,8 @@ def train(cfg: DictConfig) -> dict:
             if counters["online_steps"] >= counters["next_eval"]:
                 evaluate()
                 counters["next_eval"] += cfg.eval.every_steps
+            if any(prev < k <= counters["online_steps"] for k in cfg.snapshot_steps):
+                snapshot()
             if counters["online_steps"] >= counters["next_checkpoint"]:
                 checkpoint()
                 counters["next_checkpoint"] += cfg.checkpoint_every_steps

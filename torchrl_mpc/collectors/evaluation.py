@@ -5,6 +5,9 @@ deterministic action (the tanh of the Gaussian mean for the SAC actor), on an en
 training env, so evaluation steps and drops never count as training steps or training drops.
 Success is a full 2*pi within the env's horizon (90 s) without a drop; ``rotation_speed_deg_s`` is the
 mean over successful episodes of 360 deg over the time to success.
+
+With ``until_successes=N`` it runs episodes until N of them succeed (``episodes`` is then the cap on
+trials): the paper's extended evaluation reports, e.g., "20 rotations in 28 trials".
 """
 from __future__ import annotations
 
@@ -16,13 +19,21 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 __all__ = ["evaluate_rotation", "evaluate_continuous"]
 
 
-def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 900) -> dict:
-    """Policy-only rotation episodes; returns success_rate, rotation_speed_deg_s, eval_drops, eval_return."""
+def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 900,
+                      until_successes: int | None = None) -> dict:
+    """Policy-only rotation episodes; returns success_rate, rotation_speed_deg_s, eval_drops, eval_return.
+
+    Also ``trials`` (episodes run), ``successes`` and ``speeds_deg_s`` (one per successful episode).
+    """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if until_successes is not None and not 1 <= until_successes <= episodes:
+        raise ValueError(f"until_successes must lie in [1, episodes={episodes}], got {until_successes}")
     successes, speeds, drops, returns, steps = 0, [], 0, [], []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
+            if until_successes is not None and successes >= until_successes:
+                break
             td = env.rollout(max_steps, policy, break_when_any_done=True)
             nxt = td["next"]
             n = td.shape[-1]
@@ -34,11 +45,14 @@ def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int
             returns.append(float(nxt["reward"].sum()))
             steps.append(n)
     return dict(
-        success_rate=successes / episodes,
+        success_rate=successes / len(returns),
         rotation_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0,
         eval_drops=drops,
         eval_return=float(np.mean(returns)),
         eval_steps=int(np.sum(steps)),
+        trials=len(returns),
+        successes=successes,
+        speeds_deg_s=speeds,
     )
 
 

@@ -19,6 +19,7 @@ from torchrl_mpc.envs.reorientation import ReorientationEnv
 from torchrl_mpc.envs.rotation import RotationEnv
 from torchrl_mpc.envs.twin import DigitalTwin
 from torchrl_mpc.envs.video import write_video
+from torchrl_mpc.envs.wrappers import PAPER_OBS_NOISE, ActionEMA, ActionNoise, ObservationNoise
 
 ROTATION_ID = "torchrl_mpc/AllegroRotation-v0"
 REORIENTATION_ID = "torchrl_mpc/AllegroReorientation-v0"
@@ -30,6 +31,10 @@ for _id, _entry in ((ROTATION_ID, "torchrl_mpc.envs.rotation:RotationEnv"),
         gym.register(id=_id, entry_point=_entry)
 
 __all__ = [
+    "ActionEMA",
+    "ActionNoise",
+    "ObservationNoise",
+    "PAPER_OBS_NOISE",
     "CONTROL_DT",
     "DigitalTwin",
     "GapSample",

@@ -8,6 +8,7 @@ start, reset on ``is_init``) and ``RewardSum`` (``episode_reward``). ``num_envs 
 from __future__ import annotations
 
 import functools
+from typing import Callable, Sequence
 
 import torch
 from torchrl.data import Binary, Bounded, Composite, Unbounded
@@ -53,8 +54,11 @@ def make_gym_env(task: str = "rotation", **kwargs):
     return TASKS[task](**kwargs)
 
 
-def _make_wrapped(task: str, seed: int | None, device, task_kwargs: dict) -> EnvBase:
-    env = GymWrapper(make_gym_env(task, **task_kwargs), device=device)
+def _make_wrapped(task: str, seed: int | None, device, task_kwargs: dict, wrappers=()) -> EnvBase:
+    gym_env = make_gym_env(task, **task_kwargs)
+    for wrap in wrappers:
+        gym_env = wrap(gym_env)
+    env = GymWrapper(gym_env, device=device)
     spec = info_spec(task)
     env.set_info_dict_reader(default_info_dict_reader(list(spec.keys()), spec=spec))
     if seed is not None:
@@ -71,6 +75,7 @@ def make_env(
     num_envs: int = 1,
     parallel: bool = False,
     device: str | torch.device = "cpu",
+    wrappers: Sequence[Callable] = (),
     **task_kwargs,
 ) -> TransformedEnv:
     """Build a hand task as a TorchRL env.
@@ -85,6 +90,8 @@ def make_env(
         num_envs: ``> 1`` builds a batched env.
         parallel: ``ParallelEnv`` (one process per env) instead of ``SerialEnv``.
         device: tensordict device.
+        wrappers: gymnasium wrappers (callables ``env -> env``, innermost first) put around each task
+            before ``GymWrapper``, e.g. ``[ObservationNoise, functools.partial(ActionEMA, alpha=0.5)]``.
         **task_kwargs: passed to the task (``continuous``, ``max_episode_steps``, ``render_mode``, ...).
 
     Examples:
@@ -100,10 +107,10 @@ def make_env(
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     task_kwargs = dict(obj=obj, gap=gap, **task_kwargs)
     if num_envs == 1:
-        base = _make_wrapped(task, seed, device, task_kwargs)
+        base = _make_wrapped(task, seed, device, task_kwargs, wrappers)
     else:
         factories = [
-            functools.partial(_make_wrapped, task, None if seed is None else seed + i, device, task_kwargs)
+            functools.partial(_make_wrapped, task, None if seed is None else seed + i, device, task_kwargs, wrappers)
             for i in range(num_envs)
         ]
         batched = ParallelEnv if parallel else SerialEnv

@@ -26,6 +26,11 @@ robustness of its PPO baseline; they are far above what a mocap rig measures, so
 smaller sensor-level values above (the PPO baseline keeps the paper's table for its own randomisation).
 Velocities are not noised separately: they are finite differences of the noisy readings, as on a rig.
 
+The ``sim-dr`` preset is the domain randomisation of the paper's sim-to-real PPO baseline: the table's
+ranges on a simulator with nominal damping and no latency (those two are part of the gap the policy
+must cross). Its observation and action noise are the paper's per-entry sigmas, applied to the
+observation by :class:`~torchrl_mpc.envs.wrappers.ObservationNoise` rather than to the sensors here.
+
 The ``nominal`` preset has every range collapsed to the twin's value and no noise or latency.
 """
 from __future__ import annotations
@@ -167,11 +172,20 @@ PRESETS: dict[str, RealityGap] = {
         object_rot_noise=0.01,
         joint_pos_noise=0.005,
     ),
+    "sim-dr": RealityGap(
+        size_scale=(1.0, 1.05),
+        object_mass=(0.15, 0.20),
+        object_friction=(0.3, 0.5),
+        fingertip_friction=(0.5, 0.8),
+        hand_friction=(0.1, 0.3),
+        gain_scale=(0.6, 1.2),
+        init_y_offset=(-0.01, 0.01),
+    ),
 }
 
 
 def get_preset(name_or_gap: str | RealityGap) -> RealityGap:
-    """Look a preset up by name (``nominal``, ``hardware-like``) or pass a :class:`RealityGap` through."""
+    """Look a preset up by name (``nominal``, ``hardware-like``, ``sim-dr``) or pass a :class:`RealityGap` through."""
     if isinstance(name_or_gap, RealityGap):
         return name_or_gap
     try:

@@ -57,7 +57,10 @@ class HandTaskEnv(gym.Env):
     Keyword Args:
         obj: object name or :class:`~torchrl_mpc.envs.objects.ObjectSpec` (``hex45`` by default).
         gap: reality-gap preset or :class:`~torchrl_mpc.envs.reality_gap.RealityGap` (``hardware-like``).
-        hand: a :class:`HandInterface`; by default a :class:`MujocoPlant` built from ``obj`` and ``gap``.
+        hand: a :class:`HandInterface`; by default a :class:`MujocoPlant` built from ``obj``, ``gap``
+            and ``physics_timestep``.
+        physics_timestep: the default plant's physics step (s): 0.002 for the "real world"; the
+            twin's 0.005 for a simulator used to train sim-to-real policies.
         max_episode_steps: truncation horizon in control steps.
         drop_radius: see the drop rule.
         render_mode: ``None`` or ``"rgb_array"``.
@@ -78,6 +81,7 @@ class HandTaskEnv(gym.Env):
         obj: str | ObjectSpec = "hex45",
         gap: str | RealityGap = "hardware-like",
         hand: HandInterface | None = None,
+        physics_timestep: float = 0.002,
         max_episode_steps: int = 900,
         drop_radius: float = 0.10,
         render_mode: str | None = None,
@@ -87,7 +91,7 @@ class HandTaskEnv(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
-        self.hand = hand if hand is not None else MujocoPlant(obj, gap)
+        self.hand = hand if hand is not None else MujocoPlant(obj, gap, timestep=physics_timestep)
         self.render_mode = render_mode
         self.render_size = render_size
         self.max_episode_steps = max_episode_steps

@@ -26,6 +26,8 @@ sac:                          # only to rebuild the learner from its checkpoint
 evaluate:
   episodes: 20                # rotation episodes for the learned policy (paper: 20 rotations)
   mpc_episodes: 0             # the same for the MPC (0: skip; it is slow)
+  checkpoint: checkpoint.pt   # in online/<ablation>_seed<seed>/: the last one, or snapshot_step12000.pt (20 min)
+  output: final.json          # written next to it
   seed_offset: 20000          # evaluation plants are seeded apart from training and periodic evals
 
 mpc:

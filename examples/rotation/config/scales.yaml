@@ -16,6 +16,6 @@ tiny:                         # smoke test of every stage (tests/test_examples.p
              "network.num_cells=[32,32]"]
   train: [online.total_steps=40, online.frames_per_batch=20, online.utd=1, online.actor_every=1, online.batch_size=32,
           online.learning_starts=20, eval.every_steps=20, eval.episodes=1, eval.max_steps=10,
-          schedule.ramp_steps=30, schedule.chunk_length=5, checkpoint_every_steps=20,
+          schedule.ramp_steps=30, schedule.chunk_length=5, checkpoint_every_steps=20, "snapshot_steps=[20]",
           mpc.horizon=2, mpc.num_samples=4, mpc.num_elites=2, "network.num_cells=[32,32]"]
   evaluate: [evaluate.episodes=1, env.max_steps=10, "network.num_cells=[32,32]"]

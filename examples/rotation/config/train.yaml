@@ -60,6 +60,7 @@ eval:
   max_steps: 900              # 90 s
 
 checkpoint_every_steps: 600
+snapshot_steps: [12000]       # also keep the learner as it was at these online steps (20 min: extended evaluation)
 
 logger:
   backend: csv                # csv | wandb (offline)
