@@ -7,7 +7,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from conftest import PALM, REST_POS, ScriptedHand, rolled
-from torchrl_mpc.collectors import evaluate_continuous, evaluate_rotation
+from torchrl_mpc.collectors import evaluate_consecutive, evaluate_continuous, evaluate_rotation
 from torchrl_mpc.envs import make_env
 
 HOLD = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])
@@ -63,6 +63,23 @@ def test_continuous_run_times_each_rotation():
     assert metrics["rotations"] == 3 and not metrics["dropped"] and metrics["steps"] == 30
     np.testing.assert_allclose(metrics["rotation_durations_s"], [1.0, 1.0, 1.0])
     assert metrics["speed_deg_s"] == pytest.approx(360.0)
+
+
+def test_consecutive_rotations_go_on_after_a_drop_and_count_it():
+    # Each run: rotations at steps 10 and 20, a drop at step 25; then the rig is reset and goes on.
+    env = scripted_env(2 * math.pi / 10 + 1e-4, drop_at=25, continuous=True)
+    metrics = evaluate_consecutive(env, HOLD, rotations=5, max_steps=1000)
+    assert (metrics["rotations"], metrics["drops"], metrics["runs"], metrics["steps"]) == (5, 2, 3, 60)
+    np.testing.assert_allclose(metrics["rotation_durations_s"], [1.0, 1.0, 1.0, 1.0, 1.0])
+    np.testing.assert_allclose(metrics["rotation_completed_at_s"], [1.0, 2.0, 3.0, 4.0, 5.0])
+    assert metrics["speed_deg_s"] == pytest.approx(360.0)
+
+
+def test_consecutive_rotations_stop_when_a_run_neither_rotates_nor_drops():
+    env = scripted_env(0.0, continuous=True, max_episode_steps=30)
+    metrics = evaluate_consecutive(env, HOLD, rotations=5, max_steps=1000)
+    assert (metrics["rotations"], metrics["drops"], metrics["runs"], metrics["steps"]) == (0, 0, 1, 30)
+    assert metrics["speed_deg_s"] == 0.0
 
 
 def test_bad_arguments():

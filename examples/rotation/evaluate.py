@@ -1,11 +1,21 @@
 """Stage 4: evaluate a trained policy (and optionally the MPC) on fresh plant episodes, and plot.
 
-Loads the actor from ``<run_dir>/online/<ablation>_seed<seed>/checkpoint.pt``, runs
-``evaluate.episodes`` policy-only rotation episodes (deterministic actor) on plants seeded apart from
-training, times the policy's and the MPC's decision latency, writes ``final.json`` (``evaluate.output``)
-next to the checkpoint and the training-curve figure ``<run_dir>/curves.png`` over every online run in ``run_dir``.
+Loads the actor from ``<run_dir>/online/<ablation>_seed<seed>/checkpoint.pt`` (``evaluate.checkpoint``)
+and, on plants seeded apart from training:
+
+- runs ``evaluate.episodes`` policy-only rotation episodes with the deterministic actor, or, with
+  ``evaluate.until_successes=N``, episodes until N succeed (the paper's "20 rotations" protocol;
+  ``episodes`` then caps the trials), and the same for the MPC when ``evaluate.mpc_episodes > 0``;
+- optionally ``evaluate.consecutive_rotations`` rotations in a row on a continuous episode (a drop
+  resets and is counted, as on a rig);
+- times the policy's and the MPC's decision latency.
+
+Writes ``final.json`` (``evaluate.output``) next to the checkpoint and the training-curve figure
+``<run_dir>/curves.png`` over every online run in ``run_dir``.
 
     python examples/rotation/evaluate.py ablation=full evaluate.episodes=20 evaluate.mpc_episodes=20
+    python examples/rotation/evaluate.py evaluate.checkpoint=snapshot_step12000.pt evaluate.output=extended.json \
+        evaluate.episodes=40 evaluate.until_successes=20 evaluate.mpc_episodes=40 evaluate.consecutive_rotations=1000
 """
 from __future__ import annotations
 
@@ -17,7 +27,8 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
-from torchrl_mpc.collectors import evaluate_rotation
+from torchrl_mpc.collectors import evaluate_consecutive, evaluate_rotation
+from torchrl_mpc.envs import make_env
 from torchrl_mpc.data import load_learner_state
 from plots import plot_runs
 from utils import make_learner, make_mpc, make_train_env, write_json
@@ -37,8 +48,12 @@ def decision_ms(module, env, n: int = 50) -> float:
 
 def evaluate(cfg: DictConfig) -> dict:
     e = cfg.evaluate
-    if e.episodes < 1 or e.mpc_episodes < 0:
-        raise ValueError(f"need evaluate.episodes >= 1 and mpc_episodes >= 0, got {e.episodes}, {e.mpc_episodes}")
+    if e.episodes < 1 or e.mpc_episodes < 0 or e.consecutive_rotations < 0:
+        raise ValueError(f"need evaluate.episodes >= 1, mpc_episodes >= 0 and consecutive_rotations >= 0, got "
+                         f"{e.episodes}, {e.mpc_episodes}, {e.consecutive_rotations}")
+    if e.until_successes is not None and not 1 <= e.until_successes <= e.episodes:
+        raise ValueError(f"evaluate.until_successes must lie in [1, evaluate.episodes={e.episodes}] "
+                         f"(episodes is then the cap on trials), got {e.until_successes}")
     run = Path(cfg.run_dir) / "online" / f"{cfg.ablation.name}_seed{cfg.seed}"
     ckpt = run / e.checkpoint
     if not ckpt.exists():
@@ -47,12 +62,22 @@ def evaluate(cfg: DictConfig) -> dict:
     actor, sac_loss = make_learner(cfg)
     load_learner_state(ckpt, actor=actor, sac_loss=sac_loss)
     env = make_train_env(cfg, seed_offset=e.seed_offset)
-    result = dict(policy=evaluate_rotation(env, actor, episodes=e.episodes, max_steps=cfg.env.max_steps),
+    result = dict(policy=evaluate_rotation(env, actor, episodes=e.episodes, max_steps=cfg.env.max_steps,
+                                           until_successes=e.until_successes),
                   policy_decision_ms=decision_ms(actor, env))
+    if e.consecutive_rotations:
+        long_env = make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + e.seed_offset + 1,
+                            continuous=True, max_episode_steps=e.consecutive_max_steps)
+        start = time.perf_counter()
+        result["consecutive"] = evaluate_consecutive(long_env, actor, rotations=e.consecutive_rotations,
+                                                     max_steps=e.consecutive_max_steps)
+        result["consecutive"]["wall_s"] = time.perf_counter() - start
     if e.mpc_episodes:
         mpc = make_mpc(cfg)
         mpc_env = make_train_env(cfg, seed_offset=e.seed_offset)
-        result["mpc"] = evaluate_rotation(mpc_env, mpc, episodes=e.mpc_episodes, max_steps=cfg.env.max_steps)
+        result["mpc"] = evaluate_rotation(mpc_env, mpc, episodes=e.mpc_episodes, max_steps=cfg.env.max_steps,
+                                          until_successes=min(e.until_successes, e.mpc_episodes)
+                                          if e.until_successes else None)
         result["mpc_decision_ms"] = decision_ms(mpc, mpc_env, n=20)
         if result["mpc"]["rotation_speed_deg_s"] > 0:
             result["speed_ratio_policy_over_mpc"] = (

@@ -87,3 +87,45 @@ def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int)
         rotation_durations_s=durations.tolist(),
         target_rotations=rotations,
     )
+
+
+def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int) -> dict:
+    """Rotate ``rotations`` times in a row, as on a rig: a drop costs a reset, is counted, and the count goes on.
+
+    Chains :func:`evaluate_continuous` runs (the env must be built with ``continuous=True`` and a
+    horizon long enough for the whole test) until ``rotations`` rotations in total or ``max_steps``
+    steps. Returns the total rotations, the drops, the number of runs (1 + drops + truncations), the
+    mean speed, and every rotation's duration and completion time (s, for speed-over-time plots).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_mpc.envs import make_env
+        >>> env = make_env("rotation", gap="nominal", continuous=True, max_episode_steps=5, seed=0)
+        >>> hold = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])
+        >>> metrics = evaluate_consecutive(env, hold, rotations=1000, max_steps=20)
+        >>> metrics["rotations"], metrics["drops"], metrics["runs"]  # holding still never rotates
+        (0, 0, 1)
+    """
+    if rotations < 1 or max_steps < 1:
+        raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
+    durations, drops, runs, steps = [], 0, 0, 0
+    while len(durations) < rotations and steps < max_steps:
+        run = evaluate_continuous(env, policy, rotations=rotations - len(durations), max_steps=max_steps - steps)
+        runs += 1
+        steps += run["steps"]
+        drops += run["dropped"]
+        durations += run["rotation_durations_s"]
+        if not run["dropped"] and run["rotations"] == 0:
+            break  # a whole run without a rotation or a drop: the policy is stuck, more runs would be the same
+    times = np.cumsum(durations)
+    return dict(
+        rotations=len(durations),
+        drops=drops,
+        runs=runs,
+        steps=steps,
+        speed_deg_s=360.0 * len(durations) / float(np.sum(durations)) if durations else 0.0,
+        rotation_durations_s=[float(d) for d in durations],
+        rotation_completed_at_s=[float(t) for t in times],
+        target_rotations=rotations,
+    )

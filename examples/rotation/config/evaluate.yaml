@@ -25,7 +25,10 @@ sac:                          # only to rebuild the learner from its checkpoint
 
 evaluate:
   episodes: 20                # rotation episodes for the learned policy (paper: 20 rotations)
+  until_successes: null       # N: run episodes until N succeed (episodes caps the trials; paper: 20)
   mpc_episodes: 0             # the same for the MPC (0: skip; it is slow)
+  consecutive_rotations: 0    # rotations in a row on one continuous episode, drops reset (paper: 1000)
+  consecutive_max_steps: 200000  # cap on that test's env steps (5.6 simulated hours)
   checkpoint: checkpoint.pt   # in online/<ablation>_seed<seed>/: the last one, or snapshot_step12000.pt (20 min)
   output: final.json          # written next to it
   seed_offset: 20000          # evaluation plants are seeded apart from training and periodic evals
