@@ -14,6 +14,8 @@ TINY_TRAIN = [
     "schedule.chunk_length=5", "checkpoint_every_steps=20", "mpc.horizon=2", "mpc.num_samples=4",
     "mpc.num_elites=2", "network.num_cells=[32,32]",
 ]
+TINY_PPO = ["ppo.num_envs=2", "ppo.rollout_steps=8", "evaluate.until_successes=1", "evaluate.max_trials=2",
+            "env.max_steps=10", "network.num_cells=[16,16]", "checkpoint_every_updates=1"]
 
 
 def run(script, *args, check=True):
@@ -80,16 +82,34 @@ def test_results_doc_is_generated_from_the_logged_runs(tiny_run, tmp_path):
     run("make_results.py", "--run-dir", str(tiny_run), "--docs-dir", str(tmp_path))
     doc = (tmp_path / "results.md").read_text()
     assert "| full_seed0 |" in doc and "7.4" in doc  # our row beside the paper's figure
-    assert (tmp_path / "results" / "runs" / "full_seed0" / "evaluations.csv").exists()
-    assert (tmp_path / "results" / "curves.png").stat().st_size > 0
+    assert (tmp_path / "results" / "runs" / "runs" / "full_seed0" / "evaluations.csv").exists()
+    assert (tmp_path / "results" / "curves_runs.png").stat().st_size > 0
     # Regenerating from the copied files alone gives the same document.
-    run("make_results.py", "--from-docs", "--docs-dir", str(tmp_path))
+    run("make_results.py", "--from-docs", "--run-dir", str(tiny_run), "--docs-dir", str(tmp_path))
     assert (tmp_path / "results.md").read_text() == doc
 
 
-PPO = Path(__file__).parents[1] / "examples" / "ppo_baseline" / "train_ppo.py"
-TINY_PPO = ["ppo.num_envs=2", "ppo.rollout_steps=8", "evaluate.until_successes=1", "evaluate.max_trials=2",
-            "env.max_steps=10", "network.num_cells=[16,16]", "checkpoint_every_updates=1"]
+def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_run, tmp_path):
+    run("evaluate.py", f"run_dir={tiny_run}", "evaluate.checkpoint=snapshot_step20.pt", "evaluate.output=extended.json",
+        "evaluate.episodes=2", "evaluate.until_successes=1", "evaluate.mpc_episodes=1", "evaluate.consecutive_rotations=2",
+        "evaluate.consecutive_max_steps=15", "env.max_steps=10", "network.num_cells=[32,32]", "mpc.horizon=2",
+        "mpc.num_samples=4", "mpc.num_elites=2")
+    extended = json.loads((tiny_run / "online" / "full_seed0" / "extended.json").read_text())
+    assert extended["checkpoint"] == "snapshot_step20.pt" and extended["consecutive"]["steps"] <= 15
+    run("../ppo_baseline/train_ppo.py", f"run_dir={tmp_path / 'ppo'}", "ppo.total_frames=16", *TINY_PPO)
+    config = tmp_path / "results.yaml"
+    config.write_text(json.dumps(dict(
+        experiments=dict(tiny=dict(run_dir=str(tiny_run), title="Tiny", commands=["run tiny"])),
+        extended=dict(experiment="tiny", run="full_seed0", file="extended.json", command="evaluate tiny"),
+        ppo=dict(run_dir=str(tmp_path / "ppo"), command="train ppo"),
+    )))  # JSON is YAML
+    run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
+    doc = (tmp_path / "docs" / "results.md").read_text()
+    assert "## Extended evaluation" in doc and "| PPO sim-to-real (0.00M sim steps) | plant |" in doc
+    assert "## Consecutive rotations" in doc and "20/28 at 31.5 deg/s" in doc
+    assert doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny")
+    for png in ("curves_tiny.png", "ppo_training.png", "consecutive.png"):
+        assert (tmp_path / "docs" / "results" / png).stat().st_size > 0
 
 
 def test_ppo_baseline_trains_resumes_and_evaluates_in_sim_and_on_the_plant(tmp_path):

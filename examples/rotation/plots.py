@@ -1,4 +1,5 @@
-"""Training curves laid out like the paper's ablation figure: success rate, speed, cumulative drops."""
+"""Figures of the results: training curves laid out like the paper's ablation figure (success rate, speed,
+cumulative drops), the consecutive-rotation test, and the PPO baseline's training curve."""
 from __future__ import annotations
 
 import csv
@@ -47,6 +48,49 @@ def plot_runs(run_dir: Path, out: Path) -> Path | None:
     for ax in axes[1:]:
         ax.set_ylim(bottom=0)
     axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def plot_consecutive(result: dict, out: Path, window: int = 20) -> Path:
+    """Speed of each rotation (360 deg over its duration) against the time it completed, with a rolling mean."""
+    durations = np.asarray(result["rotation_durations_s"], dtype=float)
+    t = np.asarray(result["rotation_completed_at_s"], dtype=float) / 60.0
+    fig, ax = plt.subplots(figsize=(6.5, 3.2))
+    if len(durations):
+        speed = 360.0 / durations
+        ax.plot(t, speed, ".", ms=2, alpha=0.4, label="each rotation")
+        if len(speed) >= window:
+            rolling = np.convolve(speed, np.ones(window) / window, mode="valid")
+            ax.plot(t[window - 1:], rolling, label=f"mean of {window}")
+        ax.legend(fontsize=8)
+    ax.set_xlabel("simulated minutes of the test (drops excluded)")
+    ax.set_ylabel("rotation speed (deg/s)")
+    ax.set_title(f"{result['rotations']} consecutive rotations, {result['drops']} drops")
+    ax.set_ylim(bottom=0)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def plot_ppo(rows: list[dict], out: Path) -> Path:
+    """The PPO baseline's training curve in simulation: success and drop rate of ended episodes, step reward."""
+    frames = np.array([r["frames"] for r in rows]) / 1e6
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for key in ("success_rate", "drop_rate"):
+        axes[0].plot(frames, [r[key] for r in rows], label=key.replace("_", " "))
+    axes[0].set_ylim(-0.05, 1.05)
+    axes[0].legend(fontsize=8)
+    axes[1].plot(frames, [r["mean_step_reward"] for r in rows])
+    axes[1].set_ylabel("mean reward per step")
+    for ax in axes:
+        ax.set_xlabel("simulator steps (millions)")
+    fig.suptitle("PPO sim-to-real baseline, training in the randomised simulator", fontsize=10)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)

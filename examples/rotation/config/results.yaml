@@ -1,0 +1,32 @@
+# What docs/results.md reports (read by make_results.py). Each experiment is a run_dir whose online runs
+# are tabulated and plotted together; the commands are printed in the doc as the way to regenerate it.
+experiments:
+  paper_utd8:
+    run_dir: runs/rotation
+    title: Full method at the paper's settings (UTD 8)
+    note: The paper's update-to-data ratio of 8 runs at about 0.6x real time on this machine, so this run covers 15 online minutes.
+    commands:
+      - python examples/rotation/run_all.py --scale paper --ablation full --seed 0 --run-dir runs/rotation train:online.total_steps=9000
+  grid_utd2:
+    run_dir: runs/grid_utd2
+    title: Ablations over a 45-minute online window at UTD 2
+    note: >-
+      Deviation forced by the machine: 2 critic updates (and 1 actor update) per env step instead of 8, two runs side by side
+      with one torch thread each, so that a 45-minute window costs about an hour of wall time instead of 80 minutes for UTD 8 alone.
+      Same MPC dataset and the same pretrained learner (seed 0) as the UTD-8 run; everything else is the paper's setting.
+    commands:
+      - mkdir -p runs/grid_utd2 && cp -r runs/rotation/mpc_data runs/rotation/pretrain runs/grid_utd2/
+      - bash scripts/grid_utd2.sh full:0 no_pretrain:0        # then, when they finish:
+      - bash scripts/grid_utd2.sh guidance_only:0 no_guidance:0
+      - bash scripts/grid_utd2.sh replay_only:0 rl_only:0
+extended:                     # the extended evaluation after 20 online minutes and the 1000-rotation test
+  experiment: grid_utd2
+  run: full_seed0
+  file: extended.json
+  command: >-
+    python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=snapshot_step12000.pt
+    evaluate.output=extended.json evaluate.episodes=40 evaluate.until_successes=20 evaluate.mpc_episodes=40
+    evaluate.consecutive_rotations=1000
+ppo:
+  run_dir: runs/ppo
+  command: python examples/ppo_baseline/train_ppo.py run_dir=runs/ppo
