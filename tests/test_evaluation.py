@@ -6,8 +6,8 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
-from conftest import PALM, REST_POS, ScriptedHand, rolled
-from torchrl_mpc.collectors import evaluate_consecutive, evaluate_continuous, evaluate_rotation
+from conftest import PALM, REST_POS, ScriptedHand, rolled, yawed
+from torchrl_mpc.collectors import evaluate_consecutive, evaluate_continuous, evaluate_reorientation, evaluate_rotation
 from torchrl_mpc.envs import make_env
 
 HOLD = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])
@@ -80,6 +80,24 @@ def test_consecutive_rotations_stop_when_a_run_neither_rotates_nor_drops():
     metrics = evaluate_consecutive(env, HOLD, rotations=5, max_steps=1000)
     assert (metrics["rotations"], metrics["drops"], metrics["runs"], metrics["steps"]) == (0, 0, 1, 30)
     assert metrics["speed_deg_s"] == 0.0
+
+
+def reorientation_env(headings_deg, **kwargs):
+    poses = [(REST_POS, yawed(math.radians(h))) for h in headings_deg]
+    return make_env("reorientation", hand=ScriptedHand(poses), goal_range_deg=0.0, **kwargs)  # goal 0
+
+
+def test_reorientation_error_success_and_reaching_speed():
+    # 10 deg off, then within tolerance from step 2: success after 5 steps in tolerance, at step 6 (0.6 s).
+    reaching = reorientation_env([10.0, 7.0] + [0.0] * 50)
+    metrics = evaluate_reorientation(reaching, HOLD, episodes=2)
+    assert metrics["success_rate"] == 1.0 and metrics["eval_steps"] == 12 and metrics["eval_drops"] == 0
+    assert metrics["heading_error_deg"] == pytest.approx(0.0, abs=1e-4)
+    assert metrics["reaching_speed_deg_s"] == pytest.approx(10.0 / 0.6, rel=1e-4)
+    stuck = reorientation_env([10.0] * 50, max_episode_steps=20)
+    metrics = evaluate_reorientation(stuck, HOLD, episodes=1)
+    assert metrics["success_rate"] == 0.0 and metrics["reaching_speed_deg_s"] == 0.0
+    assert metrics["heading_error_deg"] == pytest.approx(10.0, rel=1e-4) and metrics["eval_steps"] == 20
 
 
 def test_bad_arguments():

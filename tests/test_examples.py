@@ -126,3 +126,38 @@ def test_ppo_baseline_trains_resumes_and_evaluates_in_sim_and_on_the_plant(tmp_p
 def test_ppo_bad_settings_fail_before_any_work(tmp_path):
     proc = run("../ppo_baseline/train_ppo.py", f"run_dir={tmp_path}", "evaluate.until_successes=50", check=False)
     assert proc.returncode != 0 and "until_successes" in proc.stderr + proc.stdout
+
+
+def tiny_overrides(**extra):
+    """The tiny scale of config/scales.yaml as stage:key=value overrides, plus ``extra[stage]``."""
+    import yaml
+
+    scales = yaml.safe_load((EXAMPLES / "config" / "scales.yaml").read_text())["tiny"]
+    return [f"{stage}:{o}" for stage in scales for o in scales[stage] + extra.get(stage, [])]
+
+
+def test_reorientation_pipeline_runs_every_stage(tmp_path):
+    run("../reorientation/run_reorientation.py", "--run-dir", str(tmp_path), *tiny_overrides(
+        collect=["collect.max_minutes=null"], evaluate=["evaluate.until_successes=null", "evaluate.mpc_episodes=0"]))
+    online = tmp_path / "online" / "full_seed0"
+    header = (online / "evaluations.csv").read_text().splitlines()[0].split(",")
+    assert "heading_error_deg" in header and "rotation_speed_deg_s" not in header
+    final = json.loads((online / "final.json").read_text())["policy"]
+    assert final["trials"] == 1 and 0.0 <= final["heading_error_deg"] <= 180.0
+    learner = torch.load(tmp_path / "pretrain" / "learner.pt", weights_only=True)
+    first_layer = next(v for k, v in learner["actor"].items() if k.endswith("weight"))
+    assert first_layer.shape[-1] == 61  # the goal is in the observation
+
+
+def test_adaptation_starts_from_the_source_learner_without_offline_data(tiny_run, tmp_path):
+    source = tiny_run / "online" / "full_seed0" / "checkpoint.pt"
+    run("../adaptation/run_adaptation.py", "--run-dir", str(tmp_path), "--source", str(source), "--objects", "hex35",
+        *[f"train:{o}" for o in TINY_TRAIN], "train:online.total_steps=20",
+        *[f"evaluate:{o}" for o in ("evaluate.episodes=1", "evaluate.until_successes=1", "env.max_steps=10",
+                                    "network.num_cells=[32,32]", "evaluate.consecutive_max_steps=10")])
+    out = tmp_path / "online" / "adapt_hex35_seed0"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["obj"] == "hex35" and summary["ablation"]["replay"] is False and summary["ablation"]["pretrain"] is False
+    assert summary["init_checkpoint"] == str(source) and not (tmp_path / "mpc_data").exists()
+    assert {"transfer.json", "final.json", "evaluations.csv"} <= {p.name for p in out.iterdir()}
+    assert json.loads((out / "final.json").read_text())["consecutive"]["target_rotations"] == 100

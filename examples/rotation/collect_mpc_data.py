@@ -1,7 +1,9 @@
 """Stage 1: collect MPC demonstrations into the fixed offline buffer.
 
-Runs the MPC on the hardware-like plant until ``collect.num_trajectories`` episodes have each made a
-full 2*pi rotation. Every transition is labelled with the RL reward of the task (not the MPC cost)
+Runs the MPC on the hardware-like plant until ``collect.num_trajectories`` episodes have succeeded
+(a full 2*pi rotation; for the reorientation task, the goal heading reached and held), or until
+``collect.max_minutes`` simulated minutes of MPC interaction (the paper's "about 7 minutes" of
+reorientation data). Every transition is labelled with the RL reward of the task (not the MPC cost)
 and carries observation, action, reward, next observation, done flags, ``controller`` (1 = MPC),
 ``episode_id``, ``episode_return`` and the recorded next action (for Soft-SARSA). Failed attempts
 (drop, timeout) are counted in the summary but not kept.
@@ -29,6 +31,8 @@ from utils import label_episode, make_buffer, make_mpc, make_train_env, select_t
 @hydra.main(config_path="config", config_name="collect", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     c = cfg.collect
+    if c.max_minutes is not None and c.max_minutes <= 0:
+        raise ValueError(f"collect.max_minutes must be > 0 or null, got {c.max_minutes}")
     if c.num_trajectories < 1 or c.max_attempts < c.num_trajectories:
         raise ValueError(
             f"need collect.num_trajectories >= 1 and collect.max_attempts >= num_trajectories, got "
@@ -49,7 +53,14 @@ def main(cfg: DictConfig) -> None:
     mpc = make_mpc(cfg)
     start = time.perf_counter()
     bar = tqdm(total=c.num_trajectories, initial=progress["kept"], desc="MPC trajectories", unit="traj")
-    while progress["kept"] < c.num_trajectories and len(progress["attempts"]) < c.max_attempts:
+    def minutes() -> float:
+        return sum(a["steps"] for a in progress["attempts"]) / 600.0
+
+    def more() -> bool:
+        in_time = c.max_minutes is None or minutes() < c.max_minutes
+        return progress["kept"] < c.num_trajectories and len(progress["attempts"]) < c.max_attempts and in_time
+
+    while more():
         attempt = len(progress["attempts"])
         env = make_train_env(cfg, seed_offset=1000 * attempt)
         t0 = time.perf_counter()
@@ -63,6 +74,8 @@ def main(cfg: DictConfig) -> None:
             steps=td.shape[0],
             return_=float(nxt["reward"].sum()),
             speed_deg_s=float(np.degrees(nxt["psi"][-1].item())) / (td.shape[0] / 10),
+            **({"final_heading_error_deg": float(np.degrees(abs(nxt["heading_error"][-1].item())))}
+               if cfg.env.task == "reorientation" else {}),
             plan_ms=td["mpc_plan_ms"].tolist(),
             wall_s=time.perf_counter() - t0,
         )
@@ -87,7 +100,7 @@ def main(cfg: DictConfig) -> None:
         successes=len(kept),
         drops=sum(a["dropped"] for a in attempts),
         transitions=len(buffer),
-        speed_deg_s=float(np.mean([360.0 / (a["steps"] / 10) for a in kept])) if kept else 0.0,
+        speed_deg_s=float(np.mean([360.0 / (a["steps"] / 10) for a in kept])) if kept and cfg.env.task == "rotation" else 0.0,
         mean_return=float(np.mean([a["return_"] for a in kept])) if kept else 0.0,
         online_minutes=sum(a["steps"] for a in attempts) / 600.0,
         plan_ms_p50=float(np.percentile(plan, 50)),
@@ -97,7 +110,7 @@ def main(cfg: DictConfig) -> None:
     )
     write_json(out / "summary.json", summary)
     print({k: v for k, v in summary.items() if k != "config"})
-    if progress["kept"] < c.num_trajectories:
+    if progress["kept"] < c.num_trajectories and (c.max_minutes is None or minutes() < c.max_minutes):
         raise SystemExit(f"only {progress['kept']} of {c.num_trajectories} trajectories after {len(attempts)} attempts")
 
 

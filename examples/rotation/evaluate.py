@@ -27,11 +27,11 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
-from torchrl_mpc.collectors import evaluate_consecutive, evaluate_rotation
+from torchrl_mpc.collectors import evaluate_consecutive
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.data import load_learner_state
 from plots import plot_runs
-from utils import make_learner, make_mpc, make_train_env, write_json
+from utils import evaluate_task, make_learner, make_mpc, make_train_env, write_json
 
 
 def decision_ms(module, env, n: int = 50) -> float:
@@ -51,10 +51,12 @@ def evaluate(cfg: DictConfig) -> dict:
     if e.episodes < 1 or e.mpc_episodes < 0 or e.consecutive_rotations < 0:
         raise ValueError(f"need evaluate.episodes >= 1, mpc_episodes >= 0 and consecutive_rotations >= 0, got "
                          f"{e.episodes}, {e.mpc_episodes}, {e.consecutive_rotations}")
+    if e.consecutive_rotations and cfg.env.task != "rotation":
+        raise ValueError(f"evaluate.consecutive_rotations is a rotation test; env.task is {cfg.env.task!r}")
     if e.until_successes is not None and not 1 <= e.until_successes <= e.episodes:
         raise ValueError(f"evaluate.until_successes must lie in [1, evaluate.episodes={e.episodes}] "
                          f"(episodes is then the cap on trials), got {e.until_successes}")
-    run = Path(cfg.run_dir) / "online" / f"{cfg.ablation.name}_seed{cfg.seed}"
+    run = Path(cfg.run_dir) / "online" / cfg.run_name
     ckpt = run / e.checkpoint
     if not ckpt.exists():
         raise FileNotFoundError(f"no checkpoint at {ckpt}: run train_online.py ablation={cfg.ablation.name} first "
@@ -62,8 +64,8 @@ def evaluate(cfg: DictConfig) -> dict:
     actor, sac_loss = make_learner(cfg)
     load_learner_state(ckpt, actor=actor, sac_loss=sac_loss)
     env = make_train_env(cfg, seed_offset=e.seed_offset)
-    result = dict(policy=evaluate_rotation(env, actor, episodes=e.episodes, max_steps=cfg.env.max_steps,
-                                           until_successes=e.until_successes),
+    result = dict(policy=evaluate_task(cfg, env, actor, episodes=e.episodes, max_steps=cfg.env.max_steps,
+                                       until_successes=e.until_successes),
                   policy_decision_ms=decision_ms(actor, env))
     if e.consecutive_rotations:
         long_env = make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + e.seed_offset + 1,
@@ -75,11 +77,11 @@ def evaluate(cfg: DictConfig) -> dict:
     if e.mpc_episodes:
         mpc = make_mpc(cfg)
         mpc_env = make_train_env(cfg, seed_offset=e.seed_offset)
-        result["mpc"] = evaluate_rotation(mpc_env, mpc, episodes=e.mpc_episodes, max_steps=cfg.env.max_steps,
-                                          until_successes=min(e.until_successes, e.mpc_episodes)
-                                          if e.until_successes else None)
+        result["mpc"] = evaluate_task(cfg, mpc_env, mpc, episodes=e.mpc_episodes, max_steps=cfg.env.max_steps,
+                                      until_successes=min(e.until_successes, e.mpc_episodes)
+                                      if e.until_successes else None)
         result["mpc_decision_ms"] = decision_ms(mpc, mpc_env, n=20)
-        if result["mpc"]["rotation_speed_deg_s"] > 0:
+        if result["mpc"].get("rotation_speed_deg_s", 0) > 0:
             result["speed_ratio_policy_over_mpc"] = (
                 result["policy"]["rotation_speed_deg_s"] / result["mpc"]["rotation_speed_deg_s"]
             )

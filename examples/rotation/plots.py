@@ -15,6 +15,9 @@ import numpy as np  # noqa: E402
 PANELS = (("success_rate", "success rate (eval episodes)"),
           ("rotation_speed_deg_s", "rotation speed (deg/s)"),
           ("drops", "cumulative training drops"))
+REORIENTATION_PANELS = (("success_rate", "success rate (eval episodes)"),
+                        ("heading_error_deg", "mean final heading error (deg)"),
+                        ("drops", "cumulative training drops"))
 
 
 def read_runs(run_dir: Path) -> dict[str, list[dict]]:
@@ -33,9 +36,11 @@ def plot_runs(run_dir: Path, out: Path) -> Path | None:
     runs = read_runs(run_dir)
     if not runs:
         return None
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.4))
+    first = next(iter(runs.values()))[0][0]
+    panels = PANELS if "rotation_speed_deg_s" in first else REORIENTATION_PANELS
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
     for ablation, seeds in runs.items():
-        for ax, (key, label) in zip(axes, PANELS):
+        for ax, (key, label) in zip(axes, panels):
             length = min(len(rows) for rows in seeds)
             x = np.array([row["online_minutes"] for row in seeds[0][:length]])
             y = np.array([[row[key] for row in rows[:length]] for rows in seeds])

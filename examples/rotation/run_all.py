@@ -61,7 +61,7 @@ def main() -> None:
         online_minutes=round(summary["online_minutes"], 2),
         training_drops=summary["drops"],
         final_success_rate=final["policy"]["success_rate"],
-        final_speed_deg_s=round(final["policy"]["rotation_speed_deg_s"], 1),
+        final_speed_deg_s=round(final["policy"].get("rotation_speed_deg_s", float("nan")), 1),
         policy_decision_ms=round(final["policy_decision_ms"], 2),
         mpc_decision_ms=round(final.get("mpc_decision_ms", float("nan")), 1),
         wall_s=round(time.perf_counter() - start),

@@ -13,6 +13,9 @@ crash-safely every ``checkpoint_every_steps``; a rerun with ``resume=true`` cont
 one (the interrupted episode is lost, as on a rig after a stop: the next episode starts fresh).
 
     python examples/rotation/train_online.py ablation=full seed=0 online.total_steps=27000
+
+``init_checkpoint`` starts from another run's learner instead (actor, critics, targets, temperature;
+fresh optimisers), e.g. to adapt a trained policy to a new object (``examples/adaptation``).
 """
 from __future__ import annotations
 
@@ -29,7 +32,7 @@ from torchrl.collectors import Collector
 from torchrl.data import Bounded, Composite, Unbounded
 from tqdm import tqdm
 
-from torchrl_mpc.collectors import CONTROLLER_KEY, POLICY, ChunkedMixturePolicy, ChunkSchedule, evaluate_rotation
+from torchrl_mpc.collectors import CONTROLLER_KEY, POLICY, ChunkedMixturePolicy, ChunkSchedule
 from torchrl_mpc.runtime import configure_cpu_learner
 from torchrl_mpc.data import (
     MixedReplayBuffer,
@@ -43,6 +46,7 @@ from utils import (
     MetricsTable,
     linear_warmup,
     load_mpc_buffer,
+    evaluate_task,
     make_learner,
     make_logger,
     make_mpc,
@@ -75,7 +79,12 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
                 f"ablation {a.name!r} uses the MPC dataset (replay={a.replay}, pretrain={a.pretrain}) but "
                 f"{run_dir / 'mpc_data' / 'buffer'} does not exist: run collect_mpc_data.py first"
             )
-    if a.pretrain and not (run_dir / "pretrain" / "learner.pt").exists():
+    if cfg.init_checkpoint:
+        if a.pretrain:
+            raise ValueError("init_checkpoint and ablation.pretrain both choose the starting learner: use one of them")
+        if not Path(cfg.init_checkpoint).exists():
+            raise FileNotFoundError(f"init_checkpoint {cfg.init_checkpoint} does not exist")
+    elif a.pretrain and not (run_dir / "pretrain" / "learner.pt").exists():
         raise FileNotFoundError(f"ablation {a.name!r} starts from {run_dir / 'pretrain' / 'learner.pt'}: run pretrain.py first")
 
 
@@ -108,7 +117,7 @@ def train(cfg: DictConfig) -> dict:
     check_config(cfg, run_dir)
     a, o = cfg.ablation, cfg.online
     configure_cpu_learner()  # flush denormals, keep malloc from returning buffers (benchmarks/learner.py)
-    out = run_dir / "online" / f"{a.name}_seed{cfg.seed}"
+    out = run_dir / "online" / cfg.run_name
     ckpt_path, buffer_path = out / "checkpoint.pt", out / "replay"
     resuming = bool(cfg.resume) and ckpt_path.exists()
     logger = make_logger(cfg, out, "online")
@@ -116,10 +125,12 @@ def train(cfg: DictConfig) -> dict:
 
     # -- model -----------------------------------------------------------------------------------
     actor, sac_loss = make_learner(cfg)
-    if a.pretrain and not resuming:
-        pretrained = run_dir / "pretrain" / "learner.pt"
-        compatible(torch.load(pretrained, weights_only=True)["config"], cfg)
-        load_learner_state(pretrained, actor=actor, sac_loss=sac_loss)
+    start_from = Path(cfg.init_checkpoint) if cfg.init_checkpoint else (run_dir / "pretrain" / "learner.pt"
+                                                                          if a.pretrain else None)
+    if start_from is not None and not resuming:
+        # P starts from the pretrained learner; init_checkpoint from another run's (adaptation to a new object).
+        compatible(torch.load(start_from, weights_only=True)["config"], cfg)
+        load_learner_state(start_from, actor=actor, sac_loss=sac_loss)
     actor_params = list(sac_loss.actor_network_params.values(True, True))
     critic_params = list(sac_loss.qvalue_network_params.values(True, True))
     optimizers = dict(
@@ -176,8 +187,8 @@ def train(cfg: DictConfig) -> dict:
                            config=fingerprint(cfg), counters=dict(counters))
 
     def evaluate() -> None:
-        metrics = evaluate_rotation(eval_env, actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)
-        metrics.pop("speeds_deg_s")  # per-episode list: the table keeps scalars
+        metrics = evaluate_task(cfg, eval_env, actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)
+        metrics.pop("speeds_deg_s", None)  # per-episode list: the table keeps scalars
         row = dict(online_steps=counters["online_steps"], online_minutes=counters["online_steps"] / 600.0,
                    wall_s=counters["wall_s"], updates=counters["updates"], drops=counters["drops"],
                    mpc_fraction=policy.mpc_fraction if a.guidance else 0.0,
@@ -185,7 +196,7 @@ def train(cfg: DictConfig) -> dict:
         table.append(row)
         for key, value in row.items():
             logger.log_scalar(key, float(value), step=counters["online_steps"])
-        bar.set_postfix(success=row["success_rate"], speed=f"{row['rotation_speed_deg_s']:.0f}", drops=row["drops"])
+        bar.set_postfix(success=row["success_rate"], drops=row["drops"])
 
     def update(batch) -> dict:
         """One critic update; every ``actor_every``-th also updates the actor and alpha (REDQ's schedule)."""
@@ -253,7 +264,8 @@ def train(cfg: DictConfig) -> dict:
         collector.shutdown()
         checkpoint()
     bar.close()
-    summary = dict(ablation=OmegaConf.to_container(a), seed=cfg.seed, **counters,
+    summary = dict(ablation=OmegaConf.to_container(a), seed=cfg.seed, obj=cfg.env.obj, init_checkpoint=cfg.init_checkpoint,
+                   **counters,
                    online_minutes=counters["online_steps"] / 600.0)
     write_json(out / "summary.json", summary)
     return summary

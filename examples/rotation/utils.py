@@ -74,11 +74,16 @@ def label_episode(td: TensorDictBase, *, controller: int, episode_id: int) -> Te
 
 
 # -- learner ----------------------------------------------------------------------------------
-def make_learner(cfg, observation_dim: int = 60, action_dim: int = 16):
-    """Actor, critic ensemble and the online SAC loss (which owns critics, targets and alpha)."""
+def make_learner(cfg, action_dim: int = 16):
+    """Actor, critic ensemble and the online SAC loss (which owns critics, targets and alpha).
+
+    The observation size is the task's (``cfg.env.task``: 60 for rotation, 61 with the reorientation goal).
+    """
+    from torchrl_mpc.envs import TASKS
     from torchrl_mpc.modules import make_actor, make_critic
     from torchrl_mpc.objectives import EnsembleSACLoss
 
+    observation_dim = TASKS[cfg.env.task].obs_dim
     torch.manual_seed(cfg.seed)
     n = cfg.network
     actor = make_actor(observation_dim, action_dim, num_cells=tuple(n.num_cells))
@@ -87,6 +92,14 @@ def make_learner(cfg, observation_dim: int = 60, action_dim: int = 16):
     loss = EnsembleSACLoss(actor, critic, gamma=s.gamma, tau=s.tau, alpha_init=s.alpha_init,
                            target_entropy=s.target_entropy, sub_sample_len=s.sub_sample_len)
     return actor, loss
+
+
+def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_successes: int | None = None) -> dict:
+    """The task's evaluation protocol: full rotations (rotation) or goal reaching (reorientation)."""
+    from torchrl_mpc.collectors import evaluate_reorientation, evaluate_rotation
+
+    evaluate = evaluate_rotation if cfg.env.task == "rotation" else evaluate_reorientation
+    return evaluate(env, policy, episodes=episodes, max_steps=max_steps, until_successes=until_successes)
 
 
 def load_mpc_buffer(run_dir, capacity: int = 100_000) -> ReplayBuffer:

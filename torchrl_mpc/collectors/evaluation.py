@@ -16,7 +16,7 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-__all__ = ["evaluate_rotation", "evaluate_continuous"]
+__all__ = ["evaluate_rotation", "evaluate_continuous", "evaluate_consecutive", "evaluate_reorientation"]
 
 
 def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 900,
@@ -128,4 +128,47 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
         rotation_durations_s=[float(d) for d in durations],
         rotation_completed_at_s=[float(t) for t in times],
         target_rotations=rotations,
+    )
+
+
+def evaluate_reorientation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 100,
+                           until_successes: int | None = None) -> dict:
+    """Policy-only goal-reaching episodes of the reorientation task (a fresh goal heading each episode).
+
+    Per episode: success (within tolerance for the hold time, no drop), the final |heading error| and
+    the reaching speed, |initial heading error| over the time to success. Returns success_rate,
+    heading_error_deg (mean final |error| over all episodes), reaching_speed_deg_s and its std (over
+    successes), eval_drops, eval_return, eval_steps, trials, successes. ``until_successes`` as in
+    :func:`evaluate_rotation`.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if until_successes is not None and not 1 <= until_successes <= episodes:
+        raise ValueError(f"until_successes must lie in [1, episodes={episodes}], got {until_successes}")
+    successes, errors, speeds, drops, returns, steps = 0, [], [], 0, [], []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            if until_successes is not None and successes >= until_successes:
+                break
+            td = env.rollout(max_steps, policy, break_when_any_done=True)
+            nxt = td["next"]
+            n = td.shape[-1]
+            success, dropped = bool(nxt["success"][-1]), bool(nxt["dropped"][-1])
+            successes += success
+            drops += dropped
+            errors.append(float(np.degrees(abs(float(nxt["heading_error"][-1])))))
+            if success:
+                speeds.append(float(np.degrees(abs(float(td["heading_error"][0])))) / (n / 10.0))
+            returns.append(float(nxt["reward"].sum()))
+            steps.append(n)
+    return dict(
+        success_rate=successes / len(returns),
+        heading_error_deg=float(np.mean(errors)),
+        reaching_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0,
+        reaching_speed_std_deg_s=float(np.std(speeds)) if speeds else 0.0,
+        eval_drops=drops,
+        eval_return=float(np.mean(returns)),
+        eval_steps=int(np.sum(steps)),
+        trials=len(returns),
+        successes=successes,
     )

@@ -11,6 +11,7 @@ env:
 collect:
   num_trajectories: 20        # successful full rotations to keep (paper: 20)
   max_attempts: 40            # give up after this many attempts (failures are counted, not kept)
+  max_minutes: null           # or stop after this much simulated MPC interaction (reorientation: 7)
   capacity: 100000            # storage rows of the offline buffer
 
 mpc:                          # CEM over gait primitives on the 5 ms nominal twin (torchrl_mpc.modules.MPCPolicy)

@@ -5,6 +5,7 @@ defaults:
 
 run_dir: runs/rotation
 seed: 0
+run_name: ${ablation.name}_seed${seed}  # which online run (folder under online/)
 
 env:
   task: rotation

@@ -2,6 +2,9 @@
 run_dir: runs/rotation        # reads <run_dir>/mpc_data, writes <run_dir>/pretrain
 seed: 0
 
+env:
+  task: rotation              # rotation | reorientation (sets the observation size: 60 | 61)
+
 network:
   num_cells: [256, 256]       # hidden layers of actor and of each critic (tanh + LayerNorm)
   ensemble_size: 10           # critics in the ensemble

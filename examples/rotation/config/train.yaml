@@ -5,7 +5,9 @@ defaults:
 
 run_dir: runs/rotation        # reads mpc_data/ and pretrain/, writes online/<ablation>_seed<seed>/
 seed: 0
+run_name: ${ablation.name}_seed${seed}  # the run's folder under online/
 resume: true                  # continue from the run's checkpoint when there is one
+init_checkpoint: null         # start from this learner (another run's checkpoint) instead of scratch/pretraining
 
 env:
   task: rotation
@@ -67,5 +69,5 @@ logger:
 
 hydra:
   run:
-    dir: ${run_dir}/hydra/train_${ablation.name}_seed${seed}
+    dir: ${run_dir}/hydra/train_${run_name}
   output_subdir: null
