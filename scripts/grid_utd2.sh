@@ -1,14 +1,25 @@
 #!/usr/bin/env bash
 # The ablation grid of issue 6 at UTD 2 (this 2-core machine cannot run UTD 8 for every 45-minute window):
-# two runs at a time, one torch thread each. Resumable: rerun the same line after a stop.
+# each ablation:seed runs in the background with one torch thread. Seeds other than 0 pretrain their own
+# learner first (BC + Soft-SARSA on the same MPC data, in <run_dir>/pretrain_seed<k>/). Resumable: rerun
+# the same line after a stop.
 #   bash scripts/grid_utd2.sh full:0 no_pretrain:0
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN_DIR=${RUN_DIR:-runs/grid_utd2}
+PY=".venv/bin/python"
 for spec in "$@"; do
   ablation=${spec%%:*}; seed=${spec##*:}
-  OMP_NUM_THREADS=1 MUJOCO_GL=egl nohup .venv/bin/python examples/rotation/train_online.py \
-    run_dir="$PWD/$RUN_DIR" ablation="$ablation" seed="$seed" online.utd=2 online.actor_every=2 \
-    > "$RUN_DIR/train_${ablation}_seed${seed}.log" 2>&1 &
-  echo "started $ablation seed $seed (pid $!)"
+  pretrain_dir=pretrain; [ "$seed" = 0 ] || pretrain_dir=pretrain_seed$seed
+  log="$RUN_DIR/train_${ablation}_seed${seed}.log"
+  (
+    if [ "$seed" != 0 ] && grep -q "pretrain: true" "examples/rotation/config/ablation/$ablation.yaml"; then
+      # One pretraining per seed, even when two of its ablations start together (the second waits).
+      flock "$RUN_DIR/.$pretrain_dir.lock" bash -c "[ -f '$RUN_DIR/$pretrain_dir/learner.pt' ] || OMP_NUM_THREADS=1 \
+        $PY examples/rotation/pretrain.py run_dir='$PWD/$RUN_DIR' seed=$seed pretrain_dir=$pretrain_dir"
+    fi
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl $PY examples/rotation/train_online.py \
+      run_dir="$PWD/$RUN_DIR" ablation="$ablation" seed="$seed" pretrain_dir="$pretrain_dir" online.utd=2 online.actor_every=2
+  ) > "$log" 2>&1 &
+  echo "started $ablation seed $seed (pid $!, log $log)"
 done

@@ -6,7 +6,8 @@ the constant 0.3. Soft-SARSA then fits the 10 critics to r + gamma (1 - d) [min 
 critics at (s', a'_demo) - alpha_eff log pi_BC(a'_demo|s')] with the BC actor frozen. The critics,
 targets and temperature live in the online SAC loss, so the online stage starts from them as is.
 
-Writes ``<run_dir>/pretrain/learner.pt`` (actor, SAC loss state) and ``metrics.csv``.
+Writes ``<run_dir>/<pretrain_dir>/learner.pt`` (actor, SAC loss state; ``pretrain_dir`` is ``pretrain``
+by default, e.g. ``pretrain_seed1`` for another seed's pretraining on the same MPC data) and the logs.
 
     python examples/rotation/pretrain.py pretrain.bc_steps=12000 pretrain.sarsa_steps=50000
 """
@@ -31,7 +32,7 @@ def pretrain(cfg: DictConfig) -> dict:
     for name in ("bc_steps", "sarsa_steps"):
         if p[name] < 0:
             raise ValueError(f"pretrain.{name} must be >= 0, got {p[name]}")
-    out = Path(cfg.run_dir) / "pretrain"
+    out = Path(cfg.run_dir) / cfg.pretrain_dir
     mpc_data = load_mpc_buffer(cfg.run_dir)
     torch.manual_seed(cfg.seed)
     actor, sac_loss = make_learner(cfg)

@@ -84,8 +84,9 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
             raise ValueError("init_checkpoint and ablation.pretrain both choose the starting learner: use one of them")
         if not Path(cfg.init_checkpoint).exists():
             raise FileNotFoundError(f"init_checkpoint {cfg.init_checkpoint} does not exist")
-    elif a.pretrain and not (run_dir / "pretrain" / "learner.pt").exists():
-        raise FileNotFoundError(f"ablation {a.name!r} starts from {run_dir / 'pretrain' / 'learner.pt'}: run pretrain.py first")
+    elif a.pretrain and not (run_dir / cfg.pretrain_dir / "learner.pt").exists():
+        raise FileNotFoundError(f"ablation {a.name!r} starts from {run_dir / cfg.pretrain_dir / 'learner.pt'}: "
+                                f"run pretrain.py pretrain_dir={cfg.pretrain_dir} first")
 
 
 RESUME_KEYS = ("network", "sac", "ablation", "online", "schedule")
@@ -125,8 +126,11 @@ def train(cfg: DictConfig) -> dict:
 
     # -- model -----------------------------------------------------------------------------------
     actor, sac_loss = make_learner(cfg)
-    start_from = Path(cfg.init_checkpoint) if cfg.init_checkpoint else (run_dir / "pretrain" / "learner.pt"
-                                                                          if a.pretrain else None)
+    start_from = None
+    if cfg.init_checkpoint:
+        start_from = Path(cfg.init_checkpoint)
+    elif a.pretrain:
+        start_from = run_dir / cfg.pretrain_dir / "learner.pt"
     if start_from is not None and not resuming:
         # P starts from the pretrained learner; init_checkpoint from another run's (adaptation to a new object).
         compatible(torch.load(start_from, weights_only=True)["config"], cfg)

@@ -1,6 +1,7 @@
 # Stage 2: pretrain the actor by behaviour cloning and the critics by Soft-SARSA on the MPC data.
-run_dir: runs/rotation        # reads <run_dir>/mpc_data, writes <run_dir>/pretrain
+run_dir: runs/rotation        # reads <run_dir>/mpc_data, writes <run_dir>/<pretrain_dir>
 seed: 0
+pretrain_dir: pretrain        # e.g. pretrain_seed1: another seed's pretraining on the same MPC data
 
 env:
   task: rotation              # rotation | reorientation (sets the observation size: 60 | 61)
@@ -34,5 +35,5 @@ logger:
 
 hydra:
   run:
-    dir: ${run_dir}/hydra/pretrain
+    dir: ${run_dir}/hydra/${pretrain_dir}
   output_subdir: null

@@ -7,6 +7,7 @@ run_dir: runs/rotation        # reads mpc_data/ and pretrain/, writes online/<ab
 seed: 0
 run_name: ${ablation.name}_seed${seed}  # the run's folder under online/
 resume: true                  # continue from the run's checkpoint when there is one
+pretrain_dir: pretrain        # where P's learner is (<run_dir>/<pretrain_dir>/learner.pt)
 init_checkpoint: null         # start from this learner (another run's checkpoint) instead of scratch/pretraining
 
 env:
