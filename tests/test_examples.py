@@ -136,28 +136,58 @@ def tiny_overrides(**extra):
     return [f"{stage}:{o}" for stage in scales for o in scales[stage] + extra.get(stage, [])]
 
 
-def test_reorientation_pipeline_runs_every_stage(tmp_path):
-    run("../reorientation/run_reorientation.py", "--run-dir", str(tmp_path), *tiny_overrides(
+@pytest.fixture(scope="module")
+def tiny_reorientation(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("reorientation")
+    run("../reorientation/run_reorientation.py", "--run-dir", str(run_dir), *tiny_overrides(
         collect=["collect.max_minutes=null"], evaluate=["evaluate.until_successes=null", "evaluate.mpc_episodes=0"]))
-    online = tmp_path / "online" / "full_seed0"
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def tiny_adaptation(tiny_run, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("adaptation")
+    source = tiny_run / "online" / "full_seed0" / "checkpoint.pt"
+    run("../adaptation/run_adaptation.py", "--run-dir", str(run_dir), "--source", str(source), "--objects", "hex35",
+        *[f"train:{o}" for o in TINY_TRAIN], "train:online.total_steps=20",
+        *[f"evaluate:{o}" for o in ("evaluate.episodes=1", "evaluate.until_successes=1", "env.max_steps=10",
+                                    "network.num_cells=[32,32]", "evaluate.consecutive_max_steps=10")])
+    return run_dir, source
+
+
+def test_reorientation_pipeline_runs_every_stage(tiny_reorientation):
+    online = tiny_reorientation / "online" / "full_seed0"
     header = (online / "evaluations.csv").read_text().splitlines()[0].split(",")
     assert "heading_error_deg" in header and "rotation_speed_deg_s" not in header
     final = json.loads((online / "final.json").read_text())["policy"]
     assert final["trials"] == 1 and 0.0 <= final["heading_error_deg"] <= 180.0
-    learner = torch.load(tmp_path / "pretrain" / "learner.pt", weights_only=True)
+    learner = torch.load(tiny_reorientation / "pretrain" / "learner.pt", weights_only=True)
     first_layer = next(v for k, v in learner["actor"].items() if k.endswith("weight"))
     assert first_layer.shape[-1] == 61  # the goal is in the observation
 
 
-def test_adaptation_starts_from_the_source_learner_without_offline_data(tiny_run, tmp_path):
-    source = tiny_run / "online" / "full_seed0" / "checkpoint.pt"
-    run("../adaptation/run_adaptation.py", "--run-dir", str(tmp_path), "--source", str(source), "--objects", "hex35",
-        *[f"train:{o}" for o in TINY_TRAIN], "train:online.total_steps=20",
-        *[f"evaluate:{o}" for o in ("evaluate.episodes=1", "evaluate.until_successes=1", "env.max_steps=10",
-                                    "network.num_cells=[32,32]", "evaluate.consecutive_max_steps=10")])
-    out = tmp_path / "online" / "adapt_hex35_seed0"
+def test_adaptation_starts_from_the_source_learner_without_offline_data(tiny_adaptation):
+    run_dir, source = tiny_adaptation
+    out = run_dir / "online" / "adapt_hex35_seed0"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["obj"] == "hex35" and summary["ablation"]["replay"] is False and summary["ablation"]["pretrain"] is False
-    assert summary["init_checkpoint"] == str(source) and not (tmp_path / "mpc_data").exists()
+    assert summary["init_checkpoint"] == str(source) and not (run_dir / "mpc_data").exists()
     assert {"transfer.json", "final.json", "evaluations.csv"} <= {p.name for p in out.iterdir()}
     assert json.loads((out / "final.json").read_text())["consecutive"]["target_rotations"] == 100
+
+
+def test_results_doc_reports_adaptation_and_reorientation(tiny_run, tiny_adaptation, tiny_reorientation, tmp_path):
+    config = tmp_path / "results.yaml"
+    config.write_text(json.dumps(dict(
+        experiments=dict(tiny=dict(run_dir=str(tiny_run), title="Tiny", commands=[])),
+        adaptation=dict(run_dir=str(tiny_adaptation[0]), command="adapt tiny"),
+        reorientation=dict(run_dir=str(tiny_reorientation), command="reorient tiny"),
+    )))
+    run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
+    doc = (tmp_path / "docs" / "results.md").read_text()
+    assert "## Geometry adaptation" in doc and "| hex35 |" in doc and "51.0 -> 74.1" in doc
+    assert "## Goal-conditioned reorientation" in doc and "| paper | 100/103 | 0.971 |" in doc
+    assert (tmp_path / "docs" / "results" / "reorientation" / "full_seed0" / "final.json").exists()
+    for png in ("curves_adaptation.png", "curves_reorientation.png"):
+        assert (tmp_path / "docs" / "results" / png).stat().st_size > 0
+

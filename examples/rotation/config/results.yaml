@@ -30,3 +30,9 @@ extended:                     # the extended evaluation after 20 online minutes 
 ppo:
   run_dir: runs/ppo
   command: python examples/ppo_baseline/train_ppo.py run_dir=runs/ppo
+adaptation:                   # issue 7: hex35 and cylinder55 from the full-method policy, guidance only
+  run_dir: runs/adaptation
+  command: python examples/adaptation/run_adaptation.py
+reorientation:                # issue 7: goal-conditioned reorientation, full method
+  run_dir: runs/reorientation
+  command: python examples/reorientation/run_reorientation.py

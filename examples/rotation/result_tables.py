@@ -1,0 +1,216 @@
+"""The markdown tables of docs/results.md, each from logged result files, with the paper's figures beside ours."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+# The paper's figures (issue 6): first 5/5 evaluation (online minutes) and drops; speeds over 20 rotations.
+PAPER = {
+    "full": dict(first_5of5_min=7.4, drops=3.0),
+    "no_pretrain": dict(first_5of5_min=15.5, drops=17.3),
+    "guidance_only": dict(first_5of5_min=18.0, drops=35.0),
+    "no_guidance": dict(first_5of5_min=25.8, drops=18.0),
+    "replay_only": dict(first_5of5_min=None, drops=98.0),
+    "rl_only": dict(first_5of5_min=None, drops=181.0),
+}
+PAPER_ORDER = list(PAPER)  # fastest to slowest in the paper
+PAPER_EXTENDED = dict(policy=dict(speed=55.3, trials="20/20"), mpc=dict(speed=9.9, trials="20/20"),
+                      ppo=dict(speed=31.5, trials="20/28"), consecutive=dict(rotations=1000, drops=0, speed=55.2))
+
+
+def read_rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def run_figures(run: Path) -> dict:
+    rows = read_rows(run / "evaluations.csv")
+    first = next((r for r in rows if r["success_rate"] >= 1.0), None)
+    return dict(
+        online_minutes=rows[-1]["online_minutes"],
+        first_5of5_min=None if first is None else first["online_minutes"],
+        drops_at_first_5of5=None if first is None else first["drops"],
+        drops_total=rows[-1]["drops"],
+        last_success_rate=rows[-1]["success_rate"],
+        last_speed=rows[-1]["rotation_speed_deg_s"],
+        wall_s=rows[-1]["wall_s"],
+        final=read_json(run / "final.json") or {},
+    )
+
+
+def fmt(x, digits=1):
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def dataset_lines(d: dict) -> list[str]:
+    return ["## MPC dataset", "",
+            f"{d['trajectories']} trajectories kept of {d['attempts']} attempts, {d['drops']} drops, "
+            f"{d['transitions']} transitions, {d['online_minutes']:.2f} simulated minutes of MPC interaction "
+            f"(paper: 20 episodes, about 12 min), mean speed {d['speed_deg_s']:.1f} deg/s, plan time p50/p95 "
+            f"{d['plan_ms_p50']:.0f}/{d['plan_ms_p95']:.0f} ms.", ""]
+
+
+def ablation_lines(figures: dict[str, dict]) -> list[str]:
+    """Mean over seeds per ablation, the paper beside it, and the ordering by time to the first 5/5."""
+    by_ablation: dict[str, list[dict]] = {}
+    for run_name, f in figures.items():
+        by_ablation.setdefault(run_name.rsplit("_seed", 1)[0], []).append(f)
+    lines = ["| ablation | seeds | online minutes | first 5/5 (min), mean of seeds reaching it | reached | paper | "
+             "drops until then (mean) | drops in the window (mean, per seed) | paper drops |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
+    def mean(xs):
+        xs = [x for x in xs if x is not None]
+        return sum(xs) / len(xs) if xs else None
+
+    order = []
+    for ablation in [a for a in PAPER_ORDER if a in by_ablation] + sorted(set(by_ablation) - set(PAPER)):
+        fs = by_ablation[ablation]
+        first = [f["first_5of5_min"] for f in fs]
+        reached = sum(x is not None for x in first)
+        paper = PAPER.get(ablation, {})
+        per_seed = ", ".join(f"{f['drops_total']:.0f}" for f in fs)
+        lines.append(
+            f"| {ablation} | {len(fs)} | {min(f['online_minutes'] for f in fs):.1f} | {fmt(mean(first))} | "
+            f"{reached}/{len(fs)} | {fmt(paper.get('first_5of5_min'))} | {fmt(mean([f['drops_at_first_5of5'] for f in fs]))} | "
+            f"{fmt(mean([f['drops_total'] for f in fs]))} ({per_seed}) | {fmt(paper.get('drops'))} |")
+        # Rank: reached 5/5 first (by mean time), then the rest by drops in the window.
+        key = (0, mean(first)) if reached == len(fs) else (1, mean([f["drops_total"] for f in fs]))
+        order.append((key, ablation))
+    ours = [a for _, a in sorted(order)]
+    paper_order = [a for a in PAPER_ORDER if a in by_ablation]
+    lines += ["", f"Ordering (all seeds at 5/5 first, by mean time; then by mean drops): ours {' < '.join(ours)}; "
+                  f"paper {' < '.join(paper_order)}; {'same' if ours == paper_order else 'different'}.", ""]
+    return lines
+
+
+def extended_lines(ext: dict, ppo: dict | None, run_label: str) -> list[str]:
+    lines = ["## Extended evaluation (learned policy after 20 online minutes)", "",
+             f"Policy: the snapshot of `{run_label}` at 20 online minutes ({ext.get('checkpoint', '?')}). Episodes run until "
+             "20 succeed (at most 40 trials), deterministic actions, plants seeded apart from training.", "",
+             "| controller | where | successes / trials | speed (deg/s) | drops | paper |", "|---|---|---|---|---|---|"]
+
+    def row(label, where, r, paper):
+        lines.append(f"| {label} | {where} | {r['successes']}/{r['trials']} | {r['rotation_speed_deg_s']:.1f} | "
+                     f"{r['eval_drops']} | {paper['trials']} at {paper['speed']} deg/s |")
+
+    row("learned policy (SAC + MPC scaffolding)", "plant", ext["policy"], PAPER_EXTENDED["policy"])
+    if "mpc" in ext:
+        row("MPC (direct)", "plant", ext["mpc"], PAPER_EXTENDED["mpc"])
+    if ppo:
+        t = ppo["training"]
+        row(f"PPO sim-to-real ({t['frames'] / 1e6:.2f}M sim steps)", "simulation", ppo["sim"], PAPER_EXTENDED["ppo"])
+        row(f"PPO sim-to-real ({t['frames'] / 1e6:.2f}M sim steps)", "plant", ppo["plant"], PAPER_EXTENDED["ppo"])
+    if "mpc" in ext and ext["mpc"]["rotation_speed_deg_s"] > 0:
+        ratio = ext["policy"]["rotation_speed_deg_s"] / ext["mpc"]["rotation_speed_deg_s"]
+        lines += ["", f"Speed ratio policy / MPC: {ratio:.2f}x (paper {55.3 / 9.9:.1f}x; target >= 5x). Decision time: "
+                      f"policy {ext['policy_decision_ms']:.2f} ms, MPC {fmt(ext.get('mpc_decision_ms'))} ms."]
+    if ppo:
+        s = ppo["settings"]
+        lines += ["", f"PPO budget: {ppo['training']['frames']:,} simulator steps ({s['num_envs']} envs x {s['rollout_steps']} "
+                      f"steps per update, {ppo['training']['wall_s'] / 60:.0f} min of wall time) against the paper's 15M with "
+                      "192 envs; settings otherwise the paper's SB3 table (config/ppo.yaml in examples/ppo_baseline). "
+                      "Training curve: ![ppo](results/ppo_training.png)"]
+    c = ext.get("consecutive")
+    if c:
+        p = PAPER_EXTENDED["consecutive"]
+        lines += ["", "## Consecutive rotations", "",
+                  "| rotations | drops (each a reset) | mean speed (deg/s) | simulated time (min) | wall (min) | paper |",
+                  "|---|---|---|---|---|---|",
+                  f"| {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c['speed_deg_s']:.1f} | "
+                  f"{c['steps'] / 600:.1f} | {c['wall_s'] / 60:.1f} | {p['rotations']} with {p['drops']} drops at {p['speed']} deg/s |",
+                  "", "![consecutive](results/consecutive.png)"]
+    return lines + [""]
+
+
+
+
+def experiment_lines(exp: dict, figures: dict[str, dict]) -> list[str]:
+    """One rotation experiment: a row per run, the per-ablation summary, the final evaluations."""
+    lines = [f"## {exp['title']}", "", *([exp["note"], ""] if exp.get("note") else []),
+             "| run | online minutes | first 5/5 eval (min) | paper | drops until then | total drops | paper drops | "
+             "last eval success | last eval speed (deg/s) | wall (h) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for run_name, f in figures.items():
+        paper = PAPER.get(run_name.rsplit("_seed", 1)[0], {})
+        lines.append(
+            f"| {run_name} | {f['online_minutes']:.1f} | {fmt(f['first_5of5_min'])} | {fmt(paper.get('first_5of5_min'))} | "
+            f"{fmt(f['drops_at_first_5of5'], 0)} | {f['drops_total']:.0f} | {fmt(paper.get('drops'))} | "
+            f"{f['last_success_rate']:.2f} | {f['last_speed']:.1f} | {f['wall_s'] / 3600:.2f} |")
+    lines += ["", "Paper windows are 45 online minutes; a run still in progress shows the minutes it has reached.", ""]
+    if len({r.rsplit("_seed", 1)[0] for r in figures}) > 1:
+        lines += ablation_lines(figures)
+    finals = {n: f["final"] for n, f in figures.items() if f["final"].get("policy")}
+    if finals:
+        lines += ["Final evaluation of the last checkpoint (fresh plant episodes):", "",
+                  "| run | policy success | policy speed (deg/s) | MPC success | MPC speed (deg/s) | paper: policy / MPC speed |",
+                  "|---|---|---|---|---|---|"]
+        for n, fin in finals.items():
+            p, m = fin["policy"], fin.get("mpc") or {}
+            lines.append(f"| {n} | {p['success_rate']:.2f} | {p['rotation_speed_deg_s']:.1f} | "
+                         f"{fmt(m.get('success_rate'), 2)} | {fmt(m.get('rotation_speed_deg_s'))} | "
+                         f"{PAPER_EXTENDED['policy']['speed']} / {PAPER_EXTENDED['mpc']['speed']} |")
+        lines.append("")
+    return lines
+
+
+# The paper's adaptation figures (issue 7): speed over 20 rotations before -> after, drops while adapting.
+PAPER_ADAPTATION = {"hex35": dict(before=51.0, after=74.1, drops=3), "cylinder55": dict(before=45.5, after=83.6, drops=8)}
+PAPER_REORIENTATION = dict(trials=103, success_rate=0.971, speed=20.5, speed_std=8.2, drops=0, training_drops=20)
+
+
+def _trials(r: dict | None) -> str:
+    return "-" if not r else f"{r['successes']}/{r['trials']} at {r['rotation_speed_deg_s']:.1f} deg/s"
+
+
+def adaptation_lines(root: Path, runs: list[Path]) -> list[str]:
+    lines = ["## Geometry adaptation (MPC guidance only, no offline data)", "",
+             "The full-method policy trained on the 45 mm prism, adapted per object; the MPC plans on a twin with the new "
+             "geometry. Speeds over episodes until 20 successes (at most 40 trials).", "",
+             "| object | transferred policy | adaptation: minutes, training drops, first 5/5 (min) | after adaptation | "
+             "100 consecutive: rotations, drops | paper: speed before -> after, drops |", "|---|---|---|---|---|---|"]
+    for run in runs:
+        obj = run.name.removeprefix("adapt_").rsplit("_seed", 1)[0]
+        f = run_figures(run)
+        before = (read_json(run / "transfer.json") or {}).get("policy")
+        after, consecutive = f["final"].get("policy"), f["final"].get("consecutive")
+        long_test = "-" if not consecutive else f"{consecutive['rotations']}, {consecutive['drops']}"
+        paper = PAPER_ADAPTATION.get(obj, {})
+        lines.append(
+            f"| {obj} | {_trials(before)} | {f['online_minutes']:.1f}, {f['drops_total']:.0f}, {fmt(f['first_5of5_min'])} | "
+            f"{_trials(after)} | {long_test} | "
+            f"{fmt(paper.get('before'))} -> {fmt(paper.get('after'))}, {paper.get('drops', '-')} (all 20/20, 100/100) |")
+    return lines + [""]
+
+
+def reorientation_lines(root: Path, runs: list[Path]) -> list[str]:
+    lines = ["## Goal-conditioned reorientation (full method)", ""]
+    dataset = read_json(root / "summary.json")
+    if dataset:
+        lines += [f"MPC data: {dataset['trajectories']} successful episodes kept of {dataset['attempts']} attempts, "
+                  f"{dataset['online_minutes']:.2f} simulated minutes of MPC interaction (paper: about 7), "
+                  f"{dataset['drops']} drops.", ""]
+    p = PAPER_REORIENTATION
+    for run in runs:
+        rows = read_rows(run / "evaluations.csv")
+        picked = [r for r in rows if round(r["online_minutes"]) % 5 == 0 or r is rows[-1]]
+        lines += [f"`{run.name}`: mean final heading error at every 5th evaluation (5 episodes each; all of them are in "
+                  f"the curve below); training drops {rows[-1]['drops']:.0f} in {rows[-1]['online_minutes']:.1f} online "
+                  f"minutes (paper: {p['training_drops']} in 45).", "",
+                  "| online minutes | success rate | mean final heading error (deg) | training drops |", "|---|---|---|---|"]
+        lines += [f"| {r['online_minutes']:.1f} | {r['success_rate']:.2f} | {r['heading_error_deg']:.1f} | {r['drops']:.0f} |"
+                  for r in picked]
+        final = (read_json(run / "final.json") or {}).get("policy")
+        if final:
+            lines += ["", "| final evaluation | successes / trials | success rate | reaching speed (deg/s) | drops |",
+                      "|---|---|---|---|---|",
+                      f"| ours | {final['successes']}/{final['trials']} | {final['success_rate']:.3f} | "
+                      f"{final['reaching_speed_deg_s']:.1f} +- {final['reaching_speed_std_deg_s']:.1f} | {final['eval_drops']} |",
+                      f"| paper | 100/{p['trials']} | {p['success_rate']} | {p['speed']} +- {p['speed_std']} | {p['drops']} |"]
+        lines.append("")
+    return lines
