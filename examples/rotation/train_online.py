@@ -169,7 +169,8 @@ def train(cfg: DictConfig) -> dict:
     learner_state = dict(actor=actor, sac_loss=sac_loss, actor_warmup=actor_warmup,
                          **{f"optim_{k}": v for k, v in optimizers.items()},
                          **({"schedule": policy} if a.guidance else {}))
-    counters = dict(online_steps=0, updates=0, actor_updates=0, drops=0, episodes=0, mpc_steps=0, wall_s=0.0, next_eval=0,
+    counters = dict(online_steps=0, updates=0, actor_updates=0, drops=0, mpc_drops=0, episodes=0, mpc_steps=0, wall_s=0.0,
+                    next_eval=0,
                     next_checkpoint=cfg.checkpoint_every_steps)
     if resuming:
         compatible(torch.load(ckpt_path, weights_only=True)["config"], cfg, keys=RESUME_KEYS)
@@ -195,6 +196,7 @@ def train(cfg: DictConfig) -> dict:
         metrics.pop("speeds_deg_s", None)  # per-episode list: the table keeps scalars
         row = dict(online_steps=counters["online_steps"], online_minutes=counters["online_steps"] / 600.0,
                    wall_s=counters["wall_s"], updates=counters["updates"], drops=counters["drops"],
+                   mpc_drops=counters["mpc_drops"],
                    mpc_fraction=policy.mpc_fraction if a.guidance else 0.0,
                    mpc_steps=counters["mpc_steps"], **metrics, **last_losses)
         table.append(row)
@@ -249,7 +251,9 @@ def train(cfg: DictConfig) -> dict:
             add_next_action(batch)
             replay.extend(select_transitions(batch).reshape(-1))
             counters["online_steps"] += steps
-            counters["drops"] += int(batch["next", "dropped"].sum())
+            dropped = batch["next", "dropped"].reshape(batch.shape)
+            counters["drops"] += int(dropped.sum())
+            counters["mpc_drops"] += int((dropped & (batch[CONTROLLER_KEY] != POLICY)).sum())  # in MPC chunks
             counters["mpc_steps"] += int((batch[CONTROLLER_KEY] != POLICY).sum())
             bar.update(steps)
 
