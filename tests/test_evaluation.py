@@ -75,6 +75,16 @@ def test_consecutive_rotations_go_on_after_a_drop_and_count_it():
     assert metrics["speed_deg_s"] == pytest.approx(360.0)
 
 
+def test_a_stalled_run_is_reset_and_counted():
+    # Rotations at steps 10 and 20, then the object is held still: after 15 steps without a rotation
+    # the run stops as a stall and a fresh one starts.
+    angles = [min(k, 20) * (2 * math.pi / 10 + 1e-4) for k in range(400)]
+    env = make_env("rotation", hand=ScriptedHand([(REST_POS, rolled(a)) for a in angles]), continuous=True)
+    metrics = evaluate_consecutive(env, HOLD, rotations=3, max_steps=1000, stall_steps=15)
+    assert (metrics["rotations"], metrics["stalls"], metrics["drops"], metrics["runs"]) == (3, 1, 0, 2)
+    assert metrics["steps"] == 35 + 10
+
+
 def test_consecutive_rotations_stop_when_a_run_neither_rotates_nor_drops():
     env = scripted_env(0.0, continuous=True, max_episode_steps=30)
     metrics = evaluate_consecutive(env, HOLD, rotations=5, max_steps=1000)

@@ -72,7 +72,8 @@ def evaluate(cfg: DictConfig) -> dict:
                             continuous=True, max_episode_steps=e.consecutive_max_steps)
         start = time.perf_counter()
         result["consecutive"] = evaluate_consecutive(long_env, actor, rotations=e.consecutive_rotations,
-                                                     max_steps=e.consecutive_max_steps)
+                                                     max_steps=e.consecutive_max_steps,
+                                                     stall_steps=e.consecutive_stall_steps)
         result["consecutive"]["wall_s"] = time.perf_counter() - start
     if e.mpc_episodes:
         mpc = make_mpc(cfg)

@@ -121,9 +121,10 @@ def extended_lines(ext: dict, ppo: dict | None, run_label: str) -> list[str]:
     if c:
         p = PAPER_EXTENDED["consecutive"]
         lines += ["", "## Consecutive rotations", "",
-                  "| rotations | drops (each a reset) | mean speed (deg/s) | simulated time (min) | wall (min) | paper |",
-                  "|---|---|---|---|---|---|",
-                  f"| {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c['speed_deg_s']:.1f} | "
+                  "| rotations | drops (each a reset) | stalls (60 s without a rotation; reset) | mean speed (deg/s) | "
+                  "simulated time (min) | wall (min) | paper |",
+                  "|---|---|---|---|---|---|---|",
+                  f"| {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c.get('stalls', '-')} | {c['speed_deg_s']:.1f} | "
                   f"{c['steps'] / 600:.1f} | {c['wall_s'] / 60:.1f} | {p['rotations']} with {p['drops']} drops at {p['speed']} deg/s |",
                   "", "![consecutive](results/consecutive.png)"]
     return lines + [""]

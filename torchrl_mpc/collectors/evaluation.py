@@ -56,15 +56,18 @@ def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int
     )
 
 
-def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int) -> dict:
+def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
+                        stall_steps: int | None = None) -> dict:
     """One long policy-only run (the env must be built with ``continuous=True``).
 
-    Runs until ``rotations`` full rotations, a drop, or ``max_steps``; returns the rotations done,
-    whether it dropped, the mean speed and the duration of each rotation (s, for speed-over-time plots).
+    Runs until ``rotations`` full rotations, a drop, ``max_steps``, or (with ``stall_steps``) that many
+    steps without completing a rotation: the object is held but no longer turned, where an operator
+    would step in. Returns the rotations done, whether it dropped or stalled, the mean speed and the
+    duration of each rotation (s, for speed-over-time plots).
     """
-    if rotations < 1 or max_steps < 1:
-        raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
-    completed_at, steps, dropped, done = [], 0, False, 0
+    if rotations < 1 or max_steps < 1 or (stall_steps is not None and stall_steps < 1):
+        raise ValueError(f"need rotations, max_steps and stall_steps >= 1, got {rotations}, {max_steps}, {stall_steps}")
+    completed_at, steps, dropped, stalled, done = [], 0, False, False, 0
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         while steps < max_steps and len(completed_at) < rotations:
@@ -77,11 +80,15 @@ def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int)
             if bool(nxt["done"].any()):
                 dropped = bool(nxt["dropped"])
                 break
+            if stall_steps is not None and steps - (completed_at[-1] if completed_at else 0) >= stall_steps:
+                stalled = True
+                break
             td = step_mdp(td)
     durations = np.diff(np.concatenate([[0], completed_at])) / 10.0
     return dict(
         rotations=len(completed_at),
         dropped=dropped,
+        stalled=stalled,
         steps=steps,
         speed_deg_s=360.0 * len(completed_at) / (completed_at[-1] / 10.0) if completed_at else 0.0,
         rotation_durations_s=durations.tolist(),
@@ -89,13 +96,15 @@ def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int)
     )
 
 
-def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int) -> dict:
+def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int, stall_steps: int = 600) -> dict:
     """Rotate ``rotations`` times in a row, as on a rig: a drop costs a reset, is counted, and the count goes on.
 
     Chains :func:`evaluate_continuous` runs (the env must be built with ``continuous=True`` and a
     horizon long enough for the whole test) until ``rotations`` rotations in total or ``max_steps``
-    steps. Returns the total rotations, the drops, the number of runs (1 + drops + truncations), the
-    mean speed, and every rotation's duration and completion time (s, for speed-over-time plots).
+    steps. A run that goes ``stall_steps`` steps (60 s by default) without a rotation is stopped and
+    counted as a stall, then reset like a drop. Returns the total rotations, the drops, the stalls, the
+    number of runs, the mean speed, and every rotation's duration and completion time (s, for
+    speed-over-time plots).
 
     Examples:
         >>> import torch
@@ -109,19 +118,22 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
     """
     if rotations < 1 or max_steps < 1:
         raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
-    durations, drops, runs, steps = [], 0, 0, 0
+    durations, drops, stalls, runs, steps = [], 0, 0, 0, 0
     while len(durations) < rotations and steps < max_steps:
-        run = evaluate_continuous(env, policy, rotations=rotations - len(durations), max_steps=max_steps - steps)
+        run = evaluate_continuous(env, policy, rotations=rotations - len(durations), max_steps=max_steps - steps,
+                                  stall_steps=stall_steps)
         runs += 1
         steps += run["steps"]
         drops += run["dropped"]
+        stalls += run["stalled"]
         durations += run["rotation_durations_s"]
         if not run["dropped"] and run["rotations"] == 0:
-            break  # a whole run without a rotation or a drop: the policy is stuck, more runs would be the same
+            break  # a whole run without a rotation or a drop: the policy is stuck from the start
     times = np.cumsum(durations)
     return dict(
         rotations=len(durations),
         drops=drops,
+        stalls=stalls,
         runs=runs,
         steps=steps,
         speed_deg_s=360.0 * len(durations) / float(np.sum(durations)) if durations else 0.0,
