@@ -35,10 +35,10 @@ def test_psi_unwraps_across_pi():
     env = rotation_env(angles, continuous=True)
     env.reset()
     psis = []
-    for _ in range(40):
+    for _ in range(39):
         psis.append(float(env.step(HOLD)[4]["psi"]))
     np.testing.assert_allclose(np.diff(psis), math.radians(9.0), atol=1e-5)
-    assert psis[-1] == pytest.approx(2 * math.pi, abs=1e-4)
+    assert psis[-1] == pytest.approx(math.radians(351.0), abs=1e-4)
 
 
 def test_negative_direction_counts_the_other_way():
@@ -76,6 +76,20 @@ def test_continuous_mode_counts_rotations_and_keeps_running():
         assert not terminated and not truncated
         bonuses += reward > 100
     assert int(info["rotations"]) == 3 and bonuses == 3
+
+
+def test_continuous_mode_measures_psi_from_the_last_rotation():
+    # psi (observation entries 23, 24) restarts after each full rotation, the reward does not jump.
+    step = 2 * math.pi / 10 + 1e-3
+    env = rotation_env([step * k for k in range(25)], continuous=True)
+    env.reset()
+    outcomes = [env.step(HOLD) for _ in range(24)]
+    psi = np.array([o[0][23] for o in outcomes])
+    assert psi.max() < 2 * math.pi and psi.min() >= 0.0
+    np.testing.assert_allclose(psi[9:11], [step * 10 - 2 * math.pi, step * 11 - 2 * math.pi], atol=1e-4)
+    rewards = np.array([o[1] for o in outcomes])
+    np.testing.assert_allclose(rewards[[9, 19]], 20 * step - 0.3 + 200, atol=1e-3)
+    np.testing.assert_allclose(np.delete(rewards, [9, 19]), 20 * step - 0.3, atol=1e-3)
 
 
 def test_drop_below_palm_terminates_with_penalty_and_is_counted():

@@ -7,7 +7,8 @@ Reward, per 10 Hz step (paper: lambda_psi = 20, lambda_tau = -0.3, bonus 200, dr
 ``psi`` is the unwrapped cumulative rotation about the primary axis since reset, positive in the
 desired direction, measured from the (noisy) motion-capture orientation as on the rig. Success is a
 full 2*pi: it terminates the episode, unless ``continuous=True``, where the episode runs on, every
-further full rotation earns the bonus again, and ``rotations`` counts them (long evaluations).
+further full rotation earns the bonus again, ``rotations`` counts them (long evaluations), and psi
+restarts from 0 after each one, as if a new episode had begun without a physical reset.
 The episode is truncated after ``max_episode_steps`` (900 = 90 s).
 """
 from __future__ import annotations
@@ -49,11 +50,16 @@ class RotationEnv(HandTaskEnv):
 
     def _task_reward(self) -> tuple[float, bool, bool]:
         reward = self.reward_scale * (self.psi - self.psi_prev) + self.time_penalty
-        completed = max(int(math.floor(self.psi / (2 * math.pi))), 0)
-        success = completed > self.rotations
-        self.rotations = max(self.rotations, completed)
+        success = self.psi >= 2 * math.pi
         if success:
             reward += self.success_bonus
+            self.rotations += 1
+            if self.continuous:
+                # The next rotation starts here, as a new episode would without a physical reset:
+                # psi (and psi_prev) are measured from this pose, so the observation stays in the
+                # range a policy trained on single-rotation episodes has seen.
+                self.psi -= 2 * math.pi
+                self.psi_prev -= 2 * math.pi
         return reward, success, success and not self.continuous
 
     def _task_info(self) -> dict:
