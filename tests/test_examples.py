@@ -90,24 +90,27 @@ def test_results_doc_is_generated_from_the_logged_runs(tiny_run, tmp_path):
 
 
 def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_run, tmp_path):
-    run("evaluate.py", f"run_dir={tiny_run}", "evaluate.checkpoint=snapshot_step20.pt", "evaluate.output=extended.json",
-        "evaluate.episodes=2", "evaluate.until_successes=1", "evaluate.mpc_episodes=1", "evaluate.consecutive_rotations=2",
-        "evaluate.consecutive_max_steps=15", "env.max_steps=10", "network.num_cells=[32,32]", "mpc.horizon=2",
-        "mpc.num_samples=4", "mpc.num_elites=2")
-    extended = json.loads((tiny_run / "online" / "full_seed0" / "extended.json").read_text())
-    assert extended["checkpoint"] == "snapshot_step20.pt" and extended["consecutive"]["steps"] <= 15
+    tiny = ["evaluate.checkpoint=snapshot_step20.pt", "env.max_steps=10", "network.num_cells=[32,32]"]
+    run("evaluate.py", f"run_dir={tiny_run}", *tiny, "evaluate.output=extended.json", "evaluate.episodes=2",
+        "evaluate.until_successes=1", "evaluate.mpc_episodes=1", "mpc.horizon=2", "mpc.num_samples=4", "mpc.num_elites=2")
+    run("evaluate.py", f"run_dir={tiny_run}", *tiny, "evaluate.output=consecutive.json", "evaluate.episodes=1",
+        "evaluate.consecutive_rotations=2", "evaluate.consecutive_max_steps=15")
+    online = tiny_run / "online" / "full_seed0"
+    assert json.loads((online / "extended.json").read_text())["checkpoint"] == "snapshot_step20.pt"
+    assert json.loads((online / "consecutive.json").read_text())["consecutive"]["steps"] <= 15
     run("../ppo_baseline/train_ppo.py", f"run_dir={tmp_path / 'ppo'}", "ppo.total_frames=16", *TINY_PPO)
     config = tmp_path / "results.yaml"
     config.write_text(json.dumps(dict(
         experiments=dict(tiny=dict(run_dir=str(tiny_run), title="Tiny", commands=["run tiny"])),
-        extended=dict(experiment="tiny", run="full_seed0", file="extended.json", command="evaluate tiny"),
+        extended=dict(experiment="tiny", run="full_seed0", file="extended.json", command="evaluate tiny",
+                      consecutive_file="consecutive.json", consecutive_command="long test tiny"),
         ppo=dict(run_dir=str(tmp_path / "ppo"), command="train ppo"),
     )))  # JSON is YAML
     run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
     doc = (tmp_path / "docs" / "results.md").read_text()
     assert "## Extended evaluation" in doc and "| PPO sim-to-real (0.00M sim steps) | plant |" in doc
     assert "## Consecutive rotations" in doc and "20/28 at 31.5 deg/s" in doc
-    assert doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny")
+    assert doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny") < doc.index("long test tiny")
     for png in ("curves_tiny.png", "ppo_training.png", "consecutive.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 0
 

@@ -22,13 +22,14 @@ from pathlib import Path
 import yaml
 
 from plots import plot_consecutive, plot_ppo, plot_runs
-from result_tables import (adaptation_lines, dataset_lines, experiment_lines, extended_lines, read_json, read_rows,
+from result_tables import (adaptation_lines, consecutive_lines, dataset_lines, experiment_lines, extended_lines, read_json,
+                           read_rows,
                            reorientation_lines, run_figures)
 
 HERE = Path(__file__).parent
 ROOT = HERE.parents[1]
 
-RUN_FILES = ("evaluations.csv", "summary.json", "final.json", "extended.json", "transfer.json")
+RUN_FILES = ("evaluations.csv", "summary.json", "final.json", "extended.json", "consecutive.json", "transfer.json")
 PPO_FILES = ("training.csv", "final.json")
 
 
@@ -115,14 +116,19 @@ def main() -> None:
     if ppo and (docs / "ppo" / "training.csv").exists():
         plot_ppo(read_rows(docs / "ppo" / "training.csv"), docs / "ppo_training.png")
         commands.append(ppo_cfg["command"])
-    ext = None
+    ext = consecutive = None
     if ext_cfg:
-        ext = read_json(docs / "runs" / ext_cfg["experiment"] / ext_cfg["run"] / ext_cfg["file"])
+        run = docs / "runs" / ext_cfg["experiment"] / ext_cfg["run"]
+        ext = read_json(run / ext_cfg["file"])
+        consecutive = (read_json(run / ext_cfg["consecutive_file"]) or {}).get("consecutive") \
+            if ext_cfg.get("consecutive_file") else None
     if ext:
-        if ext.get("consecutive"):
-            plot_consecutive(ext["consecutive"], docs / "consecutive.png")
         lines += extended_lines(ext, ppo, f"{ext_cfg['experiment']}/{ext_cfg['run']}")
         commands.append(ext_cfg["command"])
+    if consecutive:
+        plot_consecutive(consecutive, docs / "consecutive.png")
+        lines += consecutive_lines(consecutive)
+        commands.append(ext_cfg["consecutive_command"])
     for section, make_lines in (("adaptation", adaptation_lines), ("reorientation", reorientation_lines)):
         runs = sorted(p for p in (docs / section).glob("*_seed*") if (p / "evaluations.csv").exists())
         if cfg.get(section) and runs:

@@ -117,19 +117,19 @@ def extended_lines(ext: dict, ppo: dict | None, run_label: str) -> list[str]:
                       f"steps per update, {ppo['training']['wall_s'] / 60:.0f} min of wall time) against the paper's 15M with "
                       "192 envs; settings otherwise the paper's SB3 table (config/ppo.yaml in examples/ppo_baseline). "
                       "Training curve: ![ppo](results/ppo_training.png)"]
-    c = ext.get("consecutive")
-    if c:
-        p = PAPER_EXTENDED["consecutive"]
-        lines += ["", "## Consecutive rotations", "",
-                  "| rotations | drops (each a reset) | stalls (60 s without a rotation; reset) | mean speed (deg/s) | "
-                  "simulated time (min) | wall (min) | paper |",
-                  "|---|---|---|---|---|---|---|",
-                  f"| {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c.get('stalls', '-')} | {c['speed_deg_s']:.1f} | "
-                  f"{c['steps'] / 600:.1f} | {c['wall_s'] / 60:.1f} | {p['rotations']} with {p['drops']} drops at {p['speed']} deg/s |",
-                  "", "![consecutive](results/consecutive.png)"]
     return lines + [""]
 
 
+def consecutive_lines(c: dict) -> list[str]:
+    """The long test: rotations in a row on one continuous episode; drops and stalls reset and are counted."""
+    p = PAPER_EXTENDED["consecutive"]
+    return ["## Consecutive rotations", "",
+            "| rotations | drops (each a reset) | stalls (60 s without a rotation; reset) | mean speed (deg/s) | "
+            "simulated time (min) | wall (min) | paper |",
+            "|---|---|---|---|---|---|---|",
+            f"| {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c.get('stalls', '-')} | {c['speed_deg_s']:.1f} | "
+            f"{c['steps'] / 600:.1f} | {c['wall_s'] / 60:.1f} | {p['rotations']} with {p['drops']} drops at {p['speed']} deg/s |",
+            "", "![consecutive](results/consecutive.png)", ""]
 
 
 def experiment_lines(exp: dict, figures: dict[str, dict]) -> list[str]:
