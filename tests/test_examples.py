@@ -67,6 +67,7 @@ def test_incompatible_checkpoint_is_refused(tiny_run):
     (["schedule.p0=1.5"], "p0"),
     (["online.offline_ratio=1.0"], "offline_ratio"),
     (["snapshot_steps=[12025]"], "snapshot_steps"),
+    (["env.continuous=true", "env.task=reorientation"], "env.continuous"),
 ])
 def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):
     proc = run("train_online.py", f"run_dir={tmp_path}", *overrides, check=False)

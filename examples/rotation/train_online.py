@@ -70,6 +70,8 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
     if any(k % cfg.online.frames_per_batch for k in cfg.snapshot_steps):
         raise ValueError(f"snapshot_steps {list(cfg.snapshot_steps)} must be multiples of online.frames_per_batch "
                          f"({cfg.online.frames_per_batch}): snapshots are taken between collection batches")
+    if cfg.env.continuous and cfg.env.task != "rotation":
+        raise ValueError(f"env.continuous applies to the rotation task only, env.task is {cfg.env.task!r}")
     if cfg.online.utd < 0 or cfg.online.actor_every < 1:
         raise ValueError(f"need online.utd >= 0 and online.actor_every >= 1, got {cfg.online.utd}, {cfg.online.actor_every}")
     a = cfg.ablation
@@ -145,7 +147,7 @@ def train(cfg: DictConfig) -> dict:
     actor_warmup = linear_warmup(optimizers["actor"], cfg.optim.actor_warmup_updates)
 
     # -- collection: the plant, the MPC and the schedule ------------------------------------------
-    env = make_train_env(cfg)
+    env = make_train_env(cfg, continuous=cfg.env.continuous)
     eval_env = make_train_env(cfg, seed_offset=10_000)  # its own plant: eval never touches training counters
     if a.guidance:
         mpc = make_mpc(cfg)

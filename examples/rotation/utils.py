@@ -32,9 +32,11 @@ TRANSITION_KEYS = [
 ]
 
 
-def make_train_env(cfg, seed_offset: int = 0):
+def make_train_env(cfg, seed_offset: int = 0, continuous: bool = False):
+    """The plant as the task's TorchRL env; ``continuous`` (rotation only) lets episodes go on after a rotation."""
+    kwargs = dict(continuous=True) if continuous else {}
     return make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + seed_offset,
-                    max_episode_steps=cfg.env.max_steps)
+                    max_episode_steps=cfg.env.max_steps, **kwargs)
 
 
 def make_mpc(cfg, obj=None) -> MPCPolicy:

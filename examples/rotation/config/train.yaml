@@ -15,6 +15,9 @@ env:
   obj: hex45
   gap: hardware-like          # the plant ("real world")
   max_steps: 900              # 90 s episodes
+  continuous: false           # true: training episodes go on after each full rotation (psi restarts),
+                              # so the policy also sees the states after a rotation; evaluation
+                              # episodes always end at one rotation
 
 network:                      # must match the pretraining checkpoint
   num_cells: [256, 256]
