@@ -123,7 +123,8 @@ def main() -> None:
         consecutive = (read_json(run / ext_cfg["consecutive_file"]) or {}).get("consecutive") \
             if ext_cfg.get("consecutive_file") else None
     if ext:
-        lines += extended_lines(ext, ppo, f"{ext_cfg['experiment']}/{ext_cfg['run']}")
+        bench = read_json(ROOT / "benchmarks" / "results" / "mpc.json")  # the MPC's plan time on an idle machine
+        lines += extended_lines(ext, ppo, f"{ext_cfg['experiment']}/{ext_cfg['run']}", bench)
         commands.append(ext_cfg["command"])
     if consecutive:
         plot_consecutive(consecutive, docs / "consecutive.png")

@@ -90,7 +90,7 @@ def ablation_lines(figures: dict[str, dict]) -> list[str]:
     return lines
 
 
-def extended_lines(ext: dict, ppo: dict | None, run_label: str) -> list[str]:
+def extended_lines(ext: dict, ppo: dict | None, run_label: str, bench: dict | None = None) -> list[str]:
     lines = ["## Extended evaluation (learned policy after 20 online minutes)", "",
              f"Policy: the snapshot of `{run_label}` at 20 online minutes ({ext.get('checkpoint', '?')}). Episodes run until "
              "20 succeed (at most 40 trials), deterministic actions, plants seeded apart from training.", "",
@@ -110,7 +110,9 @@ def extended_lines(ext: dict, ppo: dict | None, run_label: str) -> list[str]:
     if "mpc" in ext and ext["mpc"]["rotation_speed_deg_s"] > 0:
         ratio = ext["policy"]["rotation_speed_deg_s"] / ext["mpc"]["rotation_speed_deg_s"]
         lines += ["", f"Speed ratio policy / MPC: {ratio:.2f}x (paper {55.3 / 9.9:.1f}x; target >= 5x). Decision time: "
-                      f"policy {ext['policy_decision_ms']:.2f} ms, MPC {fmt(ext.get('mpc_decision_ms'))} ms."]
+                      f"policy {ext['policy_decision_ms']:.2f} ms, MPC {fmt(ext.get('mpc_decision_ms'))} ms (median, timed while "
+                      "other runs shared the 2 cores" + (f"; `benchmarks/mpc.py` on an idle machine: p50 "
+                      f"{bench['plan_ms_p50']:.0f} ms" if bench else "") + ")."]
     if ppo:
         s = ppo["settings"]
         lines += ["", f"PPO budget: {ppo['training']['frames']:,} simulator steps ({s['num_envs']} envs x {s['rollout_steps']} "
