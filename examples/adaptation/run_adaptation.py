@@ -25,10 +25,10 @@ from pathlib import Path
 
 import yaml
 
+from torchrl_mpc.envs import OBJECTS
+
 HERE = Path(__file__).parent
 ROTATION = HERE.parent / "rotation"
-sys.path.insert(0, str(ROTATION))
-from torchrl_mpc.envs import OBJECTS  # noqa: E402
 
 
 def stage(script: str, *args: str) -> None:

@@ -11,8 +11,8 @@ experiments:
     run_dir: runs/grid_utd2
     title: Ablations over a 45-minute online window at UTD 2
     note: >-
-      Deviation forced by the machine: 2 critic updates (and 1 actor update) per env step instead of 8, two runs side by side
-      with one torch thread each, so that a 45-minute window costs about an hour of wall time instead of 80 minutes for UTD 8 alone.
+      Deviation forced by the machine: 2 critic updates (and 1 actor update) per env step instead of 8, with two to four
+      runs side by side on the 2 cores, one torch thread each (the wall column shows what each window cost).
       Same MPC dataset and the same pretrained learner (seed 0) as the UTD-8 run; everything else is the paper's setting.
     commands:
       - mkdir -p runs/grid_utd2 && cp -r runs/rotation/mpc_data runs/rotation/pretrain runs/grid_utd2/
