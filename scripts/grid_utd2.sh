@@ -6,7 +6,8 @@
 #   bash scripts/grid_utd2.sh full:0 no_pretrain:0
 set -euo pipefail
 cd "$(dirname "$0")/.."
-RUN_DIR=${RUN_DIR:-runs/grid_utd2}
+RUN_DIR=$(realpath -m "${RUN_DIR:-runs/grid_utd2}")
+mkdir -p "$RUN_DIR"
 PY=".venv/bin/python"
 for spec in "$@"; do
   ablation=${spec%%:*}; seed=${spec##*:}
@@ -16,10 +17,10 @@ for spec in "$@"; do
     if [ "$seed" != 0 ] && grep -q "pretrain: true" "examples/rotation/config/ablation/$ablation.yaml"; then
       # One pretraining per seed, even when two of its ablations start together (the second waits).
       flock "$RUN_DIR/.$pretrain_dir.lock" bash -c "[ -f '$RUN_DIR/$pretrain_dir/learner.pt' ] || OMP_NUM_THREADS=1 \
-        $PY examples/rotation/pretrain.py run_dir='$PWD/$RUN_DIR' seed=$seed pretrain_dir=$pretrain_dir"
+        $PY examples/rotation/pretrain.py run_dir='$RUN_DIR' seed=$seed pretrain_dir=$pretrain_dir"
     fi
     OMP_NUM_THREADS=1 MUJOCO_GL=egl $PY examples/rotation/train_online.py \
-      run_dir="$PWD/$RUN_DIR" ablation="$ablation" seed="$seed" pretrain_dir="$pretrain_dir" online.utd=2 online.actor_every=2
+      run_dir="$RUN_DIR" ablation="$ablation" seed="$seed" pretrain_dir="$pretrain_dir" online.utd=2 online.actor_every=2
   ) > "$log" 2>&1 &
   echo "started $ablation seed $seed (pid $!, log $log)"
 done

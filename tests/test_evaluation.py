@@ -72,7 +72,8 @@ def test_consecutive_rotations_go_on_after_a_drop_and_count_it():
     assert (metrics["rotations"], metrics["drops"], metrics["runs"], metrics["steps"]) == (5, 2, 3, 60)
     np.testing.assert_allclose(metrics["rotation_durations_s"], [1.0, 1.0, 1.0, 1.0, 1.0])
     np.testing.assert_allclose(metrics["rotation_completed_at_s"], [1.0, 2.0, 3.0, 4.0, 5.0])
-    assert metrics["speed_deg_s"] == pytest.approx(360.0)
+    assert metrics["speed_while_rotating_deg_s"] == pytest.approx(360.0)
+    assert metrics["speed_deg_s"] == pytest.approx(5 * 360.0 / 6.0)  # the 2 x 0.5 s before the drops count
 
 
 def test_a_stalled_run_is_reset_and_counted():

@@ -195,3 +195,28 @@ def test_results_doc_reports_adaptation_and_reorientation(tiny_run, tiny_adaptat
     for png in ("curves_adaptation.png", "curves_reorientation.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 0
 
+
+
+def test_pretraining_is_skipped_when_its_learner_exists(tiny_run):
+    tiny = ["pretrain.bc_steps=20", "pretrain.sarsa_steps=20", "pretrain.batch_size=32", "network.num_cells=[32,32]"]
+    proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny)
+    assert "pretraining skipped" in proc.stdout
+    proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny[:-1], "network.num_cells=[16,16]", check=False)
+    assert proc.returncode != 0 and "was pretrained with" in proc.stderr + proc.stdout
+
+
+def test_resuming_with_other_env_settings_is_refused(tiny_run):
+    proc = run("train_online.py", f"run_dir={tiny_run}", "online.total_steps=80", *TINY_TRAIN, "env.continuous=true",
+               check=False)
+    assert proc.returncode != 0 and "checkpoint was written with env" in proc.stderr + proc.stdout
+
+
+def test_a_resumed_table_drops_the_rows_logged_after_its_checkpoint(tmp_path):
+    sys.path.insert(0, str(EXAMPLES))
+    from utils import MetricsTable
+
+    table = MetricsTable(tmp_path / "t.csv")
+    for frames in (10, 20, 30):
+        table.append(dict(frames=frames, value=frames / 10))
+    MetricsTable(tmp_path / "t.csv", resume=True, keep_until=("frames", 20)).append(dict(frames=30, value=9.0))
+    assert (tmp_path / "t.csv").read_text().splitlines() == ["frames,value", "10,1.0", "20,2.0", "30,9.0"]

@@ -9,7 +9,8 @@ For each object in ``config/adaptation.yaml``:
    pretraining are off, so no offline data is used (``evaluations.csv`` logs success, speed and drops);
 3. **after**: the adapted policy, 20 rotations and 100 consecutive rotations: ``final.json``.
 
-Every step resumes or is skipped when its output exists, like the rotation pipeline.
+The transfer evaluation is skipped and training resumes when their outputs exist; the final
+evaluation runs again on every call (so it always describes the last checkpoint).
 
     python examples/adaptation/run_adaptation.py
     python examples/adaptation/run_adaptation.py --objects hex35 --source runs/rotation/online/full_seed0/checkpoint.pt

@@ -52,7 +52,8 @@ def main() -> None:
     start = time.perf_counter()
     metrics = record_episode(env, policy, args.out, seed=args.seed)
     metrics["wall_s"] = time.perf_counter() - start
-    metrics["rotation_speed_deg_s"] = metrics["psi_deg"] / (metrics["steps"] / 10)
+    total_deg = 360.0 * metrics.get("rotations", 0) + metrics["psi_deg"]  # psi restarts after each rotation
+    metrics["rotation_speed_deg_s"] = total_deg / (metrics["steps"] / 10)
     metrics["drops"] = env.drops
     print(json.dumps(metrics, indent=2))
 

@@ -108,15 +108,20 @@ def train(cfg: DictConfig) -> dict:
     counters = dict(frames=0, updates=0, episodes=0, successes=0, drops=0, wall_s=0.0)
     if resuming:
         rest = load_learner_state(ckpt_path, actor=actor, value=value, optim=optim)
+        if rest["config"] != OmegaConf.to_container(cfg.network):
+            raise ValueError(f"{ckpt_path} was written with network={rest['config']}, this run has "
+                             f"network={OmegaConf.to_container(cfg.network)}: use a fresh run_dir or the same settings")
         counters.update(rest["counters"])
+        if "torch_rng" in rest:  # checkpoints before this field resume with a fresh stream
+            torch.set_rng_state(rest["torch_rng"])
         print(f"resumed at {counters['frames']} frames")
-    table = MetricsTable(out / "training.csv", resume=resuming)
+    table = MetricsTable(out / "training.csv", resume=resuming, keep_until=("frames", counters["frames"]))
     frames_per_batch = p.num_envs * p.rollout_steps
     remaining = p.total_frames - counters["frames"]
 
     def checkpoint() -> None:
         save_learner_state(ckpt_path, actor=actor, value=value, optim=optim, counters=dict(counters),
-                           config=OmegaConf.to_container(cfg.network))
+                           config=OmegaConf.to_container(cfg.network), torch_rng=torch.get_rng_state())
 
     if remaining > 0:
         env.set_seed(cfg.seed + counters["frames"])

@@ -4,7 +4,8 @@ The rotation pipeline's stage scripts (``examples/rotation``) run with the reori
 overrides of ``config/reorientation.yaml``: about 7 minutes of MPC data, BC + Soft-SARSA pretraining,
 45 online minutes of SAC with MPC guidance and mixed replay, and a final evaluation until 100
 successes. Each evaluation during training logs the success rate and the mean final heading error
-(``online/full_seed<k>/evaluations.csv``). Every stage resumes or is skipped when its output exists.
+(``online/full_seed<k>/evaluations.csv``). Collection and training resume, pretraining is skipped when
+its learner exists, and the final evaluation runs again on every call.
 
     python examples/reorientation/run_reorientation.py
     python examples/reorientation/run_reorientation.py train:online.total_steps=9000   # a shorter run

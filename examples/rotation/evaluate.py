@@ -1,6 +1,7 @@
 """Stage 4: evaluate a trained policy (and optionally the MPC) on fresh plant episodes, and plot.
 
-Loads the actor from ``<run_dir>/online/<ablation>_seed<seed>/checkpoint.pt`` (``evaluate.checkpoint``)
+Loads the actor from ``<run_dir>/online/<run_name>/checkpoint.pt`` (``run_name`` defaults to
+``<ablation>_seed<seed>``; ``evaluate.checkpoint`` picks another file there)
 and, on plants seeded apart from training:
 
 - runs ``evaluate.episodes`` policy-only rotation episodes with the deterministic actor, or, with

@@ -45,6 +45,9 @@ def copy_files(src: Path, dest: Path, names) -> bool:
 def copy_runs(run_dir: str, target: Path) -> None:
     """The result files of every ``online/*_seed*`` run and the MPC dataset summary (stale copies replaced)."""
     run_dir = ROOT / run_dir  # an absolute run_dir stays as it is
+    if not run_dir.exists():
+        print(f"skipping {run_dir}: not here (the committed copy in {target} is kept)")
+        return
     shutil.rmtree(target, ignore_errors=True)
     for run in sorted(run_dir.glob("online/*_seed*")):
         if (run / "evaluations.csv").exists():
@@ -59,7 +62,7 @@ def collect(cfg: dict, docs: Path) -> None:
     for section in ("adaptation", "reorientation"):
         if cfg.get(section):
             copy_runs(cfg[section]["run_dir"], docs / section)
-    if cfg.get("ppo"):
+    if cfg.get("ppo") and (ROOT / cfg["ppo"]["run_dir"]).exists():
         copy_files(ROOT / cfg["ppo"]["run_dir"], docs / "ppo", PPO_FILES)
 
 
@@ -112,7 +115,7 @@ def main() -> None:
     if not found:
         raise SystemExit(f"no runs with evaluations.csv under {docs / 'runs'}")
 
-    ppo = read_json(docs / "ppo" / "final.json")
+    ppo = read_json(docs / "ppo" / "final.json") if ppo_cfg else None
     if ppo and (docs / "ppo" / "training.csv").exists():
         plot_ppo(read_rows(docs / "ppo" / "training.csv"), docs / "ppo_training.png")
         commands.append(ppo_cfg["command"])

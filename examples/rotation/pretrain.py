@@ -13,6 +13,7 @@ by default, e.g. ``pretrain_seed1`` for another seed's pretraining on the same M
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -33,6 +34,13 @@ def pretrain(cfg: DictConfig) -> dict:
         if p[name] < 0:
             raise ValueError(f"pretrain.{name} must be >= 0, got {p[name]}")
     out = Path(cfg.run_dir) / cfg.pretrain_dir
+    if cfg.resume and (out / "learner.pt").exists() and (out / "summary.json").exists():
+        saved = torch.load(out / "learner.pt", weights_only=True)["config"]
+        if saved != fingerprint(cfg):
+            raise ValueError(f"{out / 'learner.pt'} was pretrained with {saved}, this run has {fingerprint(cfg)}: "
+                             "use another pretrain_dir, or resume=false to pretrain again")
+        print(f"{out / 'learner.pt'} exists: pretraining skipped (resume=false pretrains again)")
+        return json.loads((out / "summary.json").read_text())
     mpc_data = load_mpc_buffer(cfg.run_dir)
     torch.manual_seed(cfg.seed)
     actor, sac_loss = make_learner(cfg)

@@ -91,12 +91,21 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
                                 f"run pretrain.py pretrain_dir={cfg.pretrain_dir} first")
 
 
-RESUME_KEYS = ("network", "sac", "ablation", "online", "schedule")
+RESUME_KEYS = ("network", "sac", "ablation", "online", "schedule", "env")
+LEGACY_OPTIONAL = ("env", "start")  # absent from checkpoints written before they were fingerprinted
 
 
-def compatible(saved: dict, cfg: DictConfig, keys=("network", "sac")) -> None:
-    mine = fingerprint(cfg, keys)
-    for key in keys:
+def resume_fingerprint(cfg: DictConfig) -> dict:
+    """What a resumed run must share with its checkpoint, including where its learner started from."""
+    return dict(fingerprint(cfg, RESUME_KEYS), start=dict(init_checkpoint=cfg.init_checkpoint,
+                                                           pretrain_dir=cfg.pretrain_dir))
+
+
+def compatible(saved: dict, mine: dict) -> None:
+    """Refuse a checkpoint whose fingerprint ``saved`` differs from this run's ``mine``."""
+    for key in mine:
+        if key in LEGACY_OPTIONAL and key not in saved:
+            continue
         if saved.get(key) != mine[key]:
             raise ValueError(
                 f"checkpoint was written with {key}={saved.get(key)}, this run has {key}={mine[key]}: "
@@ -135,7 +144,7 @@ def train(cfg: DictConfig) -> dict:
         start_from = run_dir / cfg.pretrain_dir / "learner.pt"
     if start_from is not None and not resuming:
         # P starts from the pretrained learner; init_checkpoint from another run's (adaptation to a new object).
-        compatible(torch.load(start_from, weights_only=True)["config"], cfg)
+        compatible(torch.load(start_from, weights_only=True)["config"], fingerprint(cfg))
         load_learner_state(start_from, actor=actor, sac_loss=sac_loss)
     actor_params = list(sac_loss.actor_network_params.values(True, True))
     critic_params = list(sac_loss.qvalue_network_params.values(True, True))
@@ -175,7 +184,7 @@ def train(cfg: DictConfig) -> dict:
                     next_eval=0,
                     next_checkpoint=cfg.checkpoint_every_steps)
     if resuming:
-        compatible(torch.load(ckpt_path, weights_only=True)["config"], cfg, keys=RESUME_KEYS)
+        compatible(torch.load(ckpt_path, weights_only=True)["config"], resume_fingerprint(cfg))
         rest = load_learner_state(ckpt_path, **learner_state)
         counters.update(rest["counters"])
         set_rng_state(rest["rng"])
@@ -185,7 +194,7 @@ def train(cfg: DictConfig) -> dict:
     def checkpoint() -> None:
         save_replay_buffer(replay, buffer_path)
         save_learner_state(ckpt_path, **learner_state, counters=dict(counters), rng=rng_state(),
-                           config=fingerprint(cfg, RESUME_KEYS))
+                           config=resume_fingerprint(cfg))
 
     def snapshot() -> None:
         # The learner as it was at a chosen online step (e.g. 20 minutes, for the extended evaluation).

@@ -137,7 +137,9 @@ def make_logger(cfg, out_dir: Path, name: str):
 class MetricsTable:
     """One tidy CSV of rows (appended and flushed per row, so a stopped run keeps what it logged)."""
 
-    def __init__(self, path: Path, resume: bool = False):
+    def __init__(self, path: Path, resume: bool = False, keep_until: tuple[str, float] | None = None):
+        """``resume`` appends to an existing table; ``keep_until=(column, value)`` first drops its rows
+        with ``column > value`` (logged after the checkpoint a resumed run starts from)."""
         import csv
 
         self.path = Path(path)
@@ -148,6 +150,16 @@ class MetricsTable:
             with self.path.open() as f:
                 header = f.readline().strip()
             self.fields = header.split(",") if header else None
+            if keep_until is not None and self.fields:
+                column, value = keep_until
+                with self.path.open(newline="") as f:
+                    rows = [r for r in csv.DictReader(f) if float(r[column]) <= value]
+                tmp = self.path.with_suffix(".tmp")
+                with tmp.open("w", newline="") as f:
+                    writer = csv.DictWriter(f, fieldnames=self.fields)
+                    writer.writeheader()
+                    writer.writerows(rows)
+                os.replace(tmp, self.path)
         elif self.path.exists():
             self.path.unlink()
 

@@ -103,8 +103,9 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
     horizon long enough for the whole test) until ``rotations`` rotations in total or ``max_steps``
     steps. A run that goes ``stall_steps`` steps (60 s by default) without a rotation is stopped and
     counted as a stall, then reset like a drop. Returns the total rotations, the drops, the stalls, the
-    number of runs, the mean speed, and every rotation's duration and completion time (s, for
-    speed-over-time plots).
+    number of runs, the speed over the whole test (``speed_deg_s``: all rotations over all steps,
+    the time lost to drops and stalls included) and while rotating (over the completed rotations'
+    durations only), and every rotation's duration and completion time (s, for speed-over-time plots).
 
     Examples:
         >>> import torch
@@ -127,8 +128,8 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
         drops += run["dropped"]
         stalls += run["stalled"]
         durations += run["rotation_durations_s"]
-        if not run["dropped"] and run["rotations"] == 0:
-            break  # a whole run without a rotation or a drop: the policy is stuck from the start
+        if not (run["dropped"] or run["stalled"]) and run["rotations"] == 0:
+            break  # the episode ran out without a rotation, a drop or a stall: nothing more to learn from it
     times = np.cumsum(durations)
     return dict(
         rotations=len(durations),
@@ -136,7 +137,8 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
         stalls=stalls,
         runs=runs,
         steps=steps,
-        speed_deg_s=360.0 * len(durations) / float(np.sum(durations)) if durations else 0.0,
+        speed_deg_s=360.0 * len(durations) / (steps / 10.0) if steps else 0.0,
+        speed_while_rotating_deg_s=360.0 * len(durations) / float(np.sum(durations)) if durations else 0.0,
         rotation_durations_s=[float(d) for d in durations],
         rotation_completed_at_s=[float(t) for t in times],
         target_rotations=rotations,

@@ -47,6 +47,7 @@ def record_episode(env, policy, path, *, seed: int | None = None, max_steps: int
         "steps": steps,
         "success": bool(info["success"]),
         "dropped": bool(info["dropped"]),
-        "psi_deg": float(np.degrees(info["psi"])),
+        "psi_deg": float(np.degrees(info["psi"])),  # since the last full rotation in continuous mode
+        **({"rotations": int(info["rotations"])} if "rotations" in info else {}),
         "video": str(path),
     }

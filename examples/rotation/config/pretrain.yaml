@@ -2,6 +2,7 @@
 run_dir: runs/rotation        # reads <run_dir>/mpc_data, writes <run_dir>/<pretrain_dir>
 seed: 0
 pretrain_dir: pretrain        # e.g. pretrain_seed1: another seed's pretraining on the same MPC data
+resume: true                  # skip when <pretrain_dir>/learner.pt exists (false: pretrain again)
 
 env:
   task: rotation              # rotation | reorientation (sets the observation size: 60 | 61)
