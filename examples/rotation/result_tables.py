@@ -16,6 +16,7 @@ PAPER = {
     "rl_only": dict(first_5of5_min=None, drops=181.0),
 }
 PAPER_ORDER = list(PAPER)  # fastest to slowest in the paper
+WINDOW_MIN = 45.0  # the paper's online window (minutes)
 PAPER_EXTENDED = dict(policy=dict(speed=55.3, trials="20/20"), mpc=dict(speed=9.9, trials="20/20"),
                       ppo=dict(speed=31.5, trials="20/28"), consecutive=dict(rotations=1000, drops=0, speed=55.2))
 
@@ -85,8 +86,10 @@ def ablation_lines(figures: dict[str, dict]) -> list[str]:
         order.append((key, ablation))
     ours = [a for _, a in sorted(order)]
     paper_order = [a for a in PAPER_ORDER if a in by_ablation]
+    short = [a for a in by_ablation if min(f["online_minutes"] for f in by_ablation[a]) < WINDOW_MIN]
     lines += ["", f"Ordering (all seeds at 5/5 first, by mean time; then by mean drops): ours {' < '.join(ours)}; "
-                  f"paper {' < '.join(paper_order)}; {'same' if ours == paper_order else 'different'}.", ""]
+                  f"paper {' < '.join(paper_order)}; {'same' if ours == paper_order else 'different'}"
+                  + (f" (provisional: {', '.join(short)} not yet at {WINDOW_MIN} minutes)." if short else "."), ""]
     return lines
 
 
