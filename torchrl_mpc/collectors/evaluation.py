@@ -19,41 +19,42 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 __all__ = ["evaluate_rotation", "evaluate_continuous", "evaluate_consecutive", "evaluate_reorientation"]
 
 
-def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 900,
-                      until_successes: int | None = None) -> dict:
-    """Policy-only rotation episodes; returns success_rate, rotation_speed_deg_s, eval_drops, eval_return.
-
-    Also ``trials`` (episodes run), ``successes`` and ``speeds_deg_s`` (one per successful episode).
-    """
+def _run_episodes(env: EnvBase, policy, episodes: int, max_steps: int, until_successes: int | None):
+    """Deterministic policy-only episodes (until ``until_successes`` succeed, if given); returns the
+    rollouts and the metrics every task shares: success_rate, eval_drops, eval_return, eval_steps,
+    trials, successes."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if until_successes is not None and not 1 <= until_successes <= episodes:
         raise ValueError(f"until_successes must lie in [1, episodes={episodes}], got {until_successes}")
-    successes, speeds, drops, returns, steps = 0, [], 0, [], []
+    rollouts, successes = [], 0
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             if until_successes is not None and successes >= until_successes:
                 break
-            td = env.rollout(max_steps, policy, break_when_any_done=True)
-            nxt = td["next"]
-            n = td.shape[-1]
-            success, dropped = bool(nxt["success"][-1]), bool(nxt["dropped"][-1])
-            successes += success
-            drops += dropped
-            if success:
-                speeds.append(360.0 / (n / 10.0))
-            returns.append(float(nxt["reward"].sum()))
-            steps.append(n)
-    return dict(
-        success_rate=successes / len(returns),
-        rotation_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0,
-        eval_drops=drops,
-        eval_return=float(np.mean(returns)),
-        eval_steps=int(np.sum(steps)),
-        trials=len(returns),
+            rollouts.append(env.rollout(max_steps, policy, break_when_any_done=True))
+            successes += bool(rollouts[-1]["next", "success"][-1])
+    shared = dict(
+        success_rate=successes / len(rollouts),
+        eval_drops=sum(bool(td["next", "dropped"][-1]) for td in rollouts),
+        eval_return=float(np.mean([float(td["next", "reward"].sum()) for td in rollouts])),
+        eval_steps=sum(td.shape[-1] for td in rollouts),
+        trials=len(rollouts),
         successes=successes,
-        speeds_deg_s=speeds,
     )
+    return rollouts, shared
+
+
+def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 900,
+                      until_successes: int | None = None) -> dict:
+    """Policy-only rotation episodes; returns success_rate, rotation_speed_deg_s, eval_drops, eval_return.
+
+    Also ``eval_steps``, ``trials`` (episodes run), ``successes`` and ``speeds_deg_s`` (one per
+    successful episode).
+    """
+    rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes)
+    speeds = [360.0 / (td.shape[-1] / 10.0) for td in rollouts if bool(td["next", "success"][-1])]
+    return dict(shared, rotation_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0, speeds_deg_s=speeds)
 
 
 def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
@@ -155,34 +156,13 @@ def evaluate_reorientation(env: EnvBase, policy, *, episodes: int = 5, max_steps
     successes), eval_drops, eval_return, eval_steps, trials, successes. ``until_successes`` as in
     :func:`evaluate_rotation`.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if until_successes is not None and not 1 <= until_successes <= episodes:
-        raise ValueError(f"until_successes must lie in [1, episodes={episodes}], got {until_successes}")
-    successes, errors, speeds, drops, returns, steps = 0, [], [], 0, [], []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
-            if until_successes is not None and successes >= until_successes:
-                break
-            td = env.rollout(max_steps, policy, break_when_any_done=True)
-            nxt = td["next"]
-            n = td.shape[-1]
-            success, dropped = bool(nxt["success"][-1]), bool(nxt["dropped"][-1])
-            successes += success
-            drops += dropped
-            errors.append(float(np.degrees(abs(float(nxt["heading_error"][-1])))))
-            if success:
-                speeds.append(float(np.degrees(abs(float(td["heading_error"][0])))) / (n / 10.0))
-            returns.append(float(nxt["reward"].sum()))
-            steps.append(n)
+    rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes)
+    errors = [float(np.degrees(abs(float(td["next", "heading_error"][-1])))) for td in rollouts]
+    speeds = [float(np.degrees(abs(float(td["heading_error"][0])))) / (td.shape[-1] / 10.0)
+              for td in rollouts if bool(td["next", "success"][-1])]
     return dict(
-        success_rate=successes / len(returns),
+        shared,
         heading_error_deg=float(np.mean(errors)),
         reaching_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0,
         reaching_speed_std_deg_s=float(np.std(speeds)) if speeds else 0.0,
-        eval_drops=drops,
-        eval_return=float(np.mean(returns)),
-        eval_steps=int(np.sum(steps)),
-        trials=len(returns),
-        successes=successes,
     )

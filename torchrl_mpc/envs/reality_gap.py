@@ -172,16 +172,11 @@ PRESETS: dict[str, RealityGap] = {
         object_rot_noise=0.01,
         joint_pos_noise=0.005,
     ),
-    "sim-dr": RealityGap(
-        size_scale=(1.0, 1.05),
-        object_mass=(0.15, 0.20),
-        object_friction=(0.3, 0.5),
-        fingertip_friction=(0.5, 0.8),
-        hand_friction=(0.1, 0.3),
-        gain_scale=(0.6, 1.2),
-        init_y_offset=(-0.01, 0.01),
-    ),
 }
+# The PPO baseline's simulator: the same randomisation table, with nominal damping, no latency and no
+# sensor noise (its observation noise is applied by the ObservationNoise wrapper instead).
+PRESETS["sim-dr"] = dataclasses.replace(PRESETS["hardware-like"], damping_scale=(1.0, 1.0), latency_probs=(1.0,),
+                                        object_pos_noise=0.0, object_rot_noise=0.0, joint_pos_noise=0.0)
 
 
 def get_preset(name_or_gap: str | RealityGap) -> RealityGap:
