@@ -2,8 +2,9 @@
 # The ablation grid of issue 6 at UTD 2 (this 2-core machine cannot run UTD 8 for every 45-minute window):
 # each ablation:seed runs in the background with one torch thread. Seeds other than 0 pretrain their own
 # learner first (BC + Soft-SARSA on the same MPC data, in <run_dir>/pretrain_seed<k>/). Resumable: rerun
-# the same line after a stop.
+# the same line after a stop. WAIT=1 waits for the runs to end (to queue runs one after another).
 #   bash scripts/grid_utd2.sh full:0 no_pretrain:0
+#   WAIT=1 bash scripts/grid_utd2.sh replay_only:0 && WAIT=1 bash scripts/grid_utd2.sh rl_only:0
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN_DIR=$(realpath -m "${RUN_DIR:-runs/grid_utd2}")
@@ -24,3 +25,5 @@ for spec in "$@"; do
   ) > "$log" 2>&1 &
   echo "started $ablation seed $seed (pid $!, log $log)"
 done
+[ "${WAIT:-0}" = 1 ] && wait
+exit 0

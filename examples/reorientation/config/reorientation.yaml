@@ -8,8 +8,8 @@ common:                       # every stage
 stages:
   collect:                    # about 7 minutes of MPC interaction (paper), successful episodes kept
     - env.max_steps=100
-    - collect.num_trajectories=200
-    - collect.max_attempts=400
+    - collect.num_trajectories=500   # the 7-minute cap binds first (episodes are short)
+    - collect.max_attempts=1000
     - collect.max_minutes=7
   pretrain: []                # the paper's BC and Soft-SARSA settings
   train:                      # 45 online minutes with guidance (full method R+P+G)
