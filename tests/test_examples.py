@@ -168,6 +168,8 @@ def test_reorientation_pipeline_runs_every_stage(tiny_reorientation):
     learner = torch.load(tiny_reorientation / "pretrain" / "learner.pt", weights_only=True)
     first_layer = next(v for k, v in learner["actor"].items() if k.endswith("weight"))
     assert first_layer.shape[-1] == 61  # the goal is in the observation
+    dataset = json.loads((tiny_reorientation / "mpc_data" / "summary.json").read_text())
+    assert "speed_deg_s" not in dataset and 0.0 <= dataset["final_heading_error_deg"] <= 180.0
 
 
 def test_adaptation_starts_from_the_source_learner_without_offline_data(tiny_adaptation):

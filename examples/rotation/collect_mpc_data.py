@@ -100,7 +100,10 @@ def main(cfg: DictConfig) -> None:
         successes=len(kept),
         drops=sum(a["dropped"] for a in attempts),
         transitions=len(buffer),
-        speed_deg_s=float(np.mean([360.0 / (a["steps"] / 10) for a in kept])) if kept and cfg.env.task == "rotation" else 0.0,
+        # Rotation: mean speed of the kept full turns. Reorientation: mean final |heading error| instead.
+        **({"speed_deg_s": float(np.mean([360.0 / (a["steps"] / 10) for a in kept])) if kept else 0.0}
+           if cfg.env.task == "rotation" else
+           {"final_heading_error_deg": float(np.mean([a["final_heading_error_deg"] for a in kept])) if kept else None}),
         mean_return=float(np.mean([a["return_"] for a in kept])) if kept else 0.0,
         online_minutes=sum(a["steps"] for a in attempts) / 600.0,
         plan_ms_p50=float(np.percentile(plan, 50)),

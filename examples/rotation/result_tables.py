@@ -202,7 +202,9 @@ def reorientation_lines(root: Path, runs: list[Path]) -> list[str]:
     if dataset:
         lines += [f"MPC data: {dataset['trajectories']} successful episodes kept of {dataset['attempts']} attempts, "
                   f"{dataset['online_minutes']:.2f} simulated minutes of MPC interaction (paper: about 7), "
-                  f"{dataset['drops']} drops.", ""]
+                  f"{dataset['drops']} drops"
+                  + (f", mean final heading error {dataset['final_heading_error_deg']:.1f} deg."
+                     if dataset.get("final_heading_error_deg") is not None else "."), ""]
     p = PAPER_REORIENTATION
     for run in runs:
         rows = read_rows(run / "evaluations.csv")
