@@ -104,13 +104,13 @@ def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_r
     config.write_text(json.dumps(dict(
         experiments=dict(tiny=dict(run_dir=str(tiny_run), title="Tiny", commands=["run tiny"])),
         extended=dict(experiment="tiny", run="full_seed0", file="extended.json", command="evaluate tiny",
-                      consecutive_file="consecutive.json", consecutive_command="long test tiny"),
+                      consecutive=[dict(label="snapshot", file="consecutive.json", command="long test tiny")]),
         ppo=dict(run_dir=str(tmp_path / "ppo"), command="train ppo"),
     )))  # JSON is YAML
     run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
     doc = (tmp_path / "docs" / "results.md").read_text()
     assert "## Extended evaluation" in doc and "| PPO sim-to-real (0.00M sim steps) | plant |" in doc
-    assert "## Consecutive rotations" in doc and "20/28 at 31.5 deg/s" in doc
+    assert "## Consecutive rotations" in doc and "| snapshot | " in doc and "20/28 at 31.5 deg/s" in doc
     assert doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny") < doc.index("long test tiny")
     for png in ("curves_tiny.png", "ppo_training.png", "consecutive.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 0

@@ -29,12 +29,12 @@ from result_tables import (adaptation_lines, consecutive_lines, dataset_lines, e
 HERE = Path(__file__).parent
 ROOT = HERE.parents[1]
 
-RUN_FILES = ("evaluations.csv", "summary.json", "final.json", "extended.json", "consecutive.json", "transfer.json")
+RUN_FILES = ("evaluations.csv", "summary.json", "final.json", "extended.json", "consecutive*.json", "transfer.json")
 PPO_FILES = ("training.csv", "final.json")
 
 
-def copy_files(src: Path, dest: Path, names) -> bool:
-    found = [n for n in names if (src / n).exists()]
+def copy_files(src: Path, dest: Path, patterns) -> bool:
+    found = sorted({p.name for pattern in patterns for p in src.glob(pattern) if p.is_file()})
     if found:
         dest.mkdir(parents=True, exist_ok=True)
         for name in found:
@@ -119,12 +119,15 @@ def main() -> None:
     if ppo and (docs / "ppo" / "training.csv").exists():
         plot_ppo(read_rows(docs / "ppo" / "training.csv"), docs / "ppo_training.png")
         commands.append(ppo_cfg["command"])
-    ext = consecutive = None
+    ext, consecutive, long_commands = None, {}, []
     if ext_cfg:
         run = docs / "runs" / ext_cfg["experiment"] / ext_cfg["run"]
         ext = read_json(run / ext_cfg["file"])
-        consecutive = (read_json(run / ext_cfg["consecutive_file"]) or {}).get("consecutive") \
-            if ext_cfg.get("consecutive_file") else None
+        for test in ext_cfg.get("consecutive", []):  # one long test per learner snapshot
+            result = (read_json(run / test["file"]) or {}).get("consecutive")
+            if result:
+                consecutive[test["label"]] = result
+                long_commands.append(test["command"])
     if ext:
         bench = read_json(ROOT / "benchmarks" / "results" / "mpc.json")  # the MPC's plan time on an idle machine
         lines += extended_lines(ext, ppo, f"{ext_cfg['experiment']}/{ext_cfg['run']}", bench)
@@ -132,7 +135,7 @@ def main() -> None:
     if consecutive:
         plot_consecutive(consecutive, docs / "consecutive.png")
         lines += consecutive_lines(consecutive)
-        commands.append(ext_cfg["consecutive_command"])
+        commands += long_commands
     for section, make_lines in (("adaptation", adaptation_lines), ("reorientation", reorientation_lines)):
         runs = sorted(p for p in (docs / section).glob("*_seed*") if (p / "evaluations.csv").exists())
         if cfg.get(section) and runs:

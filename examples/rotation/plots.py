@@ -60,21 +60,26 @@ def plot_runs(run_dir: Path, out: Path) -> Path | None:
     return out
 
 
-def plot_consecutive(result: dict, out: Path, window: int = 20) -> Path:
-    """Speed of each rotation (360 deg over its duration) against the time it completed, with a rolling mean."""
-    durations = np.asarray(result["rotation_durations_s"], dtype=float)
-    t = np.asarray(result["rotation_completed_at_s"], dtype=float) / 60.0
+def plot_consecutive(results: dict[str, dict], out: Path, window: int = 20) -> Path:
+    """Speed of each rotation (360 deg over its duration) against the time it completed, with a rolling mean;
+    one series per long test (``results`` maps a label, e.g. the learner's snapshot, to its result)."""
     fig, ax = plt.subplots(figsize=(6.5, 3.2))
-    if len(durations):
+    for label, result in results.items():
+        durations = np.asarray(result["rotation_durations_s"], dtype=float)
+        t = np.asarray(result["rotation_completed_at_s"], dtype=float) / 60.0
+        if not len(durations):
+            continue
         speed = 360.0 / durations
-        ax.plot(t, speed, ".", ms=2, alpha=0.4, label="each rotation")
+        dots = ax.plot(t, speed, ".", ms=2, alpha=0.3)[0]
         if len(speed) >= window:
             rolling = np.convolve(speed, np.ones(window) / window, mode="valid")
-            ax.plot(t[window - 1:], rolling, label=f"mean of {window}")
-        ax.legend(fontsize=8)
+            ax.plot(t[window - 1:], rolling, color=dots.get_color(),
+                    label=f"{label}: {result['rotations']} rotations, {result['drops']} drops (mean of {window})")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
     ax.set_xlabel("simulated minutes of the test (drops excluded)")
     ax.set_ylabel("rotation speed (deg/s)")
-    ax.set_title(f"{result['rotations']} consecutive rotations, {result['drops']} drops")
+    ax.set_title("consecutive rotations")
     ax.set_ylim(bottom=0)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -125,18 +125,21 @@ def extended_lines(ext: dict, ppo: dict | None, run_label: str, bench: dict | No
     return lines + [""]
 
 
-def consecutive_lines(c: dict) -> list[str]:
-    """The long test: rotations in a row on one continuous episode; drops and stalls reset and are counted."""
+def consecutive_lines(tests: dict[str, dict]) -> list[str]:
+    """The long tests, one row per learner: rotations in a row on one continuous episode; drops and stalls reset
+    and are counted."""
     p = PAPER_EXTENDED["consecutive"]
-    overall = 360.0 * c["rotations"] / (c["steps"] / 10.0)  # the time lost to drops and stalls included
-    rotating = 360.0 * c["rotations"] / sum(c["rotation_durations_s"]) if c["rotations"] else 0.0
-    return ["## Consecutive rotations", "",
-            "| rotations | drops (each a reset) | stalls (60 s without a rotation; reset) | speed over the test (deg/s) | "
-            "speed while rotating (deg/s) | simulated time (min) | wall (min) | paper |",
-            "|---|---|---|---|---|---|---|---|",
-            f"| {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c.get('stalls', '-')} | {overall:.1f} | {rotating:.1f} | "
-            f"{c['steps'] / 600:.1f} | {c['wall_s'] / 60:.1f} | {p['rotations']} with {p['drops']} drops at {p['speed']} deg/s |",
-            "", "![consecutive](results/consecutive.png)", ""]
+    lines = ["## Consecutive rotations", "",
+             "| learner | rotations | drops (each a reset) | stalls (60 s without a rotation; reset) | "
+             "speed over the test (deg/s) | speed while rotating (deg/s) | simulated time (min) | wall (min) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for label, c in tests.items():
+        overall = 360.0 * c["rotations"] / (c["steps"] / 10.0)  # the time lost to drops and stalls included
+        rotating = 360.0 * c["rotations"] / sum(c["rotation_durations_s"]) if c["rotations"] else 0.0
+        lines.append(f"| {label} | {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c.get('stalls', '-')} | "
+                     f"{overall:.1f} | {rotating:.1f} | {c['steps'] / 600:.1f} | {c['wall_s'] / 60:.1f} |")
+    lines.append(f"| paper | {p['rotations']} | {p['drops']} | - | {p['speed']} | - | - | - |")
+    return lines + ["", "![consecutive](results/consecutive.png)", ""]
 
 
 def experiment_lines(exp: dict, figures: dict[str, dict]) -> list[str]:

@@ -23,13 +23,20 @@ extended:                     # the extended evaluation after 20 online minutes 
   experiment: grid_utd2
   run: full_seed0
   file: extended.json
-  consecutive_file: consecutive.json
   command: >-
     python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=snapshot_step12000.pt
     evaluate.output=extended.json evaluate.episodes=40 evaluate.until_successes=20 evaluate.mpc_episodes=40
-  consecutive_command: >-
-    python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=snapshot_step12000.pt
-    evaluate.output=consecutive.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
+  consecutive:                # the 1000-rotation test, one per learner snapshot
+    - label: 20 online minutes
+      file: consecutive.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=snapshot_step12000.pt
+        evaluate.output=consecutive.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
+    - label: 45 online minutes
+      file: consecutive_45min.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=checkpoint.pt
+        evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
 ppo:
   run_dir: runs/ppo
   command: python examples/ppo_baseline/train_ppo.py run_dir=runs/ppo
