@@ -192,7 +192,7 @@ def test_results_doc_reports_adaptation_and_reorientation(tiny_run, tiny_adaptat
     run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
     doc = (tmp_path / "docs" / "results.md").read_text()
     assert "## Geometry adaptation" in doc and "| hex35 |" in doc and "51.0 -> 74.1" in doc
-    assert "## Goal-conditioned reorientation" in doc and "| paper | 100/103 | 0.971 |" in doc
+    assert "## Goal-conditioned reorientation" in doc and "| paper (learned policy) | 100/103 | 0.971 |" in doc
     assert (tmp_path / "docs" / "results" / "reorientation" / "full_seed0" / "final.json").exists()
     for png in ("curves_adaptation.png", "curves_reorientation.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 0

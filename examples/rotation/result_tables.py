@@ -218,12 +218,16 @@ def reorientation_lines(root: Path, runs: list[Path]) -> list[str]:
                   "| online minutes | success rate | mean final heading error (deg) | training drops |", "|---|---|---|---|"]
         lines += [f"| {r['online_minutes']:.1f} | {r['success_rate']:.2f} | {r['heading_error_deg']:.1f} | {r['drops']:.0f} |"
                   for r in picked]
-        final = (read_json(run / "final.json") or {}).get("policy")
-        if final:
-            lines += ["", "| final evaluation | successes / trials | success rate | reaching speed (deg/s) | drops |",
-                      "|---|---|---|---|---|",
-                      f"| ours | {final['successes']}/{final['trials']} | {final['success_rate']:.3f} | "
-                      f"{final['reaching_speed_deg_s']:.1f} +- {final['reaching_speed_std_deg_s']:.1f} | {final['eval_drops']} |",
-                      f"| paper | 100/{p['trials']} | {p['success_rate']} | {p['speed']} +- {p['speed_std']} | {p['drops']} |"]
+        final = read_json(run / "final.json") or {}
+        if final.get("policy"):
+            lines += ["", "| final evaluation | successes / trials | success rate | mean final heading error (deg) | "
+                      "reaching speed (deg/s) | drops |", "|---|---|---|---|---|---|"]
+            for label, r in (("learned policy", final["policy"]), ("MPC", final.get("mpc"))):
+                if r:
+                    lines.append(f"| {label} | {r['successes']}/{r['trials']} | {r['success_rate']:.3f} | "
+                                 f"{r['heading_error_deg']:.1f} | {r['reaching_speed_deg_s']:.1f} +- "
+                                 f"{r['reaching_speed_std_deg_s']:.1f} | {r['eval_drops']} |")
+            lines.append(f"| paper (learned policy) | 100/{p['trials']} | {p['success_rate']} | - | "
+                         f"{p['speed']} +- {p['speed_std']} | {p['drops']} |")
         lines.append("")
     return lines
