@@ -94,16 +94,19 @@ def main(cfg: DictConfig) -> None:
     attempts = progress["attempts"]
     plan = np.concatenate([a["plan_ms"] for a in attempts]) if attempts else np.zeros(1)
     kept = [a for a in attempts if a["success"]]
+    # Rotation: mean speed of the kept full turns. Reorientation: mean final |heading error| instead.
+    if cfg.env.task == "rotation":
+        task_metric = dict(speed_deg_s=float(np.mean([360.0 / (a["steps"] / 10) for a in kept])) if kept else 0.0)
+    else:
+        task_metric = dict(final_heading_error_deg=float(np.mean([a["final_heading_error_deg"] for a in kept]))
+                           if kept else None)
     summary = dict(
         trajectories=progress["kept"],
         attempts=len(attempts),
         successes=len(kept),
         drops=sum(a["dropped"] for a in attempts),
         transitions=len(buffer),
-        # Rotation: mean speed of the kept full turns. Reorientation: mean final |heading error| instead.
-        **({"speed_deg_s": float(np.mean([360.0 / (a["steps"] / 10) for a in kept])) if kept else 0.0}
-           if cfg.env.task == "rotation" else
-           {"final_heading_error_deg": float(np.mean([a["final_heading_error_deg"] for a in kept])) if kept else None}),
+        **task_metric,
         mean_return=float(np.mean([a["return_"] for a in kept])) if kept else 0.0,
         online_minutes=sum(a["steps"] for a in attempts) / 600.0,
         plan_ms_p50=float(np.percentile(plan, 50)),

@@ -134,6 +134,8 @@ def consecutive_lines(tests: dict[str, dict]) -> list[str]:
              "speed over the test (deg/s) | speed while rotating (deg/s) | simulated time (min) | wall (min) |",
              "|---|---|---|---|---|---|---|---|"]
     for label, c in tests.items():
+        # Both speeds from the raw counts: files written before speed_while_rotating_deg_s existed hold the
+        # while-rotating speed under speed_deg_s, so the stored fields do not mean the same in every file.
         overall = 360.0 * c["rotations"] / (c["steps"] / 10.0)  # the time lost to drops and stalls included
         rotating = 360.0 * c["rotations"] / sum(c["rotation_durations_s"]) if c["rotations"] else 0.0
         lines.append(f"| {label} | {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c.get('stalls', '-')} | "
