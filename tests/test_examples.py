@@ -1,5 +1,6 @@
 """Smoke runs of the rotation pipeline's stage scripts, as subprocesses with tiny sizes."""
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -91,11 +92,15 @@ def test_results_doc_is_generated_from_the_logged_runs(tiny_run, tmp_path):
 
 
 def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_run, tmp_path):
+    tiny_run = Path(shutil.copytree(tiny_run, tmp_path / "run"))  # a second seed is added below
+    shutil.copytree(tiny_run / "online" / "full_seed0", tiny_run / "online" / "full_seed1")
     tiny = ["evaluate.checkpoint=snapshot_step20.pt", "env.max_steps=10", "network.num_cells=[32,32]"]
     run("evaluate.py", f"run_dir={tiny_run}", *tiny, "evaluate.output=extended.json", "evaluate.episodes=2",
         "evaluate.until_successes=1", "evaluate.mpc_episodes=1", "mpc.horizon=2", "mpc.num_samples=4", "mpc.num_elites=2")
-    run("evaluate.py", f"run_dir={tiny_run}", *tiny, "evaluate.output=consecutive.json", "evaluate.episodes=1",
-        "evaluate.consecutive_rotations=2", "evaluate.consecutive_max_steps=15")
+    run("evaluate.py", f"run_dir={tiny_run}", "seed=1", *tiny, "evaluate.output=extended.json", "evaluate.episodes=1")
+    for seed in (0, 1):
+        run("evaluate.py", f"run_dir={tiny_run}", f"seed={seed}", *tiny, "evaluate.output=consecutive.json",
+            "evaluate.episodes=1", "evaluate.consecutive_rotations=2", "evaluate.consecutive_max_steps=15")
     online = tiny_run / "online" / "full_seed0"
     assert json.loads((online / "extended.json").read_text())["checkpoint"] == "snapshot_step20.pt"
     assert json.loads((online / "consecutive.json").read_text())["consecutive"]["steps"] <= 15
@@ -104,14 +109,18 @@ def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_r
     config.write_text(json.dumps(dict(
         experiments=dict(tiny=dict(run_dir=str(tiny_run), title="Tiny", commands=["run tiny"])),
         extended=dict(experiment="tiny", run="full_seed0", file="extended.json", command="evaluate tiny",
-                      consecutive=[dict(label="snapshot", file="consecutive.json", command="long test tiny")]),
+                      other_seeds=dict(runs=["full_seed1"], command="evaluate seed 1"),
+                      consecutive=[dict(label="snapshot", file="consecutive.json", command="long test tiny"),
+                                   dict(label="seed 1", run="full_seed1", file="consecutive.json", command="long 1")]),
         ppo=dict(run_dir=str(tmp_path / "ppo"), command="train ppo"),
     )))  # JSON is YAML
     run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
     doc = (tmp_path / "docs" / "results.md").read_text()
     assert "## Extended evaluation" in doc and "| PPO sim-to-real (0.00M sim steps) | plant |" in doc
     assert "## Consecutive rotations" in doc and "| snapshot | " in doc and "20/28 at 31.5 deg/s" in doc
-    assert doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny") < doc.index("long test tiny")
+    assert "| learned policy (SAC + MPC scaffolding), full_seed1 | plant |" in doc and "| seed 1 | " in doc
+    assert (doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny") < doc.index("evaluate seed 1")
+            < doc.index("long test tiny") < doc.index("long 1"))
     for png in ("curves_tiny.png", "ppo_training.png", "consecutive.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 0
 

@@ -123,15 +123,20 @@ def main() -> None:
     if ext_cfg:
         run = docs / "runs" / ext_cfg["experiment"] / ext_cfg["run"]
         ext = read_json(run / ext_cfg["file"])
-        for test in ext_cfg.get("consecutive", []):  # one long test per learner snapshot
-            result = (read_json(run / test["file"]) or {}).get("consecutive")
+        others = ext_cfg.get("other_seeds") or {}
+        other_seeds = {name: r for name in others.get("runs", [])
+                       if (r := read_json(run.parent / name / ext_cfg["file"]))}
+        for test in ext_cfg.get("consecutive", []):  # one long test per learner snapshot (another run if it names one)
+            result = (read_json(run.parent / test.get("run", ext_cfg["run"]) / test["file"]) or {}).get("consecutive")
             if result:
                 consecutive[test["label"]] = result
                 long_commands.append(test["command"])
     if ext:
         bench = read_json(ROOT / "benchmarks" / "results" / "mpc.json")  # the MPC's plan time on an idle machine
-        lines += extended_lines(ext, ppo, f"{ext_cfg['experiment']}/{ext_cfg['run']}", bench)
+        lines += extended_lines(ext, ppo, f"{ext_cfg['experiment']}/{ext_cfg['run']}", bench, other_seeds)
         commands.append(ext_cfg["command"])
+        if other_seeds:
+            commands.append(others["command"])
     if consecutive:
         plot_consecutive(consecutive, docs / "consecutive.png")
         lines += consecutive_lines(consecutive)

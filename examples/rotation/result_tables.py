@@ -93,17 +93,26 @@ def ablation_lines(figures: dict[str, dict]) -> list[str]:
     return lines
 
 
-def extended_lines(ext: dict, ppo: dict | None, run_label: str, bench: dict | None = None) -> list[str]:
+def extended_lines(ext: dict, ppo: dict | None, run_label: str, bench: dict | None = None,
+                   other_seeds: dict[str, dict] | None = None) -> list[str]:
+    """The 20-rotation comparison. ``other_seeds`` maps further runs of the same method to their policy-only
+    evaluation under the same protocol: one more policy row each, and the speed ratio over all seeds."""
+    other_seeds = other_seeds or {}
     lines = ["## Extended evaluation (learned policy after 20 online minutes)", "",
-             f"Policy: the snapshot of `{run_label}` at 20 online minutes ({ext.get('checkpoint', '?')}). Episodes run until "
-             "20 succeed (at most 40 trials), deterministic actions, plants seeded apart from training.", "",
+             f"Policy: the snapshot of `{run_label}` at 20 online minutes ({ext.get('checkpoint', '?')})"
+             + (f", and of {', '.join(f'`{r}`' for r in other_seeds)} (policy only)" if other_seeds else "")
+             + ". Episodes run until 20 succeed (at most 40 trials), deterministic actions, plants seeded apart from "
+             "training.", "",
              "| controller | where | successes / trials | speed (deg/s) | drops | paper |", "|---|---|---|---|---|---|"]
 
     def row(label, where, r, paper):
         lines.append(f"| {label} | {where} | {r['successes']}/{r['trials']} | {r['rotation_speed_deg_s']:.1f} | "
                      f"{r['eval_drops']} | {paper['trials']} at {paper['speed']} deg/s |")
 
-    row("learned policy (SAC + MPC scaffolding)", "plant", ext["policy"], PAPER_EXTENDED["policy"])
+    row(f"learned policy (SAC + MPC scaffolding), {run_label.rsplit('/', 1)[-1]}", "plant", ext["policy"],
+        PAPER_EXTENDED["policy"])
+    for run_name, other in other_seeds.items():
+        row(f"learned policy (SAC + MPC scaffolding), {run_name}", "plant", other["policy"], PAPER_EXTENDED["policy"])
     if "mpc" in ext:
         row("MPC (direct)", "plant", ext["mpc"], PAPER_EXTENDED["mpc"])
     if ppo:
@@ -112,7 +121,10 @@ def extended_lines(ext: dict, ppo: dict | None, run_label: str, bench: dict | No
         row(f"PPO sim-to-real ({t['frames'] / 1e6:.2f}M sim steps)", "plant", ppo["plant"], PAPER_EXTENDED["ppo"])
     if "mpc" in ext and ext["mpc"]["rotation_speed_deg_s"] > 0:
         ratio = ext["policy"]["rotation_speed_deg_s"] / ext["mpc"]["rotation_speed_deg_s"]
-        lines += ["", f"Speed ratio policy / MPC: {ratio:.2f}x (paper {55.3 / 9.9:.1f}x; target >= 5x). Decision time: "
+        speeds = [ext["policy"]["rotation_speed_deg_s"]] + [o["policy"]["rotation_speed_deg_s"] for o in other_seeds.values()]
+        over_seeds = (f"; over the {len(speeds)} seeds' policies {min(speeds) / ext['mpc']['rotation_speed_deg_s']:.2f}x "
+                      f"to {max(speeds) / ext['mpc']['rotation_speed_deg_s']:.2f}x") if other_seeds else ""
+        lines += ["", f"Speed ratio policy / MPC: {ratio:.2f}x{over_seeds} (paper {55.3 / 9.9:.1f}x; target >= 5x). Decision time: "
                       f"policy {ext['policy_decision_ms']:.2f} ms, MPC {fmt(ext.get('mpc_decision_ms'))} ms (median, timed while "
                       "other runs shared the 2 cores" + (f"; `benchmarks/mpc.py` on an idle machine: p50 "
                       f"{bench['plan_ms_p50']:.0f} ms" if bench else "") + ")."]

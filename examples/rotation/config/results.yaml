@@ -13,12 +13,16 @@ experiments:
     note: >-
       Deviation forced by the machine: 2 critic updates (and 1 actor update) per env step instead of 8, with two to four
       runs side by side on the 2 cores, one torch thread each (the wall column shows what each window cost).
-      Same MPC dataset and the same pretrained learner (seed 0) as the UTD-8 run; everything else is the paper's setting.
+      Same MPC dataset as the UTD-8 run; seed 0 starts from its pretrained learner, seeds 1 and 2 pretrain their own on
+      that dataset (pretrain_seed<k>); everything else is the paper's setting.
     commands:
       - mkdir -p runs/grid_utd2 && cp -r runs/rotation/mpc_data runs/rotation/pretrain runs/grid_utd2/
       - bash scripts/grid_utd2.sh full:0 no_pretrain:0        # then, when they finish:
       - bash scripts/grid_utd2.sh guidance_only:0 no_guidance:0
       - bash scripts/grid_utd2.sh replay_only:0 rl_only:0
+      - bash scripts/grid_utd2.sh full:1 full:2                # seeds 1 and 2 pretrain their own learner first
+      - bash scripts/grid_utd2.sh no_guidance:1 no_pretrain:1
+      - bash scripts/grid_utd2.sh guidance_only:1
 extended:                     # the extended evaluation after 20 online minutes and the 1000-rotation test
   experiment: grid_utd2
   run: full_seed0
@@ -26,16 +30,34 @@ extended:                     # the extended evaluation after 20 online minutes 
   command: >-
     python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=snapshot_step12000.pt
     evaluate.output=extended.json evaluate.episodes=40 evaluate.until_successes=20 evaluate.mpc_episodes=40
-  consecutive:                # the 1000-rotation test, one per learner snapshot
-    - label: 20 online minutes
+  other_seeds:                # the same protocol, policy only, on the other seeds' 20-minute snapshots
+    runs: [full_seed1, full_seed2]
+    command: >-
+      for s in 1 2; do python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=$s
+      evaluate.checkpoint=snapshot_step12000.pt evaluate.output=extended.json evaluate.episodes=40
+      evaluate.until_successes=20; done
+  consecutive:                # the 1000-rotation test, one per learner snapshot (run: another run of the experiment)
+    - label: full_seed0 at 20 online minutes
       file: consecutive.json
       command: >-
         python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=snapshot_step12000.pt
         evaluate.output=consecutive.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
-    - label: 45 online minutes
+    - label: full_seed0 at 45 online minutes
       file: consecutive_45min.json
       command: >-
         python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=checkpoint.pt
+        evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
+    - label: full_seed1 at 45 online minutes
+      run: full_seed1
+      file: consecutive_45min.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=1 evaluate.checkpoint=checkpoint.pt
+        evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
+    - label: full_seed2 at 45 online minutes
+      run: full_seed2
+      file: consecutive_45min.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=2 evaluate.checkpoint=checkpoint.pt
         evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
 ppo:
   run_dir: runs/ppo
