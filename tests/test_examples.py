@@ -111,7 +111,8 @@ def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_r
         extended=dict(experiment="tiny", run="full_seed0", file="extended.json", command="evaluate tiny",
                       other_seeds=dict(runs=["full_seed1"], command="evaluate seed 1"),
                       consecutive=[dict(label="snapshot", file="consecutive.json", command="long test tiny"),
-                                   dict(label="seed 1", run="full_seed1", file="consecutive.json", command="long 1")]),
+                                   dict(label="seed 1", experiment="tiny", run="full_seed1", file="consecutive.json",
+                                        command="long 1")]),
         ppo=dict(run_dir=str(tmp_path / "ppo"), command="train ppo"),
     )))  # JSON is YAML
     run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))

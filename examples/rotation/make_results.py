@@ -126,8 +126,9 @@ def main() -> None:
         others = ext_cfg.get("other_seeds") or {}
         other_seeds = {name: r for name in others.get("runs", [])
                        if (r := read_json(run.parent / name / ext_cfg["file"]))}
-        for test in ext_cfg.get("consecutive", []):  # one long test per learner snapshot (another run if it names one)
-            result = (read_json(run.parent / test.get("run", ext_cfg["run"]) / test["file"]) or {}).get("consecutive")
+        for test in ext_cfg.get("consecutive", []):  # one long test per learner (another run if the test names one)
+            test_run = docs / "runs" / test.get("experiment", ext_cfg["experiment"]) / test.get("run", ext_cfg["run"])
+            result = (read_json(test_run / test["file"]) or {}).get("consecutive")
             if result:
                 consecutive[test["label"]] = result
                 long_commands.append(test["command"])

@@ -23,6 +23,18 @@ experiments:
       - bash scripts/grid_utd2.sh full:1 full:2                # seeds 1 and 2 pretrain their own learner first
       - bash scripts/grid_utd2.sh no_guidance:1 no_pretrain:1
       - bash scripts/grid_utd2.sh guidance_only:1
+  continuous:
+    run_dir: runs/continuous
+    title: Full method with continuous training episodes (UTD 2)
+    note: >-
+      As full_seed0 of the grid (same MPC data and pretrained learner, UTD 2), but training episodes go on after each full
+      rotation (env.continuous=true) until a drop or the 90 s cap, so the learner also sees the states after a rotation
+      that the 1000-rotation test meets. Periodic evaluations still end at one rotation.
+    commands:
+      - mkdir -p runs/continuous && cp -r runs/rotation/mpc_data runs/rotation/pretrain runs/continuous/
+      - >-
+        OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/continuous ablation=full seed=0
+        online.utd=2 online.actor_every=2 env.continuous=true
 extended:                     # the extended evaluation after 20 online minutes and the 1000-rotation test
   experiment: grid_utd2
   run: full_seed0
@@ -58,6 +70,13 @@ extended:                     # the extended evaluation after 20 online minutes 
       file: consecutive_45min.json
       command: >-
         python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=2 evaluate.checkpoint=checkpoint.pt
+        evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
+    - label: continuous training, 45 online minutes
+      experiment: continuous
+      run: full_seed0
+      file: consecutive_45min.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/continuous evaluate.checkpoint=checkpoint.pt
         evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
 ppo:
   run_dir: runs/ppo
