@@ -70,6 +70,7 @@ def test_consecutive_rotations_go_on_after_a_drop_and_count_it():
     env = scripted_env(2 * math.pi / 10 + 1e-4, drop_at=25, continuous=True)
     metrics = evaluate_consecutive(env, HOLD, rotations=5, max_steps=1000)
     assert (metrics["rotations"], metrics["drops"], metrics["runs"], metrics["steps"]) == (5, 2, 3, 60)
+    assert metrics["rotations_per_run"] == [2, 2, 1]  # the last run stops at the 5th rotation
     np.testing.assert_allclose(metrics["rotation_durations_s"], [1.0, 1.0, 1.0, 1.0, 1.0])
     np.testing.assert_allclose(metrics["rotation_completed_at_s"], [1.0, 2.0, 3.0, 4.0, 5.0])
     assert metrics["speed_while_rotating_deg_s"] == pytest.approx(360.0)
@@ -83,6 +84,7 @@ def test_a_stalled_run_is_reset_and_counted():
     env = make_env("rotation", hand=ScriptedHand([(REST_POS, rolled(a)) for a in angles]), continuous=True)
     metrics = evaluate_consecutive(env, HOLD, rotations=3, max_steps=1000, stall_steps=15)
     assert (metrics["rotations"], metrics["stalls"], metrics["drops"], metrics["runs"]) == (3, 1, 0, 2)
+    assert metrics["rotations_per_run"] == [2, 1]
     assert metrics["steps"] == 35 + 10
 
 

@@ -1,5 +1,6 @@
 """Smoke runs of the rotation pipeline's stage scripts, as subprocesses with tiny sizes."""
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -120,6 +121,7 @@ def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_r
     assert "## Extended evaluation" in doc and "| PPO sim-to-real (0.00M sim steps) | plant |" in doc
     assert "## Consecutive rotations" in doc and "| snapshot | " in doc and "20/28 at 31.5 deg/s" in doc
     assert "| learned policy (SAC + MPC scaffolding), full_seed1 | plant |" in doc and "| seed 1 | " in doc
+    assert re.search(r"\| snapshot \|.*\| \d+ of \d+ \|\n", doc)  # failures before a run's first rotation
     assert (doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny") < doc.index("evaluate seed 1")
             < doc.index("long test tiny") < doc.index("long 1"))
     for png in ("curves_tiny.png", "ppo_training.png", "consecutive.png"):

@@ -143,16 +143,23 @@ def consecutive_lines(tests: dict[str, dict]) -> list[str]:
     p = PAPER_EXTENDED["consecutive"]
     lines = ["## Consecutive rotations", "",
              "| learner | rotations | drops (each a reset) | stalls (60 s without a rotation; reset) | "
-             "speed over the test (deg/s) | speed while rotating (deg/s) | simulated time (min) | wall (min) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "speed over the test (deg/s) | speed while rotating (deg/s) | simulated time (min) | wall (min) | "
+             "drops and stalls before the run's 1st rotation |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for label, c in tests.items():
+        # Every run but the last ends in a drop or a stall; those ending without a rotation failed on the kind of
+        # state training episodes start from, the others after a rotation (absent from older files).
+        per_run, failed, early = c.get("rotations_per_run"), c["drops"] + c.get("stalls", 0), "-"
+        if per_run is not None:
+            failed_runs = per_run if failed == len(per_run) else per_run[:-1]  # else the last reached the target
+            early = f"{sum(r == 0 for r in failed_runs)} of {failed}"
         # Both speeds from the raw counts: files written before speed_while_rotating_deg_s existed hold the
         # while-rotating speed under speed_deg_s, so the stored fields do not mean the same in every file.
         overall = 360.0 * c["rotations"] / (c["steps"] / 10.0)  # the time lost to drops and stalls included
         rotating = 360.0 * c["rotations"] / sum(c["rotation_durations_s"]) if c["rotations"] else 0.0
         lines.append(f"| {label} | {c['rotations']} of {c['target_rotations']} | {c['drops']} | {c.get('stalls', '-')} | "
-                     f"{overall:.1f} | {rotating:.1f} | {c['steps'] / 600:.1f} | {c['wall_s'] / 60:.1f} |")
-    lines.append(f"| paper | {p['rotations']} | {p['drops']} | - | {p['speed']} | - | - | - |")
+                     f"{overall:.1f} | {rotating:.1f} | {c['steps'] / 600:.1f} | {c['wall_s'] / 60:.1f} | {early} |")
+    lines.append(f"| paper | {p['rotations']} | {p['drops']} | - | {p['speed']} | - | - | - | - |")
     return lines + ["", "![consecutive](results/consecutive.png)", ""]
 
 

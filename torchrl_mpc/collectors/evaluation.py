@@ -106,7 +106,8 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
     counted as a stall, then reset like a drop. Returns the total rotations, the drops, the stalls, the
     number of runs, the speed over the whole test (``speed_deg_s``: all rotations over all steps,
     the time lost to drops and stalls included) and while rotating (over the completed rotations'
-    durations only), and every rotation's duration and completion time (s, for speed-over-time plots).
+    durations only), every rotation's duration and completion time (s, for speed-over-time plots), and
+    the rotations of each run (``rotations_per_run``).
 
     Examples:
         >>> import torch
@@ -120,11 +121,12 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
     """
     if rotations < 1 or max_steps < 1:
         raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
-    durations, drops, stalls, runs, steps = [], 0, 0, 0, 0
+    durations, drops, stalls, runs, steps, per_run = [], 0, 0, 0, 0, []
     while len(durations) < rotations and steps < max_steps:
         run = evaluate_continuous(env, policy, rotations=rotations - len(durations), max_steps=max_steps - steps,
                                   stall_steps=stall_steps)
         runs += 1
+        per_run.append(run["rotations"])
         steps += run["steps"]
         drops += run["dropped"]
         stalls += run["stalled"]
@@ -142,6 +144,7 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
         speed_while_rotating_deg_s=360.0 * len(durations) / float(np.sum(durations)) if durations else 0.0,
         rotation_durations_s=[float(d) for d in durations],
         rotation_completed_at_s=[float(t) for t in times],
+        rotations_per_run=per_run,  # where in a run the drops come: before the first rotation, or after
         target_rotations=rotations,
     )
 
