@@ -234,3 +234,22 @@ def test_a_resumed_table_drops_the_rows_logged_after_its_checkpoint(tmp_path):
         table.append(dict(frames=frames, value=frames / 10))
     MetricsTable(tmp_path / "t.csv", resume=True, keep_until=("frames", 20)).append(dict(frames=30, value=9.0))
     assert (tmp_path / "t.csv").read_text().splitlines() == ["frames,value", "10,1.0", "20,2.0", "30,9.0"]
+
+
+def test_targets_table_is_computed_from_the_figures(monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    from result_tables import targets_lines
+
+    def figures(first, drops):
+        return dict(first_5of5_min=first, drops_total=drops)
+
+    grid = {"full_seed0": figures(2.0, 2), "full_seed1": figures(6.0, 3), "no_pretrain_seed0": figures(15.0, 20)}
+    speeds = lambda v: dict(policy=dict(rotation_speed_deg_s=v))  # noqa: E731
+    ext = dict(speeds(60.0), mpc=dict(rotation_speed_deg_s=10.0))
+    long_test = {"a": dict(rotations=1000, drops=0)}
+    doc = "\n".join(targets_lines(grid, ext, {"full_seed1": speeds(40.0)}, long_test, {"speed_ratio": "MPC too fast"}))
+    assert "| 4.0 min (2/2 seeds reach 5/5) | yes |" in doc and "| 2.5 (2, 3) | yes |" in doc
+    assert "| 6.00x, 4.00x (1 of 2 seeds) | no | MPC too fast |" in doc  # a note shows only while missed
+    assert "a: 1000 rotations, 0 drops | yes |" in doc and "paper full < no_pretrain | yes |" in doc
+    grid["full_seed1"] = figures(None, 40)  # a seed that never reaches 5/5 fails the time target
+    assert "| 2.0 min (1/2 seeds reach 5/5) | no |" in "\n".join(targets_lines(grid, None, {}, {}))

@@ -57,40 +57,87 @@ def dataset_lines(d: dict) -> list[str]:
             f"{d['plan_ms_p50']:.0f}/{d['plan_ms_p95']:.0f} ms.", ""]
 
 
-def ablation_lines(figures: dict[str, dict]) -> list[str]:
-    """Mean over seeds per ablation, the paper beside it, and the ordering by time to the first 5/5."""
+def _by_ablation(figures: dict[str, dict]) -> dict[str, list[dict]]:
     by_ablation: dict[str, list[dict]] = {}
     for run_name, f in figures.items():
         by_ablation.setdefault(run_name.rsplit("_seed", 1)[0], []).append(f)
+    return by_ablation
+
+
+def _mean(xs):
+    xs = [x for x in xs if x is not None]
+    return sum(xs) / len(xs) if xs else None
+
+
+def ablation_order(figures: dict[str, dict]) -> tuple[list[str], list[str]]:
+    """Our ablations ranked (all seeds at 5/5 first, by mean time; the rest by mean drops), and the paper's order."""
+    by_ablation = _by_ablation(figures)
+    order = []
+    for ablation, fs in by_ablation.items():
+        first = [f["first_5of5_min"] for f in fs]
+        reached_all = all(x is not None for x in first)
+        order.append(((0, _mean(first)) if reached_all else (1, _mean([f["drops_total"] for f in fs])), ablation))
+    return [a for _, a in sorted(order)], [a for a in PAPER_ORDER if a in by_ablation]
+
+
+def ablation_lines(figures: dict[str, dict]) -> list[str]:
+    """Mean over seeds per ablation, the paper beside it, and the ordering by time to the first 5/5."""
+    by_ablation = _by_ablation(figures)
     lines = ["| ablation | seeds | online minutes | first 5/5 (min), mean of seeds reaching it | reached | paper | "
              "drops until then (mean) | drops in the window (mean, per seed) | paper drops |",
              "|---|---|---|---|---|---|---|---|---|"]
-
-    def mean(xs):
-        xs = [x for x in xs if x is not None]
-        return sum(xs) / len(xs) if xs else None
-
-    order = []
     for ablation in [a for a in PAPER_ORDER if a in by_ablation] + sorted(set(by_ablation) - set(PAPER)):
         fs = by_ablation[ablation]
         first = [f["first_5of5_min"] for f in fs]
-        reached = sum(x is not None for x in first)
         paper = PAPER.get(ablation, {})
         per_seed = ", ".join(f"{f['drops_total']:.0f}" for f in fs)
         lines.append(
-            f"| {ablation} | {len(fs)} | {min(f['online_minutes'] for f in fs):.1f} | {fmt(mean(first))} | "
-            f"{reached}/{len(fs)} | {fmt(paper.get('first_5of5_min'))} | {fmt(mean([f['drops_at_first_5of5'] for f in fs]))} | "
-            f"{fmt(mean([f['drops_total'] for f in fs]))} ({per_seed}) | {fmt(paper.get('drops'))} |")
-        # Rank: reached 5/5 first (by mean time), then the rest by drops in the window.
-        key = (0, mean(first)) if reached == len(fs) else (1, mean([f["drops_total"] for f in fs]))
-        order.append((key, ablation))
-    ours = [a for _, a in sorted(order)]
-    paper_order = [a for a in PAPER_ORDER if a in by_ablation]
+            f"| {ablation} | {len(fs)} | {min(f['online_minutes'] for f in fs):.1f} | {fmt(_mean(first))} | "
+            f"{sum(x is not None for x in first)}/{len(fs)} | {fmt(paper.get('first_5of5_min'))} | "
+            f"{fmt(_mean([f['drops_at_first_5of5'] for f in fs]))} | "
+            f"{fmt(_mean([f['drops_total'] for f in fs]))} ({per_seed}) | {fmt(paper.get('drops'))} |")
+    ours, paper_order = ablation_order(figures)
     short = [a for a in by_ablation if min(f["online_minutes"] for f in by_ablation[a]) < WINDOW_MIN]
     lines += ["", f"Ordering (all seeds at 5/5 first, by mean time; then by mean drops): ours {' < '.join(ours)}; "
                   f"paper {' < '.join(paper_order)}; {'same' if ours == paper_order else 'different'}"
                   + (f" (provisional: {', '.join(short)} not yet at {WINDOW_MIN} minutes)." if short else "."), ""]
     return lines
+
+
+def targets_lines(figures: dict[str, dict], ext: dict | None, other_seeds: dict[str, dict],
+                  consecutive: dict[str, dict], notes: dict[str, str] | None = None) -> list[str]:
+    """The issue's targets, each with the measured figure and whether it is met (computed, never typed in);
+    ``notes`` maps a target (first_5of5, drops, speed_ratio, consecutive, ordering) to what we think limits it."""
+    notes = notes or {}
+    full = [f for name, f in figures.items() if name.rsplit("_seed", 1)[0] == "full"]
+    lines = ["## Targets", "", "| target | measured | met | what we think limits it |", "|---|---|---|---|"]
+
+    def row(key, target, measured, met):
+        lines.append(f"| {target} | {measured} | {'yes' if met else 'no'} | {notes.get(key, '') if not met else ''} |")
+
+    if full:
+        first = [f["first_5of5_min"] for f in full]
+        reached = [x for x in first if x is not None]
+        drops = [f["drops_total"] for f in full]
+        row("first_5of5", "full method: first 5/5 within 7.4 online minutes (mean of seeds)",
+            f"{fmt(sum(reached) / len(reached)) if reached else '-'} min ({len(reached)}/{len(full)} seeds reach 5/5)",
+            len(reached) == len(full) and sum(reached) / len(reached) <= 7.4)
+        row("drops", "full method: at most 3 drops in the window (mean of seeds)",
+            f"{sum(drops) / len(drops):.1f} ({', '.join(f'{d:.0f}' for d in drops)})", sum(drops) / len(drops) <= 3)
+    if ext and ext.get("mpc", {}).get("rotation_speed_deg_s"):
+        ratios = [r["policy"]["rotation_speed_deg_s"] / ext["mpc"]["rotation_speed_deg_s"]
+                  for r in [ext, *other_seeds.values()]]
+        row("speed_ratio", "learned policy at least 5x the MPC's speed over 20 rotations",
+            ", ".join(f"{r:.2f}x" for r in ratios) + f" ({sum(r >= 5 for r in ratios)} of {len(ratios)} seeds)",
+            all(r >= 5 for r in ratios))
+    if consecutive:
+        row("consecutive", "1000 consecutive rotations without a drop",
+            "; ".join(f"{label}: {c['rotations']} rotations, {c['drops']} drops" for label, c in consecutive.items()),
+            any(c["rotations"] >= 1000 and c["drops"] == 0 for c in consecutive.values()))
+    if len({name.rsplit("_seed", 1)[0] for name in figures}) > 1:
+        ours, paper = ablation_order(figures)
+        row("ordering", "the ablation ordering holds", f"ours {' < '.join(ours)}; paper {' < '.join(paper)}", ours == paper)
+    return lines + [""]
 
 
 def extended_lines(ext: dict, ppo: dict | None, run_label: str, bench: dict | None = None,

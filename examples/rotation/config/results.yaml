@@ -87,3 +87,17 @@ adaptation:                   # issue 7: hex35 and cylinder55 from the full-meth
 reorientation:                # issue 7: goal-conditioned reorientation, full method
   run_dir: runs/reorientation
   command: python examples/reorientation/run_reorientation.py
+target_notes:                 # what we think limits a missed target (shown only while it is missed; no figures
+                              # here: every number in the doc comes from the result files)
+  drops: >-
+    Our policies rotate much faster than the paper's hardware policy (extended evaluation) and the reward pays for
+    angle turned without limit; drops are the price. UTD 2 instead of 8 may matter too (not tested).
+  speed_ratio: >-
+    Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
+  consecutive: >-
+    The first rotation after a reset almost never fails (last column of the consecutive table); training episodes
+    end at one rotation, so the states after it are never trained on. Continuous training episodes cut the drops
+    most, at a lower speed (1 seed).
+  ordering: >-
+    No Guidance starts from a pretrained actor that already rotates, so it ranks second; Guidance Only learns from
+    scratch with a quarter of the paper's updates and never reaches 5/5 (1 seed).
