@@ -69,6 +69,12 @@ def _mean(xs):
     return sum(xs) / len(xs) if xs else None
 
 
+def speed_ratios(ext: dict, other_seeds: dict[str, dict]) -> list[float]:
+    """Each seed's policy speed over the MPC's (the MPC is evaluated once, with the first seed's run)."""
+    mpc = ext["mpc"]["rotation_speed_deg_s"]
+    return [r["policy"]["rotation_speed_deg_s"] / mpc for r in [ext, *other_seeds.values()]]
+
+
 def ablation_order(figures: dict[str, dict]) -> tuple[list[str], list[str]]:
     """Our ablations ranked (all seeds at 5/5 first, by mean time; the rest by mean drops), and the paper's order."""
     by_ablation = _by_ablation(figures)
@@ -109,7 +115,8 @@ def targets_lines(figures: dict[str, dict], ext: dict | None, other_seeds: dict[
     """The issue's targets, each with the measured figure and whether it is met (computed, never typed in);
     ``notes`` maps a target (first_5of5, drops, speed_ratio, consecutive, ordering) to what we think limits it."""
     notes = notes or {}
-    full = [f for name, f in figures.items() if name.rsplit("_seed", 1)[0] == "full"]
+    by_ablation = _by_ablation(figures)
+    full = by_ablation.get("full", [])
     lines = ["## Targets", "", "| target | measured | met | what we think limits it |", "|---|---|---|---|"]
 
     def row(key, target, measured, met):
@@ -117,16 +124,15 @@ def targets_lines(figures: dict[str, dict], ext: dict | None, other_seeds: dict[
 
     if full:
         first = [f["first_5of5_min"] for f in full]
-        reached = [x for x in first if x is not None]
+        reached, mean_first = sum(x is not None for x in first), _mean(first)
         drops = [f["drops_total"] for f in full]
         row("first_5of5", "full method: first 5/5 within 7.4 online minutes (mean of seeds)",
-            f"{fmt(sum(reached) / len(reached)) if reached else '-'} min ({len(reached)}/{len(full)} seeds reach 5/5)",
-            len(reached) == len(full) and sum(reached) / len(reached) <= 7.4)
+            f"{fmt(mean_first)} min ({reached}/{len(full)} seeds reach 5/5)",
+            reached == len(full) and mean_first <= 7.4)
         row("drops", "full method: at most 3 drops in the window (mean of seeds)",
-            f"{sum(drops) / len(drops):.1f} ({', '.join(f'{d:.0f}' for d in drops)})", sum(drops) / len(drops) <= 3)
+            f"{_mean(drops):.1f} ({', '.join(f'{d:.0f}' for d in drops)})", _mean(drops) <= 3)
     if ext and ext.get("mpc", {}).get("rotation_speed_deg_s"):
-        ratios = [r["policy"]["rotation_speed_deg_s"] / ext["mpc"]["rotation_speed_deg_s"]
-                  for r in [ext, *other_seeds.values()]]
+        ratios = speed_ratios(ext, other_seeds)
         row("speed_ratio", "learned policy at least 5x the MPC's speed over 20 rotations",
             ", ".join(f"{r:.2f}x" for r in ratios) + f" ({sum(r >= 5 for r in ratios)} of {len(ratios)} seeds)",
             all(r >= 5 for r in ratios))
@@ -134,7 +140,7 @@ def targets_lines(figures: dict[str, dict], ext: dict | None, other_seeds: dict[
         row("consecutive", "1000 consecutive rotations without a drop",
             "; ".join(f"{label}: {c['rotations']} rotations, {c['drops']} drops" for label, c in consecutive.items()),
             any(c["rotations"] >= 1000 and c["drops"] == 0 for c in consecutive.values()))
-    if len({name.rsplit("_seed", 1)[0] for name in figures}) > 1:
+    if len(by_ablation) > 1:
         ours, paper = ablation_order(figures)
         row("ordering", "the ablation ordering holds", f"ours {' < '.join(ours)}; paper {' < '.join(paper)}", ours == paper)
     return lines + [""]
@@ -167,11 +173,10 @@ def extended_lines(ext: dict, ppo: dict | None, run_label: str, bench: dict | No
         row(f"PPO sim-to-real ({t['frames'] / 1e6:.2f}M sim steps)", "simulation", ppo["sim"], PAPER_EXTENDED["ppo"])
         row(f"PPO sim-to-real ({t['frames'] / 1e6:.2f}M sim steps)", "plant", ppo["plant"], PAPER_EXTENDED["ppo"])
     if "mpc" in ext and ext["mpc"]["rotation_speed_deg_s"] > 0:
-        ratio = ext["policy"]["rotation_speed_deg_s"] / ext["mpc"]["rotation_speed_deg_s"]
-        speeds = [ext["policy"]["rotation_speed_deg_s"]] + [o["policy"]["rotation_speed_deg_s"] for o in other_seeds.values()]
-        over_seeds = (f"; over the {len(speeds)} seeds' policies {min(speeds) / ext['mpc']['rotation_speed_deg_s']:.2f}x "
-                      f"to {max(speeds) / ext['mpc']['rotation_speed_deg_s']:.2f}x") if other_seeds else ""
-        lines += ["", f"Speed ratio policy / MPC: {ratio:.2f}x{over_seeds} (paper {55.3 / 9.9:.1f}x; target >= 5x). Decision time: "
+        ratios = speed_ratios(ext, other_seeds)
+        over_seeds = (f"; over the {len(ratios)} seeds' policies {min(ratios):.2f}x to {max(ratios):.2f}x"
+                      if other_seeds else "")
+        lines += ["", f"Speed ratio policy / MPC: {ratios[0]:.2f}x{over_seeds} (paper {55.3 / 9.9:.1f}x; target >= 5x). Decision time: "
                       f"policy {ext['policy_decision_ms']:.2f} ms, MPC {fmt(ext.get('mpc_decision_ms'))} ms (median, timed while "
                       "other runs shared the 2 cores" + (f"; `benchmarks/mpc.py` on an idle machine: p50 "
                       f"{bench['plan_ms_p50']:.0f} ms" if bench else "") + ")."]
@@ -222,7 +227,7 @@ def experiment_lines(exp: dict, figures: dict[str, dict]) -> list[str]:
             f"{fmt(f['drops_at_first_5of5'], 0)} | {f['drops_total']:.0f} | {fmt(paper.get('drops'))} | "
             f"{f['last_success_rate']:.2f} | {f['last_speed']:.1f} | {f['wall_s'] / 3600:.2f} |")
     lines += ["", "Paper windows are 45 online minutes; a run still in progress shows the minutes it has reached.", ""]
-    if len({r.rsplit("_seed", 1)[0] for r in figures}) > 1:
+    if len(_by_ablation(figures)) > 1:
         lines += ablation_lines(figures)
     finals = {n: f["final"] for n, f in figures.items() if f["final"].get("policy")}
     if finals:

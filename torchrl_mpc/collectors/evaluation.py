@@ -121,11 +121,10 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
     """
     if rotations < 1 or max_steps < 1:
         raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
-    durations, drops, stalls, runs, steps, per_run = [], 0, 0, 0, 0, []
+    durations, drops, stalls, steps, per_run = [], 0, 0, 0, []
     while len(durations) < rotations and steps < max_steps:
         run = evaluate_continuous(env, policy, rotations=rotations - len(durations), max_steps=max_steps - steps,
                                   stall_steps=stall_steps)
-        runs += 1
         per_run.append(run["rotations"])
         steps += run["steps"]
         drops += run["dropped"]
@@ -138,7 +137,7 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
         rotations=len(durations),
         drops=drops,
         stalls=stalls,
-        runs=runs,
+        runs=len(per_run),
         steps=steps,
         speed_deg_s=360.0 * len(durations) / (steps / 10.0) if steps else 0.0,
         speed_while_rotating_deg_s=360.0 * len(durations) / float(np.sum(durations)) if durations else 0.0,
