@@ -22,7 +22,6 @@ experiments:
       - bash scripts/grid_utd2.sh replay_only:0 rl_only:0
       - bash scripts/grid_utd2.sh full:1 full:2                # seeds 1 and 2 pretrain their own learner first
       - bash scripts/grid_utd2.sh no_guidance:1 no_pretrain:1
-      - bash scripts/grid_utd2.sh guidance_only:1
   continuous:
     run_dir: runs/continuous
     title: Full method with continuous training episodes (UTD 2)
@@ -48,7 +47,7 @@ extended:                     # the extended evaluation after 20 online minutes 
       for s in 1 2; do python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=$s
       evaluate.checkpoint=snapshot_step12000.pt evaluate.output=extended.json evaluate.episodes=40
       evaluate.until_successes=20; done
-  consecutive:                # the 1000-rotation test, one per learner snapshot (run: another run of the experiment)
+  consecutive:                # the 1000-rotation test, one per learner (experiment, run: another run than the above)
     - label: full_seed0 at 20 online minutes
       file: consecutive.json
       command: >-
