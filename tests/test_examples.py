@@ -163,7 +163,7 @@ def tiny_reorientation(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny_adaptation(tiny_run, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("adaptation")
-    source = tiny_run / "online" / "full_seed0" / "checkpoint.pt"
+    source = tiny_run / "online" / "full_seed0" / "checkpoint"
     run("../adaptation/run_adaptation.py", "--run-dir", str(run_dir), "--source", str(source), "--objects", "hex35",
         *[f"train:{o}" for o in TINY_TRAIN], "train:online.total_steps=20",
         *[f"evaluate:{o}" for o in ("evaluate.episodes=1", "evaluate.until_successes=1", "env.max_steps=10",

@@ -17,6 +17,10 @@ MODULES = [
     "torchrl_mpc.data.episode_sampler",
     "torchrl_mpc.data.mixed_replay",
     "torchrl_mpc.data.persistence",
+    "torchrl_mpc.data.safe_io",
+    "torchrl_mpc.data.generations",
+    "torchrl_mpc.data.buffer_io",
+    "torchrl_mpc.data.run_lock",
 ]
 
 

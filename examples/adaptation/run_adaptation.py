@@ -13,19 +13,19 @@ The transfer evaluation is skipped and training resumes when their outputs exist
 evaluation runs again on every call (so it always describes the last checkpoint).
 
     python examples/adaptation/run_adaptation.py
-    python examples/adaptation/run_adaptation.py --objects hex35 --source runs/rotation/online/full_seed0/checkpoint.pt
+    python examples/adaptation/run_adaptation.py --objects hex35 --source runs/rotation/online/full_seed0/checkpoint
 """
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import yaml
 
+from torchrl_mpc.data import atomic_torch_save, load_learner_file
 from torchrl_mpc.envs import OBJECTS
 
 HERE = Path(__file__).parent
@@ -64,7 +64,7 @@ def main() -> None:
         if not (out / "transfer.json").exists():
             # The source checkpoint, evaluated on the new object, before any adaptation.
             out.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(source, out / "source.pt")
+            atomic_torch_save(load_learner_file(source), out / "source.pt")  # a checkpoint/ store or a .pt file
             stage("evaluate.py", *evaluate, "evaluate.checkpoint=source.pt", "evaluate.output=transfer.json")
         stage("train_online.py", *common, f"init_checkpoint={source}", *cfg["train"], *extra["train"])
         stage("evaluate.py", *evaluate, *cfg["after"], "evaluate.output=final.json")

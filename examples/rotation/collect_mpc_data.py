@@ -8,8 +8,11 @@ and carries observation, action, reward, next observation, done flags, ``control
 ``episode_id``, ``episode_return`` and the recorded next action (for Soft-SARSA). Failed attempts
 (drop, timeout) are counted in the summary but not kept.
 
-Writes ``<run_dir>/mpc_data/buffer`` (a TorchRL replay-buffer dump) and ``summary.json``. The buffer
-is saved after every kept episode, so a stopped run resumes where it was (``resume=true``, default).
+Writes ``<run_dir>/mpc_data/dataset`` (a checkpoint store of tensors and JSON that loads without
+unpickling; see ``torchrl_mpc.data.save_buffer``) and ``summary.json``. After every attempt the buffer
+and the progress (attempts so far) are committed together as one generation, so a stopped collection
+resumes exactly where it was (``resume=true``, default) and never holds half an episode. One process at
+a time holds the collection (``mpc_data/run.lock``).
 
     python examples/rotation/collect_mpc_data.py collect.num_trajectories=20
 """
@@ -24,29 +27,30 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from torchrl_mpc.collectors import MPC
-from torchrl_mpc.data import add_next_action, load_replay_buffer, save_replay_buffer
-from utils import label_episode, make_buffer, make_mpc, make_train_env, select_transitions, write_json
+from torchrl_mpc.data import CheckpointStore, RunLock, add_next_action, load_buffer, save_buffer
+from utils import label_episode, make_buffer, make_mpc, make_train_env, prepare_run_dir, require, select_transitions, write_json
 
 
 @hydra.main(config_path="config", config_name="collect", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     c = cfg.collect
-    if c.max_minutes is not None and c.max_minutes <= 0:
-        raise ValueError(f"collect.max_minutes must be > 0 or null, got {c.max_minutes}")
-    if c.num_trajectories < 1 or c.max_attempts < c.num_trajectories:
-        raise ValueError(
-            f"need collect.num_trajectories >= 1 and collect.max_attempts >= num_trajectories, got "
-            f"{c.num_trajectories} and {c.max_attempts}"
-        )
+    if c.max_minutes is not None:
+        require(cfg, "collect.max_minutes", float, lambda v: v > 0, "a number > 0, or null")
+    for key in ("collect.num_trajectories", "collect.capacity", "env.max_steps"):
+        require(cfg, key, int, lambda v: v >= 1, "an integer >= 1")
+    require(cfg, "collect.max_attempts", int, lambda v: v >= c.num_trajectories, "an integer >= collect.num_trajectories")
     out = Path(cfg.run_dir) / "mpc_data"
-    progress_path = out / "progress.json"
+    with RunLock(out):
+        collect(cfg, out)
+
+
+def collect(cfg: DictConfig, out: Path) -> None:
+    c = cfg.collect
+    store = CheckpointStore(out / "dataset")
     buffer = make_buffer(c.capacity)
     progress = dict(attempts=[], kept=0)
-    if cfg.get("resume", True) and progress_path.exists() and (out / "buffer").exists():
-        import json
-
-        progress = json.loads(progress_path.read_text())
-        load_replay_buffer(buffer, out / "buffer")
+    if prepare_run_dir(out, store, resume=cfg.get("resume", True), outputs=("summary.json", "progress.json", "buffer")):
+        progress = load_buffer(buffer, store.root)["progress"]
         print(f"resuming: {progress['kept']} trajectories kept after {len(progress['attempts'])} attempts")
 
     # Each attempt gets its own env seed, so a resumed run draws the gaps it would have drawn.
@@ -83,11 +87,11 @@ def main(cfg: DictConfig) -> None:
             label_episode(td, controller=MPC, episode_id=progress["kept"])
             add_next_action(td, traj_key=None, time_dim=0)
             buffer.extend(select_transitions(td))
-            save_replay_buffer(buffer, out / "buffer")
             progress["kept"] += 1
             bar.update(1)
         progress["attempts"].append(record)
-        write_json(progress_path, progress)
+        # Buffer and progress in one generation: a kill never splits an episode from its count.
+        save_buffer(buffer, store.root, meta=dict(progress=progress))
         bar.set_postfix(success=success, steps=record["steps"], speed=f"{record['speed_deg_s']:.1f}")
     bar.close()
 

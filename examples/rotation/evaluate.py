@@ -1,7 +1,7 @@
 """Stage 4: evaluate a trained policy (and optionally the MPC) on fresh plant episodes, and plot.
 
-Loads the actor from ``<run_dir>/online/<run_name>/checkpoint.pt`` (``run_name`` defaults to
-``<ablation>_seed<seed>``; ``evaluate.checkpoint`` picks another file there)
+Loads the actor from the run's last checkpoint, ``<run_dir>/online/<run_name>/checkpoint/`` (``run_name``
+defaults to ``<ablation>_seed<seed>``; ``evaluate.checkpoint`` picks another there, e.g. a snapshot file)
 and, on plants seeded apart from training:
 
 - runs ``evaluate.episodes`` policy-only rotation episodes with the deterministic actor, or, with
@@ -60,7 +60,9 @@ def evaluate(cfg: DictConfig) -> dict:
     run = Path(cfg.run_dir) / "online" / cfg.run_name
     ckpt = run / e.checkpoint
     if not ckpt.exists():
-        raise FileNotFoundError(f"no checkpoint at {ckpt}: run train_online.py ablation={cfg.ablation.name} first "
+        hint = (" (checkpoints are now the checkpoint/ directory: evaluate.checkpoint=checkpoint)"
+                if e.checkpoint == "checkpoint.pt" else "")
+        raise FileNotFoundError(f"no checkpoint at {ckpt}{hint}: run train_online.py ablation={cfg.ablation.name} first "
                                 "(snapshot_step<N>.pt files exist for the steps in train's snapshot_steps)")
     actor, sac_loss = make_learner(cfg)
     load_learner_state(ckpt, actor=actor, sac_loss=sac_loss)

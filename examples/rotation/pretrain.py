@@ -13,7 +13,6 @@ by default, e.g. ``pretrain_seed1`` for another seed's pretraining on the same M
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -23,25 +22,32 @@ from omegaconf import DictConfig
 from torchrl.data import ReplayBuffer
 from tqdm import tqdm
 
-from torchrl_mpc.data import ReturnWeightedEpisodeSampler, save_learner_state
+from torchrl_mpc.data import ReturnWeightedEpisodeSampler, RunLock, load_learner_file, read_json, save_learner_state
 from torchrl_mpc.objectives import BCPretrainLoss, SoftSARSALoss
-from utils import fingerprint, load_mpc_buffer, make_learner, make_logger, write_json
+from utils import fingerprint, load_mpc_buffer, make_learner, make_logger, require, write_json
 
 
 def pretrain(cfg: DictConfig) -> dict:
     p = cfg.pretrain
     for name in ("bc_steps", "sarsa_steps"):
-        if p[name] < 0:
-            raise ValueError(f"pretrain.{name} must be >= 0, got {p[name]}")
+        require(cfg, f"pretrain.{name}", int, lambda v: v >= 0, "an integer >= 0")
+    for name in ("batch_size", "log_every"):
+        require(cfg, f"pretrain.{name}", int, lambda v: v >= 1, "an integer >= 1")
     out = Path(cfg.run_dir) / cfg.pretrain_dir
+    with RunLock(out):
+        return _pretrain(cfg, out)
+
+
+def _pretrain(cfg: DictConfig, out: Path) -> dict:
+    p = cfg.pretrain
     if cfg.resume and (out / "learner.pt").exists() and (out / "summary.json").exists():
-        saved = torch.load(out / "learner.pt", weights_only=True)["config"]
+        saved = load_learner_file(out / "learner.pt")["config"]
         if saved != fingerprint(cfg):
             raise ValueError(f"{out / 'learner.pt'} was pretrained with {saved}, this run has {fingerprint(cfg)}: "
                              "use another pretrain_dir, or resume=false to pretrain again")
         print(f"{out / 'learner.pt'} exists: pretraining skipped (resume=false pretrains again)")
-        return json.loads((out / "summary.json").read_text())
-    mpc_data = load_mpc_buffer(cfg.run_dir)
+        return read_json(out / "summary.json", what="pretraining summary")
+    mpc_data, dataset_id = load_mpc_buffer(cfg.run_dir)
     torch.manual_seed(cfg.seed)
     actor, sac_loss = make_learner(cfg)
     logger = make_logger(cfg, out, "pretrain")
@@ -76,9 +82,9 @@ def pretrain(cfg: DictConfig) -> dict:
             logger.log_scalar("q_mean", td["state_action_value"].mean().item(), step=p.bc_steps + step)
 
     save_learner_state(out / "learner.pt", actor=actor, sac_loss=sac_loss,
-                       config=fingerprint(cfg))
+                       config=fingerprint(cfg), mpc_dataset=dataset_id)
     summary = dict(bc_steps=p.bc_steps, sarsa_steps=p.sarsa_steps, wall_s=time.perf_counter() - start,
-                   transitions=len(mpc_data))
+                   transitions=len(mpc_data), mpc_dataset=dataset_id)
     write_json(out / "summary.json", summary)
     return summary
 

@@ -8,14 +8,21 @@ actor and critics), G (MPC chunks during collection, decaying to none after K st
 Every ``eval.every_steps`` online steps, ``eval.episodes`` policy-only episodes run on a separate
 plant instance (they count neither as training steps nor as training drops). Metrics go to a TorchRL
 logger and to ``evaluations.csv`` against online_minutes (env steps / 10 Hz) and wall time.
-Checkpoints (learner, optimisers, schedule, counters, RNG states, online buffer) are written
-crash-safely every ``checkpoint_every_steps``; a rerun with ``resume=true`` continues from the last
-one (the interrupted episode is lost, as on a rig after a stop: the next episode starts fresh).
+
+Every ``checkpoint_every_steps`` the run commits one checkpoint generation to ``checkpoint/``
+(learner, optimisers, schedule, MPC sampler, counters, RNG states and the online replay's filled rows,
+with a sha256 manifest; see ``torchrl_mpc.data.CheckpointStore``). A checkpoint is a stop point, as on a
+rig: the training episode in progress ends there (the next starts fresh from a plant seeded by the
+step count), in an uninterrupted run exactly as in one resumed from it, so a resumed run ends with
+the same parameters bit for bit. A rerun resumes (``resume=true``); a run directory with outputs but
+no loadable checkpoint stops with an error instead of starting over, and ``resume=false`` starts
+over after moving the old outputs aside. One process at a time holds a run (``run.lock``).
 
     python examples/rotation/train_online.py ablation=full seed=0 online.total_steps=27000
 
 ``init_checkpoint`` starts from another run's learner instead (actor, critics, targets, temperature;
-fresh optimisers), e.g. to adapt a trained policy to a new object (``examples/adaptation``).
+fresh optimisers), e.g. to adapt a trained policy to a new object (``examples/adaptation``): a
+``checkpoint/`` directory or a learner ``.pt`` file.
 """
 from __future__ import annotations
 
@@ -33,54 +40,68 @@ from torchrl.data import Bounded, Composite, Unbounded
 from tqdm import tqdm
 
 from torchrl_mpc.collectors import CONTROLLER_KEY, POLICY, ChunkedMixturePolicy, ChunkSchedule
-from torchrl_mpc.runtime import configure_cpu_learner
 from torchrl_mpc.data import (
+    LEARNER_FILE,
+    CheckpointError,
+    CheckpointStore,
     MixedReplayBuffer,
+    RunLock,
     add_next_action,
-    load_learner_state,
-    load_replay_buffer,
+    apply_learner_state,
+    buffer_payload,
+    learner_state,
+    load_learner_file,
+    restore_buffer,
     save_learner_state,
-    save_replay_buffer,
 )
+from torchrl_mpc.runtime import configure_cpu_learner
 from utils import (
     MetricsTable,
+    evaluate_task,
+    fingerprint,
     linear_warmup,
     load_mpc_buffer,
-    evaluate_task,
     make_learner,
     make_logger,
     make_mpc,
     make_train_env,
+    mpc_dataset_path,
+    prepare_run_dir,
+    require,
     select_transitions,
-    fingerprint,
     write_json,
 )
 
 ONLINE_EPISODE_OFFSET = 1_000_000  # online episode ids start here (offline ids are 0..N-1)
+REPLAY_PREFIX = "replay/online"    # the online buffer's chunk files inside a checkpoint generation
 
 
 def check_config(cfg: DictConfig, run_dir: Path) -> None:
-    """Fail before any long work: bad schedule, bad ratio, missing inputs, incompatible checkpoint."""
+    """Fail before any long work: bad types, bad schedule, bad ratio, missing inputs."""
     ChunkSchedule(p0=cfg.schedule.p0, ramp_steps=cfg.schedule.ramp_steps, chunk_length=cfg.schedule.chunk_length)
-    if not 0.0 <= cfg.online.offline_ratio < 1.0:
-        raise ValueError(f"online.offline_ratio must lie in [0, 1), got {cfg.online.offline_ratio}")
-    for key in ("total_steps", "frames_per_batch", "batch_size"):
-        if cfg.online[key] < 1:
-            raise ValueError(f"online.{key} must be >= 1, got {cfg.online[key]}")
-    if any(k % cfg.online.frames_per_batch for k in cfg.snapshot_steps):
+    o = cfg.online
+    require(cfg, "online.offline_ratio", float, lambda v: 0.0 <= v < 1.0, "a number in [0, 1)")
+    for key in ("online.total_steps", "online.frames_per_batch", "online.batch_size", "online.actor_every",
+                "online.replay_capacity", "checkpoint_every_steps", "eval.every_steps", "eval.episodes",
+                "eval.max_steps", "env.max_steps"):
+        require(cfg, key, int, lambda v: v >= 1, "an integer >= 1")
+    require(cfg, "online.utd", int, lambda v: v >= 0, "an integer >= 0")
+    require(cfg, "online.learning_starts", int, lambda v: v >= 0, "an integer >= 0")
+    require(cfg, "seed", int, lambda v: True, "an integer")
+    for key in ("optim.actor_lr", "optim.critic_lr", "optim.alpha_lr"):
+        require(cfg, key, float, lambda v: v > 0, "a number > 0")
+    require(cfg, "optim.actor_warmup_updates", int, lambda v: v >= 0, "an integer >= 0")
+    if any(k % o.frames_per_batch for k in cfg.snapshot_steps):
         raise ValueError(f"snapshot_steps {list(cfg.snapshot_steps)} must be multiples of online.frames_per_batch "
-                         f"({cfg.online.frames_per_batch}): snapshots are taken between collection batches")
+                         f"({o.frames_per_batch}): snapshots are taken between collection batches")
+    if cfg.checkpoint_every_steps % o.frames_per_batch:
+        raise ValueError(f"checkpoint_every_steps ({cfg.checkpoint_every_steps}) must be a multiple of "
+                         f"online.frames_per_batch ({o.frames_per_batch}): checkpoints are taken between batches")
     if cfg.env.continuous and cfg.env.task != "rotation":
         raise ValueError(f"env.continuous applies to the rotation task only, env.task is {cfg.env.task!r}")
-    if cfg.online.utd < 0 or cfg.online.actor_every < 1:
-        raise ValueError(f"need online.utd >= 0 and online.actor_every >= 1, got {cfg.online.utd}, {cfg.online.actor_every}")
     a = cfg.ablation
     if a.replay or a.pretrain:
-        if not (run_dir / "mpc_data" / "buffer").exists():
-            raise FileNotFoundError(
-                f"ablation {a.name!r} uses the MPC dataset (replay={a.replay}, pretrain={a.pretrain}) but "
-                f"{run_dir / 'mpc_data' / 'buffer'} does not exist: run collect_mpc_data.py first"
-            )
+        mpc_dataset_path(run_dir)  # raises with the command to run when the dataset is missing
     if cfg.init_checkpoint:
         if a.pretrain:
             raise ValueError("init_checkpoint and ablation.pretrain both choose the starting learner: use one of them")
@@ -91,8 +112,10 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
                                 f"run pretrain.py pretrain_dir={cfg.pretrain_dir} first")
 
 
-RESUME_KEYS = ("network", "sac", "ablation", "online", "schedule", "env")
-LEGACY_OPTIONAL = ("env", "start")  # absent from checkpoints written before they were fingerprinted
+# Everything that defines a run: a checkpoint resumes only a run with the same values
+# (``online.total_steps`` may grow).
+RESUME_KEYS = ("seed", "network", "sac", "optim", "ablation", "online", "schedule", "env", "mpc", "eval",
+               "checkpoint_every_steps")
 
 
 def resume_fingerprint(cfg: DictConfig) -> dict:
@@ -101,15 +124,13 @@ def resume_fingerprint(cfg: DictConfig) -> dict:
                                                            pretrain_dir=cfg.pretrain_dir))
 
 
-def compatible(saved: dict, mine: dict) -> None:
-    """Refuse a checkpoint whose fingerprint ``saved`` differs from this run's ``mine``."""
+def compatible(saved: dict, mine: dict, source) -> None:
+    """Refuse a checkpoint (``source``) whose fingerprint ``saved`` differs from this run's ``mine``."""
     for key in mine:
-        if key in LEGACY_OPTIONAL and key not in saved:
-            continue
         if saved.get(key) != mine[key]:
             raise ValueError(
-                f"checkpoint was written with {key}={saved.get(key)}, this run has {key}={mine[key]}: "
-                "use a fresh run_dir or the same settings"
+                f"checkpoint {source} was written with {key}={saved.get(key)}, this run has {key}={mine[key]}: "
+                "use a fresh run_dir or run_name, or the same settings"
             )
 
 
@@ -127,13 +148,18 @@ def set_rng_state(state: dict) -> None:
 def train(cfg: DictConfig) -> dict:
     run_dir = Path(cfg.run_dir)
     check_config(cfg, run_dir)
+    out = run_dir / "online" / cfg.run_name
+    with RunLock(out):
+        return _train(cfg, run_dir, out)
+
+
+def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
     a, o = cfg.ablation, cfg.online
     configure_cpu_learner()  # flush denormals, keep malloc from returning buffers (benchmarks/learner.py)
-    out = run_dir / "online" / cfg.run_name
-    ckpt_path, buffer_path = out / "checkpoint.pt", out / "replay"
-    resuming = bool(cfg.resume) and ckpt_path.exists()
+    store = CheckpointStore(out / "checkpoint")
+    resuming = prepare_run_dir(out, store, resume=bool(cfg.resume), outputs=("evaluations.csv", "logs", "summary.json"))
+    generation = store.load() if resuming else None  # verified; falls back to the previous one, saying so
     logger = make_logger(cfg, out, "online")
-    table = MetricsTable(out / "evaluations.csv", resume=resuming)
 
     # -- model -----------------------------------------------------------------------------------
     actor, sac_loss = make_learner(cfg)
@@ -144,8 +170,9 @@ def train(cfg: DictConfig) -> dict:
         start_from = run_dir / cfg.pretrain_dir / "learner.pt"
     if start_from is not None and not resuming:
         # P starts from the pretrained learner; init_checkpoint from another run's (adaptation to a new object).
-        compatible(torch.load(start_from, weights_only=True)["config"], fingerprint(cfg))
-        load_learner_state(start_from, actor=actor, sac_loss=sac_loss)
+        state = load_learner_file(start_from)
+        compatible(state.get("config", {}), fingerprint(cfg), start_from)
+        apply_learner_state(state, source=str(start_from), actor=actor, sac_loss=sac_loss)
     actor_params = list(sac_loss.actor_network_params.values(True, True))
     critic_params = list(sac_loss.qvalue_network_params.values(True, True))
     optimizers = dict(
@@ -171,30 +198,41 @@ def train(cfg: DictConfig) -> dict:
         policy = actor
 
     # -- replay ----------------------------------------------------------------------------------
-    offline = load_mpc_buffer(run_dir) if (a.replay or a.pretrain) else None
+    offline, dataset_id = load_mpc_buffer(run_dir) if (a.replay or a.pretrain) else (None, None)
     replay = MixedReplayBuffer(offline if a.replay else None, offline_ratio=o.offline_ratio if a.replay else 0.0,
                                batch_size=o.batch_size, online_capacity=o.replay_capacity,
                                min_online=None if a.replay else o.learning_starts)
 
     # Everything with a state_dict that a checkpoint saves and a resume restores.
-    learner_state = dict(actor=actor, sac_loss=sac_loss, actor_warmup=actor_warmup,
-                         **{f"optim_{k}": v for k, v in optimizers.items()},
-                         **({"schedule": policy} if a.guidance else {}))
+    components = dict(actor=actor, sac_loss=sac_loss, actor_warmup=actor_warmup,
+                      **{f"optim_{k}": v for k, v in optimizers.items()},
+                      **({"schedule": policy} if a.guidance else {}))
     counters = dict(online_steps=0, updates=0, actor_updates=0, drops=0, mpc_drops=0, episodes=0, mpc_steps=0, wall_s=0.0,
                     next_eval=0,
                     next_checkpoint=cfg.checkpoint_every_steps)
     if resuming:
-        compatible(torch.load(ckpt_path, weights_only=True)["config"], resume_fingerprint(cfg))
-        rest = load_learner_state(ckpt_path, **learner_state)
+        source = generation.path
+        state = generation.load(LEARNER_FILE)
+        compatible(state.get("config", {}), resume_fingerprint(cfg), source)
+        if generation.meta.get("mpc_dataset") != dataset_id:
+            raise CheckpointError(f"{source} was trained with MPC dataset {generation.meta.get('mpc_dataset')}, "
+                                  f"{mpc_dataset_path(run_dir) if dataset_id else 'none'} is now {dataset_id}: the "
+                                  "dataset changed under the run; restore it or start a fresh run")
+        rest = apply_learner_state(state, source=str(source), **components)
         counters.update(rest["counters"])
         set_rng_state(rest["rng"])
-        load_replay_buffer(replay, buffer_path)
-        print(f"resumed at {counters['online_steps']} online steps, {counters['updates']} updates")
+        restore_buffer(replay.online_buffer, generation, REPLAY_PREFIX, generation.meta["replay"])
+        if len(replay.online_buffer) != min(counters["online_steps"], o.replay_capacity):
+            raise CheckpointError(f"{source}: the online replay holds {len(replay.online_buffer)} rows but the counters "
+                                  f"say {counters['online_steps']} online steps; the checkpoint is inconsistent")
+        print(f"resumed from {source} at {counters['online_steps']} online steps, {counters['updates']} updates")
+    table = MetricsTable(out / "evaluations.csv", resume=resuming, keep_until=("online_steps", counters["online_steps"]))
 
     def checkpoint() -> None:
-        save_replay_buffer(replay, buffer_path)
-        save_learner_state(ckpt_path, **learner_state, counters=dict(counters), rng=rng_state(),
-                           config=resume_fingerprint(cfg))
+        files, replay_meta = buffer_payload(replay.online_buffer, REPLAY_PREFIX)
+        files[LEARNER_FILE] = learner_state(**components, counters=dict(counters), rng=rng_state(),
+                                            config=resume_fingerprint(cfg))
+        store.save(files, meta=dict(counters=dict(counters), replay=replay_meta, mpc_dataset=dataset_id))
 
     def snapshot() -> None:
         # The learner as it was at a chosen online step (e.g. 20 minutes, for the extended evaluation).
@@ -203,6 +241,7 @@ def train(cfg: DictConfig) -> dict:
                            config=fingerprint(cfg), counters=dict(counters))
 
     def evaluate() -> None:
+        eval_env.set_seed(cfg.seed + 10_000 + counters["online_steps"])  # the same episodes after a resume
         metrics = evaluate_task(cfg, eval_env, actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)
         metrics.pop("speeds_deg_s", None)  # per-episode list: the table keeps scalars
         row = dict(online_steps=counters["online_steps"], online_minutes=counters["online_steps"] / 600.0,
@@ -237,19 +276,11 @@ def train(cfg: DictConfig) -> dict:
             out.update(loss_actor=loss_pi.item(), loss_alpha=loss_alpha.item(), alpha=sac_loss.alpha.item())
         return out
 
-    remaining = o.total_steps - counters["online_steps"]
-    last_losses = dict(loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"), alpha=float("nan"))
-    bar = tqdm(total=o.total_steps, initial=counters["online_steps"], desc=f"online {a.name}", unit="step",
-               mininterval=2.0)
-    if counters["online_steps"] == 0 and counters["next_eval"] == 0:
-        evaluate()  # the starting point of every curve
-        counters["next_eval"] = cfg.eval.every_steps
-    if remaining > 0:
-        env.set_seed(cfg.seed + counters["online_steps"])  # a resumed run starts a fresh episode
-        collector = Collector(env, policy, frames_per_batch=o.frames_per_batch,
-                              total_frames=-(-remaining // o.frames_per_batch) * o.frames_per_batch)
-        start = time.perf_counter() - counters["wall_s"]
-        traj_offset = counters["episodes"]  # the new collector numbers trajectories from 0 again
+    def collect_segment(frames: int) -> None:
+        """Collect (and learn) ``frames`` steps from a fresh episode: one checkpoint interval."""
+        env.set_seed(cfg.seed + counters["online_steps"])  # the step count seeds the plant: resume-exact
+        collector = Collector(env, policy, frames_per_batch=o.frames_per_batch, total_frames=frames)
+        traj_offset = counters["episodes"]  # a new collector numbers trajectories from 0 again
         for batch in collector:
             steps = batch.numel()
             prev = counters["online_steps"]
@@ -277,10 +308,20 @@ def train(cfg: DictConfig) -> dict:
                 counters["next_eval"] += cfg.eval.every_steps
             if any(prev < k <= counters["online_steps"] for k in cfg.snapshot_steps):
                 snapshot()
-            if counters["online_steps"] >= counters["next_checkpoint"]:
-                checkpoint()
-                counters["next_checkpoint"] += cfg.checkpoint_every_steps
         collector.shutdown()
+
+    last_losses = dict(loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"), alpha=float("nan"))
+    bar = tqdm(total=o.total_steps, initial=counters["online_steps"], desc=f"online {a.name}", unit="step",
+               mininterval=2.0)
+    start = time.perf_counter() - counters["wall_s"]
+    if counters["online_steps"] == 0 and counters["next_eval"] == 0:
+        evaluate()  # the starting point of every curve
+        counters["next_eval"] = cfg.eval.every_steps
+    while counters["online_steps"] < o.total_steps:
+        until = min(counters["next_checkpoint"], o.total_steps)
+        collect_segment(-(-(until - counters["online_steps"]) // o.frames_per_batch) * o.frames_per_batch)
+        while counters["next_checkpoint"] <= counters["online_steps"]:
+            counters["next_checkpoint"] += cfg.checkpoint_every_steps
         checkpoint()
     bar.close()
     summary = dict(ablation=OmegaConf.to_container(a), seed=cfg.seed, obj=cfg.env.obj, init_checkpoint=cfg.init_checkpoint,

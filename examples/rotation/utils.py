@@ -104,17 +104,32 @@ def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_succ
     return evaluate(env, policy, episodes=episodes, max_steps=max_steps, until_successes=until_successes)
 
 
-def load_mpc_buffer(run_dir, capacity: int = 100_000) -> ReplayBuffer:
-    """The fixed offline buffer written by collect_mpc_data.py (clear error if it is missing)."""
-    from torchrl_mpc.data import load_replay_buffer
+def mpc_dataset_path(run_dir) -> Path:
+    """``<run_dir>/mpc_data/dataset`` (a checkpoint store), or a clear error saying how to make it."""
+    from torchrl_mpc.data import CheckpointError, CheckpointStore
 
-    path = Path(run_dir) / "mpc_data" / "buffer"
-    if not path.exists() and not path.with_name("buffer.old").exists():
-        raise FileNotFoundError(
-            f"no MPC dataset at {path}: run examples/rotation/collect_mpc_data.py run_dir={run_dir} first "
-            "(or turn offline replay R and pretraining P off)"
+    path = Path(run_dir) / "mpc_data" / "dataset"
+    if CheckpointStore(path).exists():
+        return path
+    if (path.parent / "buffer").exists():
+        raise CheckpointError(
+            f"{path.parent / 'buffer'} is an MPC dataset in TorchRL's dump format, written by an older torchrl_mpc; "
+            "it holds a pickle that would run code when loaded, so it is not read. Collect the dataset again "
+            f"(examples/rotation/collect_mpc_data.py run_dir={run_dir})"
         )
-    return load_replay_buffer(make_buffer(capacity), path)
+    raise FileNotFoundError(
+        f"no MPC dataset at {path}: run examples/rotation/collect_mpc_data.py run_dir={run_dir} first "
+        "(or turn offline replay R and pretraining P off)"
+    )
+
+
+def load_mpc_buffer(run_dir, capacity: int = 100_000) -> tuple[ReplayBuffer, str]:
+    """The fixed offline buffer written by collect_mpc_data.py and its identity (the manifest's sha256)."""
+    from torchrl_mpc.data import load_buffer
+
+    buffer = make_buffer(capacity)
+    meta = load_buffer(buffer, mpc_dataset_path(run_dir))
+    return buffer, meta["manifest_sha256"]
 
 
 def linear_warmup(optimizer, steps: int):
@@ -176,9 +191,60 @@ class MetricsTable:
 
 def fingerprint(cfg, keys=("network", "sac")) -> dict:
     """The settings a checkpoint must share with the run that loads it (``online.total_steps`` may grow)."""
-    from omegaconf import OmegaConf
+    from omegaconf import DictConfig, ListConfig, OmegaConf
 
-    out = {key: OmegaConf.to_container(cfg[key]) for key in keys}
+    out = {}
+    for key in keys:
+        value = cfg[key]
+        out[key] = OmegaConf.to_container(value) if isinstance(value, (DictConfig, ListConfig)) else value
     if "online" in out:
         out["online"].pop("total_steps")
     return out
+
+
+def require(cfg, key: str, kind: type, check, allowed: str) -> None:
+    """Raise a ``ValueError`` naming ``key``, its value and what is ``allowed`` unless it is a ``kind`` that passes ``check``.
+
+    ``kind`` is ``int`` or ``float`` (an int is a float here; a bool is neither).
+    """
+    from omegaconf import OmegaConf
+
+    value = OmegaConf.select(cfg, key)
+    kinds = (int, float) if kind is float else (kind,)
+    if isinstance(value, bool) or not isinstance(value, kinds) or not check(value):
+        raise ValueError(f"{key}={value!r} is not allowed: it must be {allowed}")
+
+
+def prepare_run_dir(out: Path, store, *, resume: bool, outputs=()) -> bool:
+    """Decide, under the run's lock, whether a run resumes; returns True to resume from ``store``.
+
+    Leftovers of killed checkpoint writes are removed first. A run directory holding ``outputs`` (or an
+    older run's files) but no checkpoint is never silently restarted: with ``resume`` it is an error, and
+    ``resume=False`` starts over after moving everything there to ``<out>.old-<time>``.
+    """
+    import time
+
+    removed = store.clean()
+    if removed:
+        print(f"removed leftovers of an interrupted checkpoint write in {store.root}: {removed}")
+    if resume and store.exists():
+        return True
+    legacy = ("checkpoint.pt", "replay")  # an older torchrl_mpc's checkpoint: not loaded (it unpickles)
+    found = [name for name in (*outputs, *legacy) if (out / name).exists()] + (["checkpoint"] if store.exists() else [])
+    if not found:
+        return False
+    aside = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+    if resume:
+        why = ("an older torchrl_mpc's checkpoint.pt, which is not loaded (its replay dump unpickles code)"
+               if "checkpoint.pt" in found else "no checkpoint")
+        raise RuntimeError(
+            f"{out} holds the outputs of an earlier run ({', '.join(found)}) but {why}: refusing to start over "
+            f"silently. Run with resume=false to start over (the old outputs are moved to {aside.name}), or restore "
+            "the checkpoint"
+        )
+    aside.mkdir()
+    for p in out.iterdir():
+        if p.name != "run.lock":
+            os.replace(p, aside / p.name)
+    print(f"resume=false: the earlier outputs of {out} were moved to {aside}")
+    return False

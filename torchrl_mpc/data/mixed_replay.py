@@ -8,9 +8,7 @@ composes two stock ``ReplayBuffer`` objects (``LazyTensorStorage`` / ``LazyMemma
 """
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -258,25 +256,32 @@ class MixedReplayBuffer:
             self._offline.load_state_dict(state_dict["offline"])
 
     def dumps(self, path) -> None:
-        """Write both buffers (``online/``, ``offline/``) and the settings into directory ``path``.
+        """Save both buffers' filled rows and the settings as the next generation of a store at ``path``.
 
-        For a crash-safe save use :func:`~torchrl_mpc.data.save_replay_buffer`, which calls this on a
-        temporary directory and renames it into place.
+        The format is tensors plus JSON (:func:`~torchrl_mpc.data.buffer_payload`): loading it never
+        unpickles. A training run checkpoints only the online side (the offline buffer is a fixed
+        dataset it references); this saves both, for a buffer passed around on its own.
         """
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        self._online.dumps(path / "online")
+        from torchrl_mpc.data.buffer_io import buffer_payload
+        from torchrl_mpc.data.generations import CheckpointStore
+
+        files, meta = buffer_payload(self._online, "online")
+        meta = dict(config=self._config(), online=meta)
         if self._offline is not None:
-            self._offline.dumps(path / "offline")
-        (path / "mixed_metadata.json").write_text(json.dumps(self._config()))
+            offline_files, meta["offline"] = buffer_payload(self._offline, "offline")
+            files.update(offline_files)
+        CheckpointStore(path).save(files or {"empty.pt": {}}, meta=meta)
 
     def loads(self, path) -> None:
-        """Load a :meth:`dumps` directory into this buffer's (compatible, freshly built) buffers."""
-        path = Path(path)
-        config = json.loads((path / "mixed_metadata.json").read_text())
-        if config["has_offline"] and self._offline is None:
+        """Load a :meth:`dumps` store into this buffer's (compatible, freshly built, empty) buffers."""
+        from torchrl_mpc.data.buffer_io import restore_buffer
+        from torchrl_mpc.data.generations import CheckpointStore
+
+        generation = CheckpointStore(path).load()
+        meta = generation.meta
+        if meta["config"]["has_offline"] and self._offline is None:
             raise ValueError(f"{path} holds an offline buffer but this MixedReplayBuffer has none")
-        self._online.loads(path / "online")
-        if config["has_offline"]:
-            self._offline.loads(path / "offline")
-        self._load_config(config)
+        restore_buffer(self._online, generation, "online", meta["online"])
+        if meta["config"]["has_offline"]:
+            restore_buffer(self._offline, generation, "offline", meta["offline"])
+        self._load_config(meta["config"])

@@ -1,37 +1,38 @@
-"""Crash-safe saving of replay buffers and learner state.
+"""Crash-safe single-file learner state (a pretrained learner, a snapshot, a PPO checkpoint).
 
-A run on a real robot is long and interruptible; a checkpoint that is half written when the process dies
-must never replace a good one. Every save here writes to a temporary sibling first (same directory, so
-same filesystem), fsyncs it, then renames it over the destination:
+A file that is half written when the process dies must never replace a good one: :func:`atomic_torch_save`
+writes a temporary sibling (same directory, so same filesystem), fsyncs it and ``os.replace``s it over the
+destination. A whole run's checkpoint (learner and replay together) is a generation of a
+:class:`~torchrl_mpc.data.CheckpointStore` instead; :func:`load_learner_state` reads either.
 
-- files (:func:`atomic_torch_save`, :func:`save_learner_state`): ``os.replace`` is atomic, so the path
-  holds either the old or the new checkpoint, never a mix.
-- directories (:func:`save_replay_buffer`): a non-empty directory cannot be renamed over atomically, so
-  the old one is first renamed to ``<name>.old`` and deleted only after the new one is in place;
-  :func:`load_replay_buffer` falls back to ``<name>.old`` if a crash struck between the two renames.
-
-Learner state is loaded with ``torch.load(weights_only=True)``: state dicts of modules, optimisers and
-target updaters, plus plain Python values, load without unpickling arbitrary objects.
+State is loaded with ``torch.load(weights_only=True)``: state dicts of modules, optimisers and target
+updaters, plus plain Python values, load without unpickling arbitrary objects. Every floating tensor is
+checked for NaN/inf before saving and after loading.
 """
 from __future__ import annotations
 
 import os
-import shutil
 import tempfile
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from torchrl_mpc.data.generations import CheckpointStore
+from torchrl_mpc.data.safe_io import CheckpointError, check_finite, load_tensors
+
 __all__ = [
+    "apply_learner_state",
     "atomic_torch_save",
+    "learner_state",
+    "load_learner_file",
     "load_learner_state",
-    "load_replay_buffer",
     "save_learner_state",
-    "save_replay_buffer",
 ]
+
+#: The learner's file inside a checkpoint generation.
+LEARNER_FILE = "learner.pt"
 
 
 def _fsync_dir(path: Path) -> None:
@@ -45,14 +46,6 @@ def _fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
-
-
-def _fsync_tree(root: Path) -> None:
-    for dirpath, _, filenames in os.walk(root):
-        for name in filenames:
-            with open(os.path.join(dirpath, name), "rb+") as f:
-                os.fsync(f.fileno())
-        _fsync_dir(Path(dirpath))
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
@@ -74,8 +67,11 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     return path
 
 
-def _state_of(value: Any) -> Any:
-    return value.state_dict() if hasattr(value, "state_dict") else value
+def learner_state(**components: Any) -> dict[str, Any]:
+    """``{name: component.state_dict()}`` for components that have one, the value itself otherwise."""
+    if not components:
+        raise ValueError("a learner state needs at least one named component")
+    return {name: value.state_dict() if hasattr(value, "state_dict") else value for name, value in components.items()}
 
 
 def save_learner_state(path: str | os.PathLike, **components: Any) -> Path:
@@ -96,69 +92,48 @@ def save_learner_state(path: str | os.PathLike, **components: Any) -> Path:
         >>> torch.equal(net.weight, net2.weight), rest["updates"]
         (True, 7)
     """
-    if not components:
-        raise ValueError("save_learner_state needs at least one named component")
-    return atomic_torch_save({name: _state_of(value) for name, value in components.items()}, path)
+    state = learner_state(**components)
+    check_finite(state, where=f"learner state for {path}")
+    return atomic_torch_save(state, path)
 
 
-def load_learner_state(path: str | os.PathLike, **components: Any) -> dict[str, Any]:
-    """Load a :func:`save_learner_state` checkpoint into ``components`` (by name).
+def load_learner_file(path: str | os.PathLike) -> dict[str, Any]:
+    """The saved learner dict of ``path``: a :func:`save_learner_state` file or a checkpoint store directory.
 
-    Every keyword component gets ``load_state_dict`` with its saved state; a name missing from the
-    checkpoint raises ``KeyError``. Returns the saved entries that were not loaded into a component
-    (counters and other plain values).
+    A directory is read as a :class:`~torchrl_mpc.data.CheckpointStore` (a training run's ``checkpoint/``):
+    its current generation's learner, verified against the manifest. Errors name the file.
     """
-    state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    path = Path(path)
+    if path.is_dir():
+        state = CheckpointStore(path).load().load(LEARNER_FILE)
+    else:
+        if not path.exists():
+            raise FileNotFoundError(f"no learner checkpoint at {path}")
+        state = load_tensors(path, what="learner checkpoint")
+        check_finite(state, where=str(path))
     if not isinstance(state, Mapping):
-        raise ValueError(f"{path} is not a learner checkpoint (expected a dict, got {type(state).__name__})")
+        raise CheckpointError(f"{path} is not a learner checkpoint (expected a dict, got {type(state).__name__})")
+    return dict(state)
+
+
+def apply_learner_state(state: Mapping[str, Any], *, source: str = "checkpoint", **components: Any) -> dict[str, Any]:
+    """``load_state_dict`` each keyword component from ``state[name]``; returns the entries left over.
+
+    A name missing from ``state`` raises ``KeyError`` listing what ``source`` holds.
+    """
     missing = [name for name in components if name not in state]
     if missing:
-        raise KeyError(f"{path} has no entries {missing}; saved entries: {sorted(state)}")
+        raise KeyError(f"{source} has no entries {missing}; saved entries: {sorted(state)}")
     for name, component in components.items():
         component.load_state_dict(state[name])
     return {name: value for name, value in state.items() if name not in components}
 
 
-def _backup_path(path: Path) -> Path:
-    return path.with_name(path.name + ".old")
+def load_learner_state(path: str | os.PathLike, **components: Any) -> dict[str, Any]:
+    """Load a :func:`save_learner_state` file (or a checkpoint store's learner) into ``components`` (by name).
 
-
-def save_replay_buffer(buffer: Any, path: str | os.PathLike) -> Path:
-    """``buffer.dumps()`` into ``path`` (a directory), crash-safe.
-
-    Works for anything with ``dumps(dir)`` / ``loads(dir)``: TorchRL replay buffers and
-    :class:`~torchrl_mpc.data.MixedReplayBuffer`. The dump goes to a temporary sibling directory, is
-    fsynced, and only then takes the place of the previous dump.
+    Every keyword component gets ``load_state_dict`` with its saved state; a name missing from the
+    checkpoint raises ``KeyError``. Returns the saved entries that were not loaded into a component
+    (counters and other plain values).
     """
-    path = Path(path).absolute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
-        buffer.dumps(tmp)
-        _fsync_tree(tmp)
-        backup = _backup_path(path)
-        if backup.exists():
-            shutil.rmtree(backup)
-        if path.exists():
-            os.replace(path, backup)
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-        if backup.exists():
-            shutil.rmtree(backup)
-    except BaseException:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return path
-
-
-def load_replay_buffer(buffer: Any, path: str | os.PathLike) -> Any:
-    """``buffer.loads(path)``, falling back to ``<path>.old`` after a save interrupted mid-swap."""
-    path = Path(path).absolute()
-    if not path.exists():
-        backup = _backup_path(path)
-        if not backup.exists():
-            raise FileNotFoundError(f"no replay buffer dump at {path}")
-        path = backup
-    buffer.loads(path)
-    return buffer
+    return apply_learner_state(load_learner_file(path), source=str(path), **components)

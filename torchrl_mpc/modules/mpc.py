@@ -8,6 +8,7 @@ calls and are reset where ``is_init`` is set.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 
 import numpy as np
@@ -166,6 +167,14 @@ class MPCPolicy(TensorDictModuleBase):
     def reset(self) -> None:
         """Forget every env's plan (the next call starts from the default gait)."""
         self._states = {}
+
+    # The CEM's sampling generator is part of a checkpoint (``state_dict``), so a resumed run draws the
+    # candidates an uninterrupted one would. Per-env plans are not: every chunk starts from ``is_init``.
+    def get_extra_state(self) -> dict:
+        return {"cem_rng": json.dumps(self.cem.rng.bit_generator.state)}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.cem.rng.bit_generator.state = json.loads(state["cem_rng"])
 
     def _fresh_state(self) -> _PlanState:
         return _PlanState(mean=self.primitives.default_mean(), std=None, phase=0.0)

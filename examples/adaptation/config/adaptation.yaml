@@ -3,7 +3,7 @@
 # Only the object changes (in the plant and in the twin the MPC plans with); no new offline data,
 # no pretraining, the original MPC buffer is not reused.
 run_dir: runs/adaptation
-source: runs/grid_utd2/online/full_seed0/checkpoint.pt   # the trained hex45 learner (actor, critics, alpha)
+source: runs/grid_utd2/online/full_seed0/checkpoint   # the trained hex45 learner (actor, critics, alpha)
 objects: [hex35, cylinder55]
 seed: 0
 

@@ -31,7 +31,7 @@ evaluate:
   consecutive_rotations: 0    # rotations in a row on one continuous episode, drops reset (paper: 1000)
   consecutive_max_steps: 200000  # cap on that test's env steps (5.6 simulated hours)
   consecutive_stall_steps: 600   # 60 s without a rotation: the run stops as a stall and is reset
-  checkpoint: checkpoint.pt   # in online/<ablation>_seed<seed>/: the last one, or snapshot_step12000.pt (20 min)
+  checkpoint: checkpoint      # in online/<ablation>_seed<seed>/: the last one (checkpoint/), or snapshot_step12000.pt (20 min)
   output: final.json          # written next to it
   seed_offset: 20000          # evaluation plants are seeded apart from training and periodic evals
 

@@ -56,26 +56,26 @@ extended:                     # the extended evaluation after 20 online minutes 
     - label: full_seed0 at 45 online minutes
       file: consecutive_45min.json
       command: >-
-        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=checkpoint.pt
+        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=checkpoint
         evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
     - label: full_seed1 at 45 online minutes
       run: full_seed1
       file: consecutive_45min.json
       command: >-
-        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=1 evaluate.checkpoint=checkpoint.pt
+        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=1 evaluate.checkpoint=checkpoint
         evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
     - label: full_seed2 at 45 online minutes
       run: full_seed2
       file: consecutive_45min.json
       command: >-
-        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=2 evaluate.checkpoint=checkpoint.pt
+        python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=2 evaluate.checkpoint=checkpoint
         evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
     - label: continuous training, 45 online minutes
       experiment: continuous
       run: full_seed0
       file: consecutive_45min.json
       command: >-
-        python examples/rotation/evaluate.py run_dir=runs/continuous evaluate.checkpoint=checkpoint.pt
+        python examples/rotation/evaluate.py run_dir=runs/continuous evaluate.checkpoint=checkpoint
         evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
 ppo:
   run_dir: runs/ppo
