@@ -70,6 +70,10 @@ def test_incompatible_checkpoint_is_refused(tiny_run):
     (["online.offline_ratio=1.0"], "offline_ratio"),
     (["snapshot_steps=[12025]"], "snapshot_steps"),
     (["env.continuous=true", "env.task=reorientation"], "env.continuous"),
+    (["online.offline_ratio=abc"], "online.offline_ratio='abc' is not allowed: it must be a number in [0, 1)"),
+    (["checkpoint_every_steps=0"], "checkpoint_every_steps=0 is not allowed: it must be an integer >= 1"),
+    (["eval.every_steps=-1"], "eval.every_steps=-1 is not allowed"),
+    (["checkpoint_every_steps=610"], "must be a multiple of online.frames_per_batch"),
 ])
 def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):
     proc = run("train_online.py", f"run_dir={tmp_path}", *overrides, check=False)

@@ -1,4 +1,4 @@
-"""Crash-safe persistence of learner state and replay buffers."""
+"""Crash-safe persistence of learner state and replay buffers (tensors + JSON, no pickle)."""
 import os
 
 import pytest
@@ -7,12 +7,13 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer
 
 from torchrl_mpc.data import (
+    CheckpointStore,
     MixedReplayBuffer,
     atomic_torch_save,
+    load_buffer,
     load_learner_state,
-    load_replay_buffer,
+    save_buffer,
     save_learner_state,
-    save_replay_buffer,
 )
 from torchrl_mpc.modules import make_actor, make_critic
 from torchrl_mpc.objectives import EnsembleSACLoss
@@ -76,10 +77,11 @@ def test_failed_save_keeps_previous_checkpoint(tmp_path):
     assert os.listdir(tmp_path) == ["x.pt"]  # no temp file left behind
 
 
-def _rb(storage_cls, n=0):
-    rb = ReplayBuffer(storage=storage_cls(50), sampler=RandomSampler())
+def _rb(storage_cls, n=0, capacity=50):
+    rb = ReplayBuffer(storage=storage_cls(capacity), sampler=RandomSampler())
     if n:
-        rb.extend(TensorDict({"obs": torch.arange(n, dtype=torch.float32).unsqueeze(-1)}, [n]))
+        rb.extend(TensorDict({"obs": torch.arange(n, dtype=torch.float32).unsqueeze(-1),
+                              "next": {"r": torch.ones(n, 1)}}, [n]))
     return rb
 
 
@@ -87,48 +89,39 @@ def _rb(storage_cls, n=0):
 def test_replay_buffer_save_load_resave(tmp_path, storage_cls):
     rb = _rb(storage_cls, 10)
     path = tmp_path / "buffers" / "online"
-    save_replay_buffer(rb, path)
-    loaded = load_replay_buffer(_rb(storage_cls), path)
+    save_buffer(rb, path, meta={"episodes": 2})
+    loaded = _rb(storage_cls)
+    assert load_buffer(loaded, path)["episodes"] == 2
     assert len(loaded) == 10
     torch.testing.assert_close(loaded[:10]["obs"], rb[:10]["obs"])
-    # saving again replaces the previous dump; the buffer loaded from it keeps working
-    loaded.extend(TensorDict({"obs": torch.full((5, 1), 99.0)}, [5]))
-    save_replay_buffer(loaded, path)
-    assert sorted(p.name for p in path.parent.iterdir()) == ["online"]
+    # saving again adds a generation; the buffer loaded from it keeps working
+    loaded.extend(TensorDict({"obs": torch.full((5, 1), 99.0), "next": {"r": torch.ones(5, 1)}}, [5]))
+    save_buffer(loaded, path)
     assert len(loaded.sample(4)) == 4
-    again = load_replay_buffer(_rb(storage_cls), path)
+    again = _rb(storage_cls)
+    load_buffer(again, path)
     assert len(again) == 15 and again[14]["obs"].item() == 99.0
 
 
-def test_replay_buffer_recovers_from_interrupted_swap(tmp_path):
-    path = tmp_path / "rb"
-    save_replay_buffer(_rb(LazyTensorStorage, 4), path)
-    os.replace(path, path.with_name("rb.old"))  # a crash between "old aside" and "new in place"
-    assert len(load_replay_buffer(_rb(LazyTensorStorage), path)) == 4
-    with pytest.raises(FileNotFoundError):
-        load_replay_buffer(_rb(LazyTensorStorage), tmp_path / "missing")
+def test_only_filled_rows_are_saved_and_the_ring_state_is_restored(tmp_path):
+    rb = _rb(LazyTensorStorage, 13, capacity=10)  # wrapped: cursor 3, 13 writes
+    save_buffer(rb, tmp_path / "rb", chunk_rows=4)
+    gen = CheckpointStore(tmp_path / "rb").load()
+    assert sorted(f for f in gen.files if "chunk" in f) == [f"buffer/chunk-{i:05d}.pt" for i in range(3)]
+    fresh = _rb(LazyTensorStorage, capacity=10)
+    load_buffer(fresh, tmp_path / "rb")
+    assert torch.equal(fresh[:10]["obs"], rb[:10]["obs"]) and fresh._writer.state_dict() == rb._writer.state_dict()
+    fresh.extend(TensorDict({"obs": torch.full((1, 1), -1.0), "next": {"r": torch.ones(1, 1)}}, [1]))
+    assert fresh[3]["obs"].item() == -1.0  # the next write lands where the original's would
 
 
-def test_failed_buffer_save_keeps_previous_dump(tmp_path):
-    path = tmp_path / "rb"
-    save_replay_buffer(_rb(LazyTensorStorage, 4), path)
-
-    class Broken:
-        def dumps(self, p):
-            os.makedirs(p)
-            raise OSError("disk full")
-
-    with pytest.raises(OSError, match="disk full"):
-        save_replay_buffer(Broken(), path)
-    assert sorted(os.listdir(tmp_path)) == ["rb"]
-    assert len(load_replay_buffer(_rb(LazyTensorStorage), path)) == 4
-
-
-def test_mixed_replay_through_atomic_save(tmp_path):
+def test_mixed_replay_dumps_and_loads_without_pickle(tmp_path):
     offline = _rb(LazyTensorStorage, 20)
     rb = MixedReplayBuffer(offline, online_capacity=50, batch_size=10)
-    rb.extend(TensorDict({"obs": torch.full((8, 1), -1.0)}, [8]))
-    save_replay_buffer(rb, tmp_path / "mixed")
-    fresh = MixedReplayBuffer(_rb(LazyTensorStorage, 1), online_capacity=50)
-    load_replay_buffer(fresh, tmp_path / "mixed")
-    assert len(fresh.online_buffer) == 8 and len(fresh.offline_buffer) == 20 and fresh.batch_size == 10
+    rb.extend(TensorDict({"obs": torch.full((8, 1), -1.0), "next": {"r": torch.ones(8, 1)}}, [8]))
+    rb.dumps(tmp_path / "mixed")
+    assert not list((tmp_path / "mixed").rglob("*.pkl"))
+    fresh = MixedReplayBuffer(_rb(LazyTensorStorage), offline_ratio=0.0, online_capacity=50)  # settings come from the dump
+    fresh.loads(tmp_path / "mixed")
+    assert len(fresh.online_buffer) == 8 and len(fresh.offline_buffer) == 20
+    assert (fresh.batch_size, fresh.offline_ratio) == (10, 0.3)

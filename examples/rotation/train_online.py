@@ -157,7 +157,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
     a, o = cfg.ablation, cfg.online
     configure_cpu_learner()  # flush denormals, keep malloc from returning buffers (benchmarks/learner.py)
     store = CheckpointStore(out / "checkpoint")
-    resuming = prepare_run_dir(out, store, resume=bool(cfg.resume), outputs=("evaluations.csv", "logs", "summary.json"))
+    resuming = prepare_run_dir(out, store, resume=bool(cfg.resume), outputs=("evaluations.csv", "summary.json"))
     generation = store.load() if resuming else None  # verified; falls back to the previous one, saying so
     logger = make_logger(cfg, out, "online")
 
@@ -208,7 +208,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
                       **{f"optim_{k}": v for k, v in optimizers.items()},
                       **({"schedule": policy} if a.guidance else {}))
     counters = dict(online_steps=0, updates=0, actor_updates=0, drops=0, mpc_drops=0, episodes=0, mpc_steps=0, wall_s=0.0,
-                    next_eval=0,
+                    next_eval=0, eval_rows=0,
                     next_checkpoint=cfg.checkpoint_every_steps)
     if resuming:
         source = generation.path
@@ -226,7 +226,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
             raise CheckpointError(f"{source}: the online replay holds {len(replay.online_buffer)} rows but the counters "
                                   f"say {counters['online_steps']} online steps; the checkpoint is inconsistent")
         print(f"resumed from {source} at {counters['online_steps']} online steps, {counters['updates']} updates")
-    table = MetricsTable(out / "evaluations.csv", resume=resuming, keep_until=("online_steps", counters["online_steps"]))
+    table = MetricsTable(out / "evaluations.csv", resume=resuming, keep_rows=counters["eval_rows"])
 
     def checkpoint() -> None:
         files, replay_meta = buffer_payload(replay.online_buffer, REPLAY_PREFIX)
@@ -250,6 +250,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
                    mpc_fraction=policy.mpc_fraction if a.guidance else 0.0,
                    mpc_steps=counters["mpc_steps"], **metrics, **last_losses)
         table.append(row)
+        counters["eval_rows"] += 1
         for key, value in row.items():
             logger.log_scalar(key, float(value), step=counters["online_steps"])
         bar.set_postfix(success=row["success_rate"], drops=row["drops"])
@@ -314,6 +315,8 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
     bar = tqdm(total=o.total_steps, initial=counters["online_steps"], desc=f"online {a.name}", unit="step",
                mininterval=2.0)
     start = time.perf_counter() - counters["wall_s"]
+    if not resuming:
+        checkpoint()  # before any output: a run with outputs always has a checkpoint to resume from
     if counters["online_steps"] == 0 and counters["next_eval"] == 0:
         evaluate()  # the starting point of every curve
         counters["next_eval"] = cfg.eval.every_steps

@@ -152,9 +152,11 @@ def make_logger(cfg, out_dir: Path, name: str):
 class MetricsTable:
     """One tidy CSV of rows (appended and flushed per row, so a stopped run keeps what it logged)."""
 
-    def __init__(self, path: Path, resume: bool = False, keep_until: tuple[str, float] | None = None):
+    def __init__(self, path: Path, resume: bool = False, keep_until: tuple[str, float] | None = None,
+                 keep_rows: int | None = None):
         """``resume`` appends to an existing table; ``keep_until=(column, value)`` first drops its rows
-        with ``column > value`` (logged after the checkpoint a resumed run starts from)."""
+        with ``column > value``, ``keep_rows=n`` all but its first ``n`` rows (those logged after the
+        checkpoint a resumed run starts from)."""
         import csv
 
         self.path = Path(path)
@@ -165,10 +167,14 @@ class MetricsTable:
             with self.path.open() as f:
                 header = f.readline().strip()
             self.fields = header.split(",") if header else None
-            if keep_until is not None and self.fields:
-                column, value = keep_until
+            if (keep_until is not None or keep_rows is not None) and self.fields:
                 with self.path.open(newline="") as f:
-                    rows = [r for r in csv.DictReader(f) if float(r[column]) <= value]
+                    rows = list(csv.DictReader(f))
+                if keep_until is not None:
+                    column, value = keep_until
+                    rows = [r for r in rows if float(r[column]) <= value]
+                if keep_rows is not None:
+                    rows = rows[:keep_rows]
                 tmp = self.path.with_suffix(".tmp")
                 with tmp.open("w", newline="") as f:
                     writer = csv.DictWriter(f, fieldnames=self.fields)

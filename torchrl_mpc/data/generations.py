@@ -213,6 +213,9 @@ class CheckpointStore:
     def _open(self, name: str, sha256: str | None = None) -> Generation:
         gen = Generation(self.root / name, *self._read_manifest(name, sha256))
         gen.verify()
+        for fname in gen.files:  # every payload must load (weights_only) and be finite, or the generation is unusable
+            if fname.endswith(".pt"):
+                gen.load(fname)
         return gen
 
     def load(self) -> Generation:
@@ -246,8 +249,9 @@ class CheckpointStore:
                 errors.append(str(err))
                 continue
             gen.fell_back_from = current or "CURRENT"
-            warnings.warn(f"{self.root}: using the previous generation {name} because "
-                          f"{'; '.join(errors)}", RuntimeWarning, stacklevel=2)
+            why = "; ".join(errors) or f"{self.root / 'CURRENT'} is missing (a write stopped before its commit)"
+            warnings.warn(f"{self.root}: using the previous generation {name} because {why}", RuntimeWarning,
+                          stacklevel=2)
             return gen
         raise CheckpointError(f"no usable checkpoint generation in {self.root}: " + "; ".join(errors))
 

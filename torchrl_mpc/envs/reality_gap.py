@@ -123,7 +123,14 @@ class RealityGap:
     def __post_init__(self):
         for name, (lo_ok, hi_ok) in _ALLOWED.items():
             value = getattr(self, name)
-            if len(value) != 2 or not (lo_ok <= value[0] <= value[1] <= hi_ok):
+            if not isinstance(value, (tuple, list)) or len(value) != 2 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+            ):
+                raise ValueError(
+                    f"RealityGap.{name}={value!r} is invalid: need a (low, high) pair of numbers within "
+                    f"[{lo_ok}, {hi_ok}] (a fixed value v is (v, v))"
+                )
+            if not (lo_ok <= value[0] <= value[1] <= hi_ok):
                 raise ValueError(
                     f"RealityGap.{name}={value!r} is invalid: need low <= high within [{lo_ok}, {hi_ok}]"
                 )

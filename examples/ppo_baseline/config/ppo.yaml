@@ -1,6 +1,10 @@
 # Sim-to-real PPO baseline (paper: Stable-Baselines3 PPO, 192 envs, 15M steps; unlisted = SB3 defaults).
 # Trained only in simulation: the twin's physics (5 ms) with the paper's domain randomisation
 # (gap preset sim-dr) plus observation and action noise; then evaluated in that simulator and on the plant.
+defaults:
+  - override hydra/job_logging: stdout  # log to the terminal, not to files under run_dir
+  - _self_
+
 run_dir: runs/ppo
 seed: 0
 resume: true
@@ -49,7 +53,7 @@ evaluate:
 
 checkpoint_every_updates: 20
 
-hydra:
+hydra:                        # hydra writes nothing: every output goes under run_dir, written by the script
   run:
-    dir: ${run_dir}/hydra
+    dir: .
   output_subdir: null

@@ -1,4 +1,8 @@
 # Stage 1: collect MPC demonstrations on the hardware-like plant (the fixed offline buffer).
+defaults:
+  - override hydra/job_logging: stdout  # log to the terminal, not to files under run_dir
+  - _self_
+
 run_dir: runs/rotation        # every stage reads and writes under this folder
 seed: 0                       # seeds the plant's gap draws, sensor noise and the MPC's sampling
 
@@ -22,7 +26,7 @@ mpc:                          # CEM over gait primitives on the 5 ms nominal twi
   target_speed_deg_s: 10.0    # predicted progress beyond this speed earns nothing (cautious demonstrator)
   twin_timestep: 0.005        # twin physics step (s)
 
-hydra:
+hydra:                        # hydra writes nothing: every output goes under run_dir, written by the script
   run:
-    dir: ${run_dir}/hydra/collect
+    dir: .
   output_subdir: null

@@ -1,6 +1,7 @@
 # Stage 4: evaluate the trained policy (and optionally the MPC) on fresh plant episodes; plot the curves.
 defaults:
   - ablation: full            # which online run to evaluate: online/<ablation>_seed<seed>
+  - override hydra/job_logging: stdout  # log to the terminal, not to files under run_dir
   - _self_
 
 run_dir: runs/rotation
@@ -43,7 +44,7 @@ mpc:
   target_speed_deg_s: 10.0
   twin_timestep: 0.005
 
-hydra:
+hydra:                        # hydra writes nothing: every output goes under run_dir, written by the script
   run:
-    dir: ${run_dir}/hydra/evaluate
+    dir: .
   output_subdir: null

@@ -1,4 +1,8 @@
 # Stage 2: pretrain the actor by behaviour cloning and the critics by Soft-SARSA on the MPC data.
+defaults:
+  - override hydra/job_logging: stdout  # log to the terminal, not to files under run_dir
+  - _self_
+
 run_dir: runs/rotation        # reads <run_dir>/mpc_data, writes <run_dir>/<pretrain_dir>
 seed: 0
 pretrain_dir: pretrain        # e.g. pretrain_seed1: another seed's pretraining on the same MPC data
@@ -34,7 +38,7 @@ pretrain:
 logger:
   backend: csv                # csv | wandb (offline mode, no account needed)
 
-hydra:
+hydra:                        # hydra writes nothing: every output goes under run_dir, written by the script
   run:
-    dir: ${run_dir}/hydra/${pretrain_dir}
+    dir: .
   output_subdir: null

@@ -1,6 +1,7 @@
 # Stage 3: online SAC (10-critic ensemble) with mixed replay and MPC-guided collection.
 defaults:
   - ablation: full            # full | no_pretrain | guidance_only | no_guidance | replay_only | rl_only
+  - override hydra/job_logging: stdout  # log to the terminal, not to files under run_dir
   - _self_
 
 run_dir: runs/rotation        # reads mpc_data/ and pretrain/, writes online/<ablation>_seed<seed>/
@@ -71,7 +72,7 @@ snapshot_steps: [12000]       # also keep the learner as it was at these online 
 logger:
   backend: csv                # csv | wandb (offline)
 
-hydra:
+hydra:                        # hydra writes nothing: every output goes under run_dir, written by the script
   run:
-    dir: ${run_dir}/hydra/train_${run_name}
+    dir: .
   output_subdir: null

@@ -1,0 +1,320 @@
+"""Fault injection: kills at random points and inside checkpoint writes, damaged and crafted files, two processes.
+
+A hostile but careful user's checks, at tiny sizes: every interrupted run must resume to exactly the
+parameters, replay rows and counters of an uninterrupted one; every damaged file must be caught and
+named; no file read back may run code; a second process on a run must be refused.
+"""
+import csv
+import io
+import json
+import os
+import pickle
+import random
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from torchrl_mpc.data import (
+    CheckpointError,
+    CheckpointStore,
+    InsufficientDiskSpace,
+    NonFiniteError,
+    RunLock,
+    load_buffer,
+    load_learner_file,
+    read_json,
+    restore_buffer,
+    save_buffer,
+)
+from torchrl_mpc.data.generations import _sha256
+
+ROOT = Path(__file__).parents[1]
+EXAMPLES = ROOT / "examples" / "rotation"
+RUNNER = Path(__file__).parent / "fault_runner.py"
+TINY = [
+    "online.frames_per_batch=20", "online.utd=1", "online.actor_every=1", "online.batch_size=32",
+    "online.learning_starts=20", "eval.every_steps=40", "eval.episodes=1", "eval.max_steps=5",
+    "schedule.ramp_steps=60", "schedule.chunk_length=5", "checkpoint_every_steps=20", "mpc.horizon=2",
+    "mpc.num_samples=4", "mpc.num_elites=2", "network.num_cells=[16,16]", "snapshot_steps=[]",
+]
+TOTAL = 100  # checkpoints at 0 (learner, manifest, CURRENT) and every 20 steps (+ a replay chunk): 23 writes
+
+
+def stage(script, *args, check=True, runner=(), timeout=600):
+    proc = subprocess.run([sys.executable, *runner, str(EXAMPLES / script), *args], cwd=EXAMPLES,
+                          capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def train(run_dir, name, *extra, total=TOTAL, check=True, runner=()):
+    return stage("train_online.py", f"run_dir={run_dir}", f"run_name={name}", f"online.total_steps={total}", *TINY,
+                 *extra, check=check, runner=runner)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A tiny MPC dataset, a pretrained learner and one uninterrupted reference run."""
+    run_dir = tmp_path_factory.mktemp("reliability")
+    stage("collect_mpc_data.py", f"run_dir={run_dir}", "collect.num_trajectories=1", "collect.max_attempts=3")
+    stage("pretrain.py", f"run_dir={run_dir}", "pretrain.bc_steps=10", "pretrain.sarsa_steps=10",
+          "pretrain.batch_size=32", "network.num_cells=[16,16]")
+    train(run_dir, "reference")
+    return run_dir
+
+
+def final_state(run_dir, name):
+    """Learner, counters and online replay rows of a run's last checkpoint."""
+    gen = CheckpointStore(Path(run_dir) / "online" / name / "checkpoint").load()
+    learner = gen.load("learner.pt")
+    rows = ReplayBuffer(storage=LazyTensorStorage(1_000_000))
+    restore_buffer(rows, gen, "replay/online", gen.meta["replay"])
+    return learner, rows
+
+
+def flat(obj, prefix=""):
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from flat(v, f"{prefix}.{k}")
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from flat(v, f"{prefix}[{i}]")
+    else:
+        yield prefix, obj
+
+
+def assert_same_run(run_dir, name, reference="reference"):
+    (mine, my_rows), (ref, ref_rows) = final_state(run_dir, name), final_state(run_dir, reference)
+    mine, ref = dict(flat(mine)), dict(flat(ref))
+    assert mine.keys() == ref.keys()
+    differ = [k for k in ref if k not in (".counters.wall_s", ".rng.numpy", ".rng.python")
+              and not (torch.equal(mine[k], ref[k]) if isinstance(ref[k], torch.Tensor) else mine[k] == ref[k])]
+    assert not differ, f"{name} differs from the uninterrupted run in {differ[:8]}"
+    assert len(my_rows) == len(ref_rows) == TOTAL
+    assert (my_rows[:TOTAL] == ref_rows[:TOTAL]).all()
+    curve = lambda n: [(r["online_steps"], r["success_rate"], r["updates"], r["eval_return"])  # noqa: E731
+                       for r in csv.DictReader((Path(run_dir) / "online" / n / "evaluations.csv").open())]
+    assert curve(name) == curve(reference)  # one row per evaluation: none lost, none duplicated
+    assert not list((Path(run_dir) / "online" / name / "checkpoint").glob(".tmp-*"))
+
+
+def resume_until_done(run_dir, name):
+    for _ in range(3):
+        proc = train(run_dir, name, check=False)
+        if proc.returncode == 0:
+            return proc
+    raise AssertionError(proc.stderr[-3000:])
+
+
+# -- kill -9 inside checkpoint writes and at random moments -----------------------------------------
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_kill_inside_a_checkpoint_write_then_resume_is_exact(run_dir, seed):
+    kill_at = random.Random(seed).randint(1, 3 + 4 * (TOTAL // 20) - 1)
+    proc = train(run_dir, f"write_kill{seed}", check=False, runner=(str(RUNNER), "--kill-at-write", str(kill_at)))
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    resume_until_done(run_dir, f"write_kill{seed}")
+    assert_same_run(run_dir, f"write_kill{seed}")
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kill_at_a_random_moment_then_resume_is_exact(run_dir, seed):
+    name = f"random_kill{seed}"
+    cmd = [sys.executable, str(EXAMPLES / "train_online.py"), f"run_dir={run_dir}", f"run_name={name}",
+           f"online.total_steps={TOTAL}", *TINY]
+    proc = subprocess.Popen(cmd, cwd=EXAMPLES, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    out = Path(run_dir) / "online" / name / "checkpoint"
+    deadline = time.time() + 120
+    while not (out / "CURRENT").exists() and time.time() < deadline:  # past start-up: inside the run
+        time.sleep(0.05)
+    time.sleep(random.Random(seed).uniform(0.0, 1.0))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    resume_until_done(run_dir, name)
+    assert_same_run(run_dir, name)
+
+
+def test_a_damaged_current_generation_falls_back_to_the_previous_one(run_dir):
+    train(run_dir, "damaged", total=60)
+    store = Path(run_dir) / "online" / "damaged" / "checkpoint"
+    current = json.loads((store / "CURRENT").read_text())["generation"]
+    learner = store / current / "learner.pt"
+    learner.write_bytes(learner.read_bytes()[:1000])  # truncated on disk
+    proc = resume_until_done(run_dir, "damaged")
+    assert "using the previous generation" in proc.stderr and "does not match its manifest" in proc.stderr
+    assert_same_run(run_dir, "damaged")
+
+
+# -- damaged and crafted files ------------------------------------------------------------------
+class Payload:
+    """A pickle that runs a shell command when unpickled by plain ``pickle.load`` / ``torch.load``."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def crafted_bytes(marker, valid=None):
+    buf = io.BytesIO()
+    torch.save({"payload": Payload(marker), **(valid or {})}, buf)
+    return buf.getvalue()
+
+
+def forge(store: Path, name: str, data: bytes) -> None:
+    """Replace a generation file and update its manifest and CURRENT consistently (a careful attacker)."""
+    gen = store / json.loads((store / "CURRENT").read_text())["generation"]
+    (gen / name).write_bytes(data)
+    manifest = json.loads((gen / "manifest.json").read_text())
+    manifest["files"][name] = dict(bytes=len(data), sha256=_sha256(data))
+    raw = json.dumps(manifest).encode()
+    (gen / "manifest.json").write_bytes(raw)
+    (store / "CURRENT").write_text(json.dumps(dict(generation=gen.name, manifest_sha256=_sha256(raw))))
+
+
+def _buffer(n=10):
+    rb = ReplayBuffer(storage=LazyTensorStorage(100))
+    rb.extend(TensorDict({"obs": torch.arange(float(n)), "next": {"r": torch.ones(n)}}, [n]))
+    return rb
+
+
+def test_crafted_payloads_are_refused_and_run_nothing(tmp_path):
+    marker = tmp_path / "pwned"
+    # a single learner file (pretrained learner, snapshot, PPO checkpoint)
+    (tmp_path / "learner.pt").write_bytes(crafted_bytes(marker))
+    with pytest.raises(CheckpointError, match="learner.pt"):
+        load_learner_file(tmp_path / "learner.pt")
+    # a checkpoint generation's learner and a replay / dataset chunk, with consistent hashes
+    save_buffer(_buffer(), tmp_path / "dataset")
+    forge(tmp_path / "dataset", "buffer/chunk-00000.pt", crafted_bytes(marker, {"obs": torch.zeros(10)}))
+    with pytest.raises(CheckpointError, match="chunk-00000.pt"):
+        load_buffer(ReplayBuffer(storage=LazyTensorStorage(100)), tmp_path / "dataset")
+    store = CheckpointStore(tmp_path / "ckpt")
+    store.save({"learner.pt": {"w": torch.ones(2)}})
+    forge(store.root, "learner.pt", crafted_bytes(marker))
+    with pytest.raises(CheckpointError, match="learner.pt"):
+        load_learner_file(store.root)
+    assert not marker.exists()
+    # the same payload does run under plain unpickling: the check above is not vacuous
+    pickle.loads(pickle.dumps(Payload(marker)))
+    assert marker.exists()
+
+
+def test_a_crafted_mpc_dataset_stops_training_before_it_runs_anything(run_dir, tmp_path):
+    shutil.copytree(Path(run_dir) / "mpc_data", tmp_path / "mpc_data")
+    marker = tmp_path / "pwned"
+    dataset = tmp_path / "mpc_data" / "dataset"
+    forge(dataset, "buffer/chunk-00000.pt", crafted_bytes(marker))
+    current = json.loads((dataset / "CURRENT").read_text())["generation"]
+    for older in CheckpointStore(dataset).generations():  # one shipped generation: nothing to fall back to
+        if older != current:
+            shutil.rmtree(dataset / older)
+    proc = train(tmp_path, "crafted", "ablation=no_pretrain", check=False)
+    assert proc.returncode != 0 and "cannot load" in proc.stderr and "chunk-00000.pt" in proc.stderr
+    assert not marker.exists()
+
+
+def test_an_older_pickled_dataset_is_refused_with_what_to_do(tmp_path):
+    (tmp_path / "mpc_data" / "buffer").mkdir(parents=True)
+    (tmp_path / "mpc_data" / "buffer" / "prefetch.pkl").write_bytes(pickle.dumps(0))
+    proc = train(tmp_path, "legacy", "ablation=no_pretrain", check=False)
+    assert proc.returncode != 0 and "older torchrl_mpc" in proc.stderr and "Collect the dataset again" in proc.stderr
+
+
+@pytest.mark.parametrize("damage", ["truncate", "empty", "garble"])
+def test_a_damaged_learner_file_names_the_file(run_dir, tmp_path, damage):
+    shutil.copytree(Path(run_dir) / "mpc_data", tmp_path / "mpc_data")
+    shutil.copytree(Path(run_dir) / "pretrain", tmp_path / "pretrain")
+    learner = tmp_path / "pretrain" / "learner.pt"
+    data = learner.read_bytes()
+    learner.write_bytes({"truncate": data[: len(data) // 3], "empty": b"", "garble": b"\x00" * 200}[damage])
+    with pytest.raises(CheckpointError, match=re.escape(str(learner))):
+        load_learner_file(learner)
+
+
+def test_garbled_json_names_the_file(tmp_path):
+    (tmp_path / "summary.json").write_text('{"bc_steps": 1')
+    with pytest.raises(CheckpointError, match="summary.json"):
+        read_json(tmp_path / "summary.json")
+
+
+def test_a_nan_never_overwrites_a_good_checkpoint_and_a_nan_on_disk_falls_back(tmp_path):
+    store = CheckpointStore(tmp_path / "ckpt")
+    store.save({"learner.pt": {"critic": torch.ones(3)}}, meta={"step": 1})
+    with pytest.raises(NonFiniteError, match="critic"):
+        store.save({"learner.pt": {"critic": torch.tensor([1.0, float("nan"), 2.0])}}, meta={"step": 2})
+    assert store.load().meta["step"] == 1 and store.generations() == ["gen-00000001"]
+    store.save({"learner.pt": {"critic": torch.full((3,), 2.0)}}, meta={"step": 2})
+    nan = io.BytesIO()
+    torch.save({"critic": torch.tensor([float("nan")] * 3)}, nan)
+    forge(store.root, "learner.pt", nan.getvalue())  # consistent hashes: only the finite check can catch it
+    with pytest.warns(RuntimeWarning, match="NaN"):
+        gen = store.load()
+    assert gen.meta["step"] == 1
+
+
+def test_generation_pointer_and_leftovers(tmp_path):
+    store = CheckpointStore(tmp_path / "ckpt")
+    for step in range(1, 4):
+        store.save({"a.pt": {"x": torch.full((2,), float(step))}, "b.pt": {"fixed": torch.ones(4)}}, meta={"step": step})
+    assert store.generations() == ["gen-00000002", "gen-00000003"]  # the previous one is kept
+    # the file whose bytes did not change is a hard link to the previous generation's copy, not a new write
+    assert os.path.samefile(store.root / "gen-00000002" / "b.pt", store.root / "gen-00000003" / "b.pt")
+    # leftovers of a killed write: a temp dir and a generation renamed into place but never committed
+    (store.root / ".tmp-gen-00000004-1-x").mkdir()
+    shutil.copytree(store.root / "gen-00000003", store.root / "gen-00000004")
+    assert store.load().name == "gen-00000003"  # CURRENT decides, not the newest directory
+    assert sorted(store.clean()) == [".tmp-gen-00000004-1-x", "gen-00000004"]
+    (store.root / "CURRENT").write_text("{garbage")
+    with pytest.warns(RuntimeWarning, match="CURRENT"):
+        assert store.load().meta["step"] == 3
+    (store.root / "gen-00000003" / "manifest.json").write_text("{")
+    (store.root / "CURRENT").unlink()
+    with pytest.warns(RuntimeWarning, match="not valid JSON"):
+        assert store.load().meta["step"] == 2
+
+
+def test_a_full_disk_is_a_clear_error_and_the_old_checkpoint_stays(tmp_path, monkeypatch):
+    store = CheckpointStore(tmp_path / "ckpt")
+    store.save({"a.pt": {"x": torch.ones(2)}}, meta={"step": 1})
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=1024))
+    with pytest.raises(InsufficientDiskSpace, match="nothing was written"):
+        store.save({"a.pt": {"x": torch.zeros(2)}}, meta={"step": 2})
+    assert store.load().meta["step"] == 1 and sorted(p.name for p in store.root.iterdir()) == ["CURRENT", "gen-00000001"]
+
+
+# -- no silent restart, one process per run, the fingerprint --------------------------------------
+def test_outputs_without_a_checkpoint_are_never_silently_restarted(run_dir):
+    train(run_dir, "restart", total=40)
+    out = Path(run_dir) / "online" / "restart"
+    shutil.rmtree(out / "checkpoint")
+    proc = train(run_dir, "restart", check=False)
+    assert proc.returncode != 0 and "refusing to start over silently" in proc.stderr and "resume=false" in proc.stderr
+    assert len((out / "evaluations.csv").read_text().splitlines()) == 3  # steps 0 and 40 + header: untouched
+    train(run_dir, "restart", "resume=false", total=20)
+    aside = [p for p in out.parent.iterdir() if p.name.startswith("restart.old-")]
+    assert len(aside) == 1 and (aside[0] / "evaluations.csv").exists()
+    assert json.loads((out / "summary.json").read_text())["online_steps"] == 20
+
+
+def test_a_second_process_on_a_run_fails_naming_the_holder(run_dir):
+    with RunLock(Path(run_dir) / "online" / "locked"):
+        proc = train(run_dir, "locked", check=False)
+    assert proc.returncode != 0 and f"held by pid {os.getpid()}" in proc.stderr
+    assert not (Path(run_dir) / "online" / "locked" / "checkpoint").exists()
+
+
+def test_another_seed_does_not_resume_this_seeds_checkpoint(run_dir):
+    proc = train(run_dir, "reference", "seed=1", total=120, check=False)
+    assert proc.returncode != 0 and "was written with seed=0, this run has seed=1" in proc.stderr
