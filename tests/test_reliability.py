@@ -143,6 +143,23 @@ def test_kill_at_a_random_moment_then_resume_is_exact(run_dir, seed):
     assert_same_run(run_dir, name)
 
 
+def test_a_collection_killed_inside_a_write_resumes_without_splitting_an_episode(tmp_path):
+    args = [f"run_dir={tmp_path}", "collect.num_trajectories=2", "collect.max_attempts=4", "mpc.horizon=2",
+            "mpc.num_samples=4", "mpc.num_elites=2"]
+    # Each attempt commits the buffer and the progress in one generation (chunk, manifest, CURRENT):
+    # write 5 is the second attempt's manifest.
+    proc = stage("collect_mpc_data.py", *args, check=False, runner=(str(RUNNER), "--kill-at-write", "5"))
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    stage("collect_mpc_data.py", *args)
+    rows = ReplayBuffer(storage=LazyTensorStorage(10_000))
+    progress = load_buffer(rows, tmp_path / "mpc_data" / "dataset")["progress"]
+    ids = rows[: len(rows)]["episode_id"]
+    kept = [a for a in progress["attempts"] if a["success"]]
+    assert progress["kept"] == len(kept) == 2 and ids.unique().tolist() == [0, 1]
+    assert [int((ids == k).sum()) for k in (0, 1)] == [a["steps"] for a in kept]  # no episode split or doubled
+    assert json.loads((tmp_path / "mpc_data" / "summary.json").read_text())["transitions"] == len(rows)
+
+
 def test_a_damaged_current_generation_falls_back_to_the_previous_one(run_dir):
     train(run_dir, "damaged", total=60)
     store = Path(run_dir) / "online" / "damaged" / "checkpoint"

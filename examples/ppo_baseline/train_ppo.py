@@ -34,7 +34,7 @@ from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
 from torchrl_mpc.collectors import evaluate_rotation
-from torchrl_mpc.data import load_learner_state, save_learner_state
+from torchrl_mpc.data import RunLock, load_learner_state, save_learner_state
 from torchrl_mpc.envs import ActionEMA, ActionNoise, ObservationNoise, make_env
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "rotation"))
@@ -95,6 +95,11 @@ def check_config(cfg) -> None:
 
 def train(cfg: DictConfig) -> dict:
     check_config(cfg)
+    with RunLock(cfg.run_dir):  # one process per run directory
+        return _train(cfg)
+
+
+def _train(cfg: DictConfig) -> dict:
     p = cfg.ppo
     out = Path(cfg.run_dir)
     ckpt_path = out / "checkpoint.pt"

@@ -129,7 +129,7 @@ def compatible(saved: dict, mine: dict, source) -> None:
     for key in mine:
         if saved.get(key) != mine[key]:
             raise ValueError(
-                f"checkpoint {source} was written with {key}={saved.get(key)}, this run has {key}={mine[key]}: "
+                f"checkpoint was written with {key}={saved.get(key)}, this run has {key}={mine[key]} ({source}): "
                 "use a fresh run_dir or run_name, or the same settings"
             )
 

@@ -66,13 +66,13 @@ def buffer_payload(buffer: ReplayBuffer, prefix: str, *, chunk_rows: int = CHUNK
 
 
 def restore_buffer(buffer: ReplayBuffer, generation: Generation, prefix: str, meta: dict) -> ReplayBuffer:
-    """Refill an empty ``buffer`` from a generation written with :func:`buffer_payload` (same ``prefix``).
+    """Replace ``buffer``'s contents with a generation's rows written by :func:`buffer_payload` (same ``prefix``).
 
     Checks that the rows add up to ``meta["length"]`` with the recorded keys, and that the buffer has room;
     a mismatch raises :class:`~torchrl_mpc.data.CheckpointError` naming the generation.
     """
     if len(buffer) != 0:
-        raise ValueError(f"restore_buffer needs an empty buffer, this one holds {len(buffer)} rows")
+        buffer.empty()  # replace, as TorchRL's ``loads`` does
     n, keys = int(meta["length"]), list(meta["keys"])
     capacity = int(buffer.storage.max_size)
     if n > capacity or (n == meta["capacity"] and capacity != meta["capacity"]):
