@@ -34,6 +34,9 @@ def info_spec(task: str) -> Composite:
         "dropped": Binary(shape=(), dtype=torch.bool),
         "success": Binary(shape=(), dtype=torch.bool),
         "drops": Bounded(0, 2**62, shape=(), dtype=torch.int64),
+        "deadline_missed": Binary(shape=(), dtype=torch.bool),
+        "missed_ticks": Bounded(0, 2**62, shape=(), dtype=torch.int64),
+        "control_period": Unbounded((), dtype=torch.float32),
     }
     if task == "rotation":
         specs["rotations"] = Bounded(0, 2**62, shape=(), dtype=torch.int64)
@@ -92,7 +95,8 @@ def make_env(
         device: tensordict device.
         wrappers: gymnasium wrappers (callables ``env -> env``, innermost first) put around each task
             before ``GymWrapper``, e.g. ``[ObservationNoise, functools.partial(ActionEMA, alpha=0.5)]``.
-        **task_kwargs: passed to the task (``continuous``, ``max_episode_steps``, ``render_mode``, ...).
+        **task_kwargs: passed to the task (``continuous``, ``max_episode_steps``, ``render_mode``,
+            ``clock="wall"`` with ``time_scale`` for a plant on the clock, ...).
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import abc
 import collections
+import math
+import time
 
 import mujoco
 import numpy as np
@@ -17,7 +19,11 @@ from torchrl_mpc.envs.reality_gap import NOMINAL_PARAMS, GapSample, RealityGap, 
 from torchrl_mpc.envs.rotations import quat_from_axis_angle, quat_mul
 from torchrl_mpc.envs.scene import HOME_QPOS, SceneIndex, build_scene, object_rest_pose
 
-__all__ = ["HandInterface", "MujocoPlant", "CONTROL_DT"]
+__all__ = ["HandInterface", "MujocoPlant", "CONTROL_DT", "CLOCKS"]
+
+#: How a plant's physics advances: ``lockstep`` (one tick per command: the world waits for the
+#: controller; deterministic) or ``wall`` (ticks of a monotonic clock: the world does not wait).
+CLOCKS = ("lockstep", "wall")
 
 CONTROL_DT = 0.1  # 10 Hz joint-position control, as on the paper's rig
 
@@ -36,10 +42,17 @@ class HandInterface(abc.ABC):
       orientation (unit quaternion w, x, y, z) of the object's frame, whose local z is the primary axis.
 
     Plus :attr:`palm_center` (the palm's inner-face centre in the rig frame, from calibration) and
-    :attr:`time` (seconds since reset, from the rig clock).
+    :attr:`time` (seconds since reset, from the rig clock). A driver whose ticks run on their own clock
+    also reports :attr:`missed_ticks`: how many ticks passed, with the previous targets held, before the
+    last command arrived (0 for a command on time).
     """
 
     control_dt: float = CONTROL_DT
+
+    @property
+    def missed_ticks(self) -> int:
+        """Ticks the last command missed (its targets applied that many ticks late); 0 in lockstep."""
+        return 0
 
     @abc.abstractmethod
     def reset(self, home: np.ndarray) -> None: ...
@@ -76,6 +89,15 @@ class MujocoPlant(HandInterface):
     Keyword Args:
         timestep: physics step (s); 0.002 by default, 50 substeps per 10 Hz control step.
         settle_s: seconds the object is left to come to rest after placement in :meth:`reset`.
+        clock: ``"lockstep"`` (default: each :meth:`wait_for_next_tick` advances one tick, however long
+            the controller took; deterministic) or ``"wall"``: ticks follow a monotonic clock, one every
+            ``control_dt / time_scale`` wall seconds from the end of :meth:`reset`, as a rig's do. A command
+            must arrive within the tick that follows the reading it was computed from; one that arrives
+            later finds the ticks in between already run with the previous targets held (the on-board PD
+            keeps tracking them) and takes effect from the tick it arrives in. :attr:`missed_ticks` says how
+            many ticks the last command missed; :meth:`wait_for_next_tick` blocks until the tick ends.
+        time_scale: wall-clock mode only: how much faster than real time the world runs (1 = real time;
+            4 gives 25 ms ticks, so that long experiments fit a small machine). Must be > 0.
 
     The simulator state is hidden from task code on purpose; :meth:`sim_state` exposes it for debugging.
 
@@ -95,7 +117,17 @@ class MujocoPlant(HandInterface):
         *,
         timestep: float = 0.002,
         settle_s: float = 0.5,
+        clock: str = "lockstep",
+        time_scale: float = 1.0,
     ):
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        if not isinstance(time_scale, (int, float)) or isinstance(time_scale, bool) or not time_scale > 0:
+            raise ValueError(f"time_scale must be a number > 0 (1 = real time), got {time_scale!r}")
+        self.clock, self.time_scale = clock, float(time_scale)
+        self.tick_wall_s = self.control_dt / self.time_scale  # wall seconds per tick (wall clock)
+        self._boundary = 0.0  # monotonic time at which the last completed tick ended
+        self._missed = 0
         self.object = get_object(obj)
         self.gap = get_preset(gap)
         self.timestep = timestep
@@ -150,15 +182,37 @@ class MujocoPlant(HandInterface):
         mujoco.mj_step(m, d, nstep=max(1, int(round(self.settle_s / self.timestep))))
         self._t0 = d.time
         self._pending = collections.deque([np.array(home, dtype=float)] * self.sample.latency_steps)
+        self._missed = 0
+        self._boundary = time.monotonic()  # the wall clock's tick 0 starts when the object is at rest
 
     def send_joint_targets(self, targets: np.ndarray) -> None:
+        if self.clock == "wall":
+            # Ticks that ended while the controller was still computing ran with the previous targets.
+            late = time.monotonic() - self._boundary
+            self._missed = max(0, math.floor(late / self.tick_wall_s))
+            for _ in range(self._missed):
+                self._tick()
+            self._boundary += self._missed * self.tick_wall_s
         self._pending.append(np.array(targets, dtype=float))
 
-    def wait_for_next_tick(self) -> None:
+    def _tick(self) -> None:
         # The servos track the command sent `latency_steps` ticks ago (or keep the last one if none came).
         if len(self._pending) > self.sample.latency_steps:
             self.data.ctrl[:] = self._pending.popleft()
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+
+    def wait_for_next_tick(self) -> None:
+        self._tick()
+        if self.clock == "wall":
+            # The reading of this tick exists only once the tick is over on the clock.
+            self._boundary += self.tick_wall_s
+            delay = self._boundary - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    @property
+    def missed_ticks(self) -> int:
+        return self._missed
 
     def read_joints(self) -> np.ndarray:
         q = self.data.qpos[self.index.joint_qpos]  # fancy indexing: already a copy

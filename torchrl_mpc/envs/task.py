@@ -57,10 +57,14 @@ class HandTaskEnv(gym.Env):
     Keyword Args:
         obj: object name or :class:`~torchrl_mpc.envs.objects.ObjectSpec` (``hex45`` by default).
         gap: reality-gap preset or :class:`~torchrl_mpc.envs.reality_gap.RealityGap` (``hardware-like``).
-        hand: a :class:`HandInterface`; by default a :class:`MujocoPlant` built from ``obj``, ``gap``
-            and ``physics_timestep``.
+        hand: a :class:`HandInterface`; by default a :class:`MujocoPlant` built from ``obj``, ``gap``,
+            ``physics_timestep``, ``clock`` and ``time_scale``.
         physics_timestep: the default plant's physics step (s): 0.002 for the "real world"; the
             twin's 0.005 for a simulator used to train sim-to-real policies.
+        clock, time_scale: the default plant's clock (``"lockstep"`` or ``"wall"``) and, on the wall clock,
+            how much faster than real time it runs (see :class:`MujocoPlant`). Every step reports
+            ``deadline_missed`` (the command came after its tick), ``missed_ticks`` and ``control_period``
+            (simulated seconds the command's step covered: ``control_dt`` when on time) in its info.
         max_episode_steps: truncation horizon in control steps.
         drop_radius: see the drop rule.
         render_mode: ``None`` or ``"rgb_array"``.
@@ -82,6 +86,8 @@ class HandTaskEnv(gym.Env):
         gap: str | RealityGap = "hardware-like",
         hand: HandInterface | None = None,
         physics_timestep: float = 0.002,
+        clock: str = "lockstep",
+        time_scale: float = 1.0,
         max_episode_steps: int = 900,
         drop_radius: float = 0.10,
         render_mode: str | None = None,
@@ -91,7 +97,8 @@ class HandTaskEnv(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
-        self.hand = hand if hand is not None else MujocoPlant(obj, gap, timestep=physics_timestep)
+        self.hand = hand if hand is not None else MujocoPlant(obj, gap, timestep=physics_timestep, clock=clock,
+                                                              time_scale=time_scale)
         self.render_mode = render_mode
         self.render_size = render_size
         self.max_episode_steps = max_episode_steps
@@ -99,6 +106,7 @@ class HandTaskEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(16,), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self.obs_dim,), dtype=np.float32)
         self.drops = 0
+        self._missed = 0  # ticks the last command missed (wall-clock plants)
         self._renderer = None
 
     # -- action mapping -------------------------------------------------------------------------
@@ -178,6 +186,7 @@ class HandTaskEnv(gym.Env):
         self.prev_action = self.targets_to_action(HOME_QPOS)
         self._read(HOME_QPOS)
         self._reset_task()
+        self._missed = 0
         return self._task_observation(), self._info(dropped=False, success=False)
 
     def step(self, action):
@@ -185,6 +194,7 @@ class HandTaskEnv(gym.Env):
         targets = self.action_to_targets(action)
         self.hand.send_joint_targets(targets)
         self.hand.wait_for_next_tick()
+        self._missed = self.hand.missed_ticks
         self.steps += 1
         self._read(targets)
         self.prev_action = action  # the observation carries the action just executed
@@ -210,6 +220,9 @@ class HandTaskEnv(gym.Env):
             "dropped": np.array(dropped),
             "success": np.array(success),
             "drops": np.array(self.drops, dtype=np.int64),
+            "deadline_missed": np.array(self._missed > 0),
+            "missed_ticks": np.array(self._missed, dtype=np.int64),
+            "control_period": np.array((self._missed + 1) * self.hand.control_dt, dtype=np.float32),
             **self._task_info(),
         }
 

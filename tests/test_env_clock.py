@@ -1,0 +1,81 @@
+"""A plant that keeps time: wall-clock ticks, missed deadlines, held targets; lockstep stays the default."""
+import time
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_mpc.envs import make_env
+from torchrl_mpc.envs.hardware import MujocoPlant
+from torchrl_mpc.envs.scene import HOME_QPOS
+
+TIME_SCALE = 2.0  # 50 ms ticks: sleeps of 1.5 / 2.5 ticks keep 25 ms of margin for the step's own overhead
+TICK = 0.1 / TIME_SCALE
+
+
+def test_a_slow_policy_misses_exactly_the_ticks_it_sleeps_through():
+    env = make_env("rotation", gap="nominal", seed=0, clock="wall", time_scale=TIME_SCALE)
+    check_env_specs(env)
+    td = env.reset()
+    sleeps_in_ticks = [0, 1.5, 2.5, 0, 1.5]
+    missed, periods, flags, times = [], [], [], []
+    for ticks in sleeps_in_ticks:
+        time.sleep(ticks * TICK)  # the "policy" thinks for this long
+        td.set("action", torch.zeros(16))
+        out = env.step(td)["next"]
+        missed.append(int(out["missed_ticks"]))
+        periods.append(round(float(out["control_period"]), 3))
+        flags.append(bool(out["deadline_missed"]))
+        times.append(float(out["measured_state"][0]))  # the rig clock (simulated seconds since reset)
+        td = out.clone()
+    assert missed == [0, 1, 2, 0, 1]
+    assert periods == [0.1, 0.2, 0.3, 0.1, 0.2] and flags == [False, True, True, False, True]
+    assert np.allclose(np.diff([0.0, *times]), periods, atol=1e-6)  # held ticks advanced the world too
+
+
+def test_missed_ticks_hold_the_previous_targets():
+    a, b = HOME_QPOS + 0.05, HOME_QPOS - 0.05
+    wall = MujocoPlant("hex45", gap="nominal", seed=3, clock="wall", time_scale=TIME_SCALE)
+    wall.reset(HOME_QPOS)
+    wall.send_joint_targets(a)
+    wall.wait_for_next_tick()
+    time.sleep(1.5 * TICK)
+    wall.send_joint_targets(b)  # late by one tick: that tick ran with a
+    wall.wait_for_next_tick()
+    assert wall.missed_ticks == 1
+    lockstep = MujocoPlant("hex45", gap="nominal", seed=3)
+    lockstep.reset(HOME_QPOS)
+    lockstep.send_joint_targets(a)
+    lockstep.wait_for_next_tick()
+    lockstep.wait_for_next_tick()  # no command this tick: the targets hold
+    lockstep.send_joint_targets(b)
+    lockstep.wait_for_next_tick()
+    np.testing.assert_array_equal(wall.sim_state(), lockstep.sim_state())
+
+
+def test_wall_clock_steps_wait_for_their_tick_and_lockstep_never_waits():
+    env = make_env("rotation", gap="nominal", seed=0, clock="wall", time_scale=TIME_SCALE)
+    start = time.perf_counter()  # tick 0 starts at the end of the reset
+    td = env.reset()
+    for _ in range(4):
+        td.set("action", torch.zeros(16))
+        td = env.step(td)["next"].clone()
+        assert not td["deadline_missed"]
+    assert time.perf_counter() - start >= 4 * TICK - 1e-3  # the world ran on the clock, not faster
+    lockstep = make_env("rotation", gap="nominal", seed=0)
+    td = lockstep.reset()
+    time.sleep(2 * TICK)
+    td.set("action", torch.zeros(16))
+    out = lockstep.step(td)["next"]
+    assert int(out["missed_ticks"]) == 0 and float(out["control_period"]) == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(clock="realtime"), "clock must be one of"),
+    (dict(clock="wall", time_scale=0), "time_scale must be a number > 0"),
+    (dict(clock="wall", time_scale="fast"), "time_scale must be a number > 0"),
+])
+def test_bad_clock_settings_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        MujocoPlant("hex45", gap="nominal", **kwargs)
