@@ -73,14 +73,30 @@ class ChunkedMixturePolicy(TensorDictModuleBase):
         if seed is not None:
             self.generator.manual_seed(seed)
         self.register_buffer("steps", torch.zeros((), dtype=torch.int64))
-        self.register_buffer("chunk_controller", torch.zeros(0, dtype=torch.int64))
-        self.register_buffer("chunk_remaining", torch.zeros(0, dtype=torch.int64))
+        self.register_buffer("controller_steps", torch.zeros(2, dtype=torch.int64))  # steps run by POLICY, MPC
+        # Per-env chunk state, resized to the batch on the first call. Size 1, not 0: an empty tensor
+        # cannot be shared with a collector's worker process.
+        self.register_buffer("chunk_controller", torch.zeros(1, dtype=torch.int64))
+        self.register_buffer("chunk_remaining", torch.zeros(1, dtype=torch.int64))
 
     @property
     def spec(self):
         return self._spec
 
     # -- schedule state ----------------------------------------------------------------------
+    # A torch.Generator pickles its state as a temporary tensor, which torch.multiprocessing shares by file
+    # descriptor and which is freed before a collector's worker reads it: send the state as bytes instead.
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["generator"] = self.generator.get_state().numpy().tobytes()
+        return state
+
+    def __setstate__(self, state):
+        generator = torch.Generator()
+        generator.set_state(torch.frombuffer(bytearray(state.pop("generator")), dtype=torch.uint8))
+        self.__dict__.update(state)
+        self.generator = generator
+
     def get_extra_state(self):
         return {"generator": self.generator.get_state()}
 
@@ -101,8 +117,14 @@ class ChunkedMixturePolicy(TensorDictModuleBase):
 
     @property
     def mpc_fraction(self) -> float:
-        """Current probability that a new chunk goes to the MPC."""
+        """Current probability that a new chunk goes to the MPC (the schedule's, not the measured share)."""
         return 1.0 - self.schedule.policy_prob(int(self.steps))
+
+    @property
+    def measured_mpc_fraction(self) -> float:
+        """Share of the steps so far that the MPC actually ran (0 before any step)."""
+        total = int(self.controller_steps.sum())
+        return int(self.controller_steps[MPC]) / total if total else 0.0
 
     # -- acting -------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -123,6 +145,7 @@ class ChunkedMixturePolicy(TensorDictModuleBase):
         if self.schedule.mpc_done(step):
             self.chunk_controller = torch.full_like(self.chunk_controller, POLICY)
         controller = self.chunk_controller.clone()
+        self.controller_steps += torch.bincount(controller, minlength=2)
         self.chunk_remaining -= 1
         self.steps += n
 

@@ -65,10 +65,22 @@ class TwinRollout:
             raise ValueError(f"nthread must be >= 1, got {nthread}")
         self.control_dt = control_dt
         self.layout = StateLayout(model)
-        self._pool = mj_rollout.Rollout(nthread=nthread)
-        self._datas = [mujoco.MjData(model) for _ in range(nthread)]
-        self._out: np.ndarray | None = None
+        self.nthread = nthread
+        self._start_pool()
         self.physics_s = 0.0  # cumulative seconds spent inside MuJoCo (for the efficiency figure)
+
+    def _start_pool(self) -> None:
+        self._pool = mj_rollout.Rollout(nthread=self.nthread)
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
+        self._out: np.ndarray | None = None
+
+    # A thread pool does not cross a process boundary: a copy sent to a collector worker starts its own.
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_pool", "_datas", "_out")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._start_pool()
 
     def get_state(self, data: mujoco.MjData) -> np.ndarray:
         state = np.empty(self.layout.size)

@@ -1,0 +1,135 @@
+"""MPC-guided collection in one line: TorchRL's ``Collector`` driving a :class:`ChunkedMixturePolicy`.
+
+:class:`ScaffoldedCollector` builds the chunked mixture of the learned policy and the MPC (its output
+spec inferred from one call of the learned policy on the env's fake tensordict, so the MPC never plans
+during construction), hands it to TorchRL's ``Collector`` with any backend TorchRL offers (in-process,
+``backend="process"`` with one worker per plant, ``backend="ray"``), and reports the measured share of
+steps the MPC ran, over every batch it yielded. It is a thin wrapper: iteration, ``shutdown``,
+``update_policy_weights_`` and everything else go to the TorchRL collector (``.collector``).
+
+With several plants (a list of env constructors and a process or Ray backend) each worker holds its
+own copy of the mixture, so each plant's schedule ramps over its own steps.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_mpc.collectors.chunked_policy import ChunkedMixturePolicy
+from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC, POLICY, ChunkSchedule
+
+__all__ = ["ScaffoldedCollector", "mixture_spec"]
+
+
+def mixture_spec(policy: TensorDictModuleBase, mpc: TensorDictModuleBase, env: EnvBase) -> Composite:
+    """Output spec of a chunked mixture: the policy's outputs (from one call on ``env.fake_tensordict()``)
+    and the MPC's (its ``spec`` when it has one, else one call as well), ``action`` from the env."""
+    specs = {}
+    for module in (mpc, policy):
+        spec = getattr(module, "spec", None)
+        leaves = dict(spec.items(include_nested=True, leaves_only=True)) if isinstance(spec, Composite) else {}
+        if not leaves or any(leaf is None for leaf in leaves.values()):  # no spec, or an incomplete one
+            with torch.no_grad():
+                out = module(env.fake_tensordict().clone())
+            leaves = {key: Unbounded(out.get(key).shape, dtype=out.get(key).dtype)
+                      for key in module.out_keys if key in out.keys(include_nested=True)}
+        specs.update(leaves)
+    specs["action"] = env.action_spec.clone()
+    return Composite(specs)
+
+
+class ScaffoldedCollector:
+    """A TorchRL collector whose policy is the learned ``policy`` and the ``mpc`` alternating by chunks.
+
+    Args:
+        create_env_fn: an env, an env constructor, or (with ``backend``) a list of constructors, one per plant.
+        policy: the learned policy (a TensorDict module writing ``action``).
+        mpc: the scaffold controller (e.g. :class:`~torchrl_mpc.modules.MPCPolicy`).
+        schedule: a :class:`ChunkSchedule` (policy probability ramp and chunk length).
+
+    Keyword Args:
+        frames_per_batch (int): steps per yielded batch (per worker with several plants).
+        total_frames (int): steps to collect in all; ``-1`` runs until shutdown. Defaults to ``-1``.
+        seed (int, optional): seeds the chunk draws.
+        backend, num_collectors, sync: TorchRL's ``Collector`` backend selection (``None``: in-process).
+        **collector_kwargs: passed on to ``torchrl.collectors.Collector``.
+
+    Examples:
+        >>> from torchrl_mpc.envs import make_env
+        >>> from torchrl_mpc.modules import MPCPolicy, make_actor
+        >>> env = make_env("rotation", gap="nominal", seed=0)
+        >>> mpc = MPCPolicy("hex45", horizon=2, num_samples=4, num_elites=2, iterations=1, seed=0)
+        >>> collector = ScaffoldedCollector(env, make_actor(60, 16, num_cells=(32,)), mpc,
+        ...                                 ChunkSchedule(p0=0.5, ramp_steps=100, chunk_length=5),
+        ...                                 frames_per_batch=20, total_frames=40, seed=0)
+        >>> batches = [batch for batch in collector]
+        >>> [b["controller"].shape for b in batches], 0.0 <= collector.mpc_fraction <= 1.0
+        ([torch.Size([20]), torch.Size([20])], True)
+        >>> collector.shutdown()
+    """
+
+    def __init__(
+        self,
+        create_env_fn: EnvBase | Callable[[], EnvBase] | Sequence[Callable[[], EnvBase]],
+        policy: TensorDictModuleBase,
+        mpc: TensorDictModuleBase,
+        schedule: ChunkSchedule,
+        *,
+        frames_per_batch: int,
+        total_frames: int = -1,
+        seed: int | None = None,
+        backend: str | None = None,
+        num_collectors: int | None = None,
+        sync: bool | None = None,
+        **collector_kwargs: Any,
+    ):
+        if not isinstance(schedule, ChunkSchedule):
+            raise TypeError(f"schedule must be a ChunkSchedule, got {type(schedule).__name__}")
+        several = isinstance(create_env_fn, Sequence)
+        if several and backend is None:
+            raise ValueError("several env constructors (plants) need a backend: backend='process' or 'ray'")
+        probe = create_env_fn[0] if several else create_env_fn
+        env = probe if isinstance(probe, EnvBase) else probe()
+        spec = mixture_spec(policy, mpc, env)
+        if env is not probe:
+            env.close()
+        self.policy = ChunkedMixturePolicy(policy, mpc, schedule, spec=spec, seed=seed)
+        selector = {k: v for k, v in dict(backend=backend, num_collectors=num_collectors, sync=sync).items()
+                    if v is not None}
+        self.collector = Collector(create_env_fn, self.policy, frames_per_batch=frames_per_batch,
+                                   total_frames=total_frames, **selector, **collector_kwargs)
+        self.controller_steps = torch.zeros(2, dtype=torch.int64)  # POLICY, MPC steps in the yielded batches
+
+    def __iter__(self):
+        for batch in self.collector:
+            self.count(batch)
+            yield batch
+
+    def count(self, batch: TensorDictBase) -> None:
+        """Add a batch's steps per controller to :attr:`controller_steps` (done by ``__iter__``)."""
+        self.controller_steps += torch.bincount(batch.get(CONTROLLER_KEY).reshape(-1).cpu(), minlength=2)[:2]
+
+    @property
+    def mpc_fraction(self) -> float:
+        """Measured share of the collected steps that the MPC ran (0 before any batch)."""
+        total = int(self.controller_steps.sum())
+        return int(self.controller_steps[MPC]) / total if total else 0.0
+
+    @property
+    def policy_steps(self) -> int:
+        return int(self.controller_steps[POLICY])
+
+    def shutdown(self, *args, **kwargs) -> None:
+        self.collector.shutdown(*args, **kwargs)
+
+    def __getattr__(self, name: str):
+        if name in ("collector", "policy", "controller_steps"):  # not yet set: construction failed
+            raise AttributeError(name)
+        return getattr(self.collector, name)
