@@ -89,10 +89,34 @@ def evaluate(cfg: DictConfig) -> dict:
             result["speed_ratio_policy_over_mpc"] = (
                 result["policy"]["rotation_speed_deg_s"] / result["mpc"]["rotation_speed_deg_s"]
             )
+    if e.video:
+        result["video"] = record_policy_video(cfg, actor, Path(cfg.run_dir) / e.video, e.video_steps)
     result["checkpoint"] = e.checkpoint
     write_json(run / e.output, result)
-    plot_runs(Path(cfg.run_dir), Path(cfg.run_dir) / "curves.png")
+    mpc_level = dict(label="MPC", **{k: result["mpc"].get(k) for k in ("success_rate", "rotation_speed_deg_s")}) \
+        if "mpc" in result else None
+    plot_runs(Path(cfg.run_dir), Path(cfg.run_dir) / "curves.png", reference=mpc_level)
     return result
+
+
+def record_policy_video(cfg: DictConfig, actor, path: Path, max_steps: int) -> dict:
+    """One policy-only episode (deterministic actor) on a fresh plant, rendered to ``path``."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_mpc.envs import make_gym_env
+    from torchrl_mpc.envs.video import record_episode
+
+    env = make_gym_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, render_mode="rgb_array",
+                       max_episode_steps=cfg.env.max_steps)
+
+    def policy(obs, info):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = actor(TensorDict({"observation": torch.as_tensor(obs)}, []))
+        return td["action"].numpy()
+
+    metrics = record_episode(env, policy, path, seed=cfg.seed + cfg.evaluate.seed_offset + 2, max_steps=max_steps)
+    env.close()
+    return metrics
 
 
 @hydra.main(config_path="config", config_name="evaluate", version_base="1.3")

@@ -32,7 +32,9 @@ def read_runs(run_dir: Path) -> dict[str, list[dict]]:
     return dict(runs)
 
 
-def plot_runs(run_dir: Path, out: Path) -> Path | None:
+def plot_runs(run_dir: Path, out: Path, reference: dict | None = None) -> Path | None:
+    """Training curves of every online run in ``run_dir``; ``reference`` (e.g. the MPC's evaluation:
+    ``{"label": "MPC", "success_rate": 1.0, "rotation_speed_deg_s": 27.0}``) is drawn as dashed levels."""
     runs = read_runs(run_dir)
     if not runs:
         return None
@@ -49,6 +51,10 @@ def plot_runs(run_dir: Path, out: Path) -> Path | None:
                 ax.fill_between(x, y.min(0), y.max(0), color=line.get_color(), alpha=0.2)
             ax.set_xlabel("online minutes (env steps / 10 Hz)")
             ax.set_ylabel(label)
+    for ax, (key, _) in zip(axes, panels):
+        if reference is not None and reference.get(key) is not None:
+            ax.axhline(reference[key], color="0.3", linestyle="--", linewidth=1.2,
+                       label=f"{reference.get('label', 'reference')} (evaluated)")
     axes[0].set_ylim(-0.05, 1.05)
     for ax in axes[1:]:
         ax.set_ylim(bottom=0)

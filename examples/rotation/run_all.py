@@ -1,17 +1,25 @@
-"""Run every stage of the rotation pipeline: collect MPC data, pretrain, train online, evaluate.
+"""Run every stage of the rotation pipeline: collect MPC data, pretrain, train online, evaluate, report.
 
 Each stage is its own script with its own config (``config/*.yaml``); this runs them in order with
 the overrides of a scale (``config/scales.yaml``: ``small`` for a ~10-minute demo, ``paper`` for the
-paper's settings) plus your own, and prints the headline metrics. Stages whose outputs exist are
-resumed or skipped by the stages themselves (the collection keeps its trajectories, training its
-checkpoint).
+paper's settings) plus your own, prints the headline metrics and writes ``<run_dir>/report.md``
+(headline table, the curves with the MPC's level, a video of the final policy). Stages whose outputs
+exist are resumed or skipped by the stages themselves (the collection keeps its trajectories, training
+its checkpoint).
+
+A scale may start from a shipped pretrained learner (``start_from``: ``pretrained/<name>.pt``, checked
+against the sha256 in ``pretrained/<name>.json`` and loaded with ``weights_only``): the small demo does,
+since the paper-scale pretraining takes half an hour here. ``--from-scratch`` pretrains on the run's own
+MPC data instead.
 
     python examples/rotation/run_all.py --scale small --ablation full --seed 0 --run-dir runs/demo
+    python examples/rotation/run_all.py --scale small --from-scratch --run-dir runs/demo_scratch
     python examples/rotation/run_all.py --scale paper --run-dir runs/rotation train:online.total_steps=9000
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 import sys
@@ -21,23 +29,59 @@ from pathlib import Path
 import yaml
 
 HERE = Path(__file__).parent
+PRETRAINED = HERE / "pretrained"
 ABLATIONS = sorted(p.stem for p in (HERE / "config" / "ablation").glob("*.yaml"))
 STAGE_KEYS = ("collect", "pretrain", "train", "evaluate")
 
 
-def main() -> None:
-    scales = yaml.safe_load((HERE / "config" / "scales.yaml").read_text())
+def load_scales() -> dict:
+    return yaml.safe_load((HERE / "config" / "scales.yaml").read_text())
+
+
+def build_parser(scales: dict) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scale", default="small", choices=sorted(scales))
     parser.add_argument("--ablation", default="full", choices=ABLATIONS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run-dir", default="runs/demo")
+    parser.add_argument("--from-scratch", action="store_true",
+                        help="pretrain on this run's MPC data instead of starting from the scale's shipped learner")
     parser.add_argument("overrides", nargs="*",
                         help="extra hydra overrides: key=value for every stage, or stage:key=value for one "
                              "stage (collect, pretrain, train, evaluate), e.g. train:online.total_steps=9000")
-    args = parser.parse_args()
+    return parser
+
+
+def install_pretrained(name: str, pretrain_dir: Path) -> dict:
+    """Put the shipped learner ``pretrained/<name>.pt`` in ``pretrain_dir`` after checking its sha256 and
+    loading it with ``weights_only``; pretrain.py then skips (its learner exists)."""
+    from torchrl_mpc.data import atomic_torch_save, load_learner_file
+
+    meta = json.loads((PRETRAINED / f"{name}.json").read_text())
+    path = PRETRAINED / meta["file"]
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    if digest != meta["sha256"]:
+        raise SystemExit(f"{path} has sha256 {digest}, {PRETRAINED / (name + '.json')} says {meta['sha256']}: the "
+                         "shipped learner is damaged or was changed; restore it (git checkout) or use --from-scratch")
+    if not (pretrain_dir / "learner.pt").exists():
+        atomic_torch_save(load_learner_file(path), pretrain_dir / "learner.pt")
+        (pretrain_dir / "summary.json").write_text(json.dumps(dict(shipped=meta["file"], sha256=digest,
+                                                                   made_by=meta["made_by"]), indent=2) + "\n")
+    return meta
+
+
+def main() -> None:
+    scales = load_scales()
+    args = build_parser(scales).parse_args()
     ablation = yaml.safe_load((HERE / "config" / "ablation" / f"{args.ablation}.yaml").read_text())
     run_dir = str(Path(args.run_dir).absolute())
+    start_from = None if args.from_scratch or not ablation["pretrain"] else scales[args.scale].get("start_from")
+    if start_from:
+        pretrain_dir = Path(run_dir) / "pretrain"
+        pretrain_dir.mkdir(parents=True, exist_ok=True)
+        install_pretrained(start_from, pretrain_dir)
+        print(f"starting from the shipped pretrained learner {PRETRAINED / start_from}.pt (paper-scale BC + "
+              "Soft-SARSA; --from-scratch pretrains here instead)")
     common = [f"run_dir={run_dir}", f"seed={args.seed}"]
     stages = []
     if ablation["replay"] or ablation["pretrain"]:
@@ -56,18 +100,57 @@ def main() -> None:
     run = Path(run_dir) / "online" / f"{args.ablation}_seed{args.seed}"
     summary = json.loads((run / "summary.json").read_text())
     final = json.loads((run / "final.json").read_text())
+    mpc = final.get("mpc", {})
     headline = dict(
         ablation=args.ablation,
+        seed=args.seed,
+        started_from=f"pretrained/{start_from}.pt" if start_from else "this run's pretraining",
         online_minutes=round(summary["online_minutes"], 2),
         training_drops=summary["drops"],
         final_success_rate=final["policy"]["success_rate"],
         final_speed_deg_s=round(final["policy"].get("rotation_speed_deg_s", float("nan")), 1),
+        mpc_success_rate=mpc.get("success_rate"),
+        mpc_speed_deg_s=round(mpc["rotation_speed_deg_s"], 1) if "rotation_speed_deg_s" in mpc else None,
         policy_decision_ms=round(final["policy_decision_ms"], 2),
         mpc_decision_ms=round(final.get("mpc_decision_ms", float("nan")), 1),
         wall_s=round(time.perf_counter() - start),
         curves=str(Path(run_dir) / "curves.png"),
+        video=final.get("video", {}).get("video"),
+        report=str(write_report(Path(run_dir), run, final, summary, args, start_from)),
     )
     print("\n" + json.dumps(headline, indent=2))
+
+
+def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, start_from) -> Path:
+    """``<run_dir>/report.md``: what ran, the headline table, the curves, the video, where to go next."""
+    policy, mpc = final["policy"], final.get("mpc")
+
+    def row(name, m, ms):
+        speed = m.get("rotation_speed_deg_s")  # the mean over successful episodes: none without a success
+        shown = f"{speed:.1f}" if speed is not None and m["successes"] else "-"
+        return f"| {name} | {m['successes']}/{m['trials']} | {shown} | {m.get('eval_drops', 0)} | {ms:.1f} |"
+
+    lines = [
+        f"# Demo run: {args.ablation}, seed {args.seed} ({args.scale} scale)", "",
+        f"Started from {'the shipped learner `pretrained/' + start_from + '.pt`' if start_from else 'its own pretraining'}; "
+        f"{summary['online_minutes']:.1f} simulated online minutes of MPC-guided SAC ({summary['drops']} training drops, "
+        f"{summary['updates']} critic updates), then the learned policy alone beside the MPC on fresh plant episodes.", "",
+        "| controller | successes | rotation speed (deg/s) | drops | decision time (ms) |", "|---|---|---|---|---|",
+        row("learned policy", policy, final["policy_decision_ms"]),
+        *([row("MPC (CEM on the twin)", mpc, final.get("mpc_decision_ms", float("nan")))] if mpc else []), "",
+        "![training curves](curves.png)", "",
+    ]
+    video = final.get("video")
+    if video:
+        lines += [f"Video of the final policy: [{Path(video['video']).name}]({Path(video['video']).relative_to(run_dir)})"
+                  f" ({video['steps']} steps, {'a full rotation' if video['success'] else 'no full rotation'}).", ""]
+    lines += ["## Go further", "",
+              "- the paper's settings: `python examples/rotation/run_all.py --scale paper --run-dir runs/rotation`",
+              "- the whole pipeline from scratch: add `--from-scratch`",
+              "- the ablation grid, adaptation and reorientation: see `examples/rotation/README.md` and `docs/results.md`", ""]
+    out = run_dir / "report.md"
+    out.write_text("\n".join(lines))
+    return out
 
 
 if __name__ == "__main__":

@@ -35,6 +35,8 @@ evaluate:
   checkpoint: checkpoint      # in online/<ablation>_seed<seed>/: the last one (checkpoint/), or snapshot_step12000.pt (20 min)
   output: final.json          # written next to it
   seed_offset: 20000          # evaluation plants are seeded apart from training and periodic evals
+  video: null                 # a path (relative to run_dir): an mp4 of one policy-only episode (MUJOCO_GL=egl)
+  video_steps: 300            # at most this many control steps in the video (30 s)
 
 mpc:
   horizon: 6

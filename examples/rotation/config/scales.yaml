@@ -1,10 +1,11 @@
 # Hydra overrides per stage for run_all.py --scale NAME.
 small:                        # the README's main job: about 10 minutes on 2 CPU cores
+  start_from: hex45_seed0     # pretrained/<name>.pt: the paper-scale BC + Soft-SARSA learner (--from-scratch: pretrain here)
   collect: [collect.num_trajectories=5]
   pretrain: [pretrain.bc_steps=2000, pretrain.sarsa_steps=3000, pretrain.log_every=250]
-  train: [online.total_steps=1800, online.utd=4, online.actor_every=4, eval.every_steps=600,
+  train: [online.total_steps=2400, online.utd=4, online.actor_every=4, eval.every_steps=600,
           eval.episodes=3, schedule.ramp_steps=1200, checkpoint_every_steps=600]
-  evaluate: [evaluate.episodes=5, evaluate.mpc_episodes=2]
+  evaluate: [evaluate.episodes=5, evaluate.mpc_episodes=2, evaluate.video=final_policy.mp4]
 paper:                        # the paper's settings (hours on this machine: the learner dominates)
   collect: []
   pretrain: []
@@ -18,4 +19,5 @@ tiny:                         # smoke test of every stage (tests/test_examples.p
           online.learning_starts=20, eval.every_steps=20, eval.episodes=1, eval.max_steps=10,
           schedule.ramp_steps=30, schedule.chunk_length=5, checkpoint_every_steps=20, "snapshot_steps=[20]",
           mpc.horizon=2, mpc.num_samples=4, mpc.num_elites=2, "network.num_cells=[32,32]"]
-  evaluate: [evaluate.episodes=1, env.max_steps=10, "network.num_cells=[32,32]"]
+  evaluate: [evaluate.episodes=1, env.max_steps=10, "network.num_cells=[32,32]", evaluate.mpc_episodes=1,
+             mpc.horizon=2, mpc.num_samples=4, mpc.num_elites=2, evaluate.video=final_policy.mp4, evaluate.video_steps=3]
