@@ -257,3 +257,52 @@ def test_targets_table_is_computed_from_the_figures(monkeypatch):
     assert "a: 1000 rotations, 0 drops | yes |" in doc and "paper full < no_pretrain | yes |" in doc
     grid["full_seed1"] = figures(None, 40)  # a seed that never reaches 5/5 fails the time target
     assert "| 2.0 min (1/2 seeds reach 5/5) | no |" in "\n".join(targets_lines(grid, None, {}, {}))
+
+
+def test_the_demo_writes_its_plot_report_and_video(tiny_run):
+    report = (tiny_run / "report.md").read_text()
+    assert "| learned policy |" in report and "| MPC (CEM on the twin) |" in report
+    assert "![training curves](curves.png)" in report and "(final_policy.mp4)" in report
+    assert (tiny_run / "curves.png").stat().st_size > 0 and (tiny_run / "final_policy.mp4").stat().st_size > 0
+    final = json.loads((tiny_run / "online" / "full_seed0" / "final.json").read_text())
+    assert final["video"]["steps"] == 3  # tiny scale: a few frames only
+
+
+def test_the_main_job_is_the_small_scale_from_the_shipped_learner(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    import hashlib
+
+    from run_all import PRETRAINED, build_parser, install_pretrained, load_scales
+
+    scales = load_scales()
+    assert build_parser(scales).get_default("scale") == "small" and "small" in scales
+    meta = json.loads((PRETRAINED / f"{scales['small']['start_from']}.json").read_text())
+    shipped = PRETRAINED / meta["file"]
+    assert shipped.stat().st_size <= 10 * 2**20 and hashlib.sha256(shipped.read_bytes()).hexdigest() == meta["sha256"]
+    install_pretrained(scales["small"]["start_from"], tmp_path)
+    learner = torch.load(tmp_path / "learner.pt", weights_only=True)
+    assert {"actor", "sac_loss", "config"} <= set(learner) and learner["config"]["network"]["num_cells"] == [256, 256]
+    fake = tmp_path / "pretrained"
+    fake.mkdir()
+    (fake / "x.json").write_text(json.dumps(dict(meta, file="x.pt")))
+    (fake / "x.pt").write_bytes(b"not the shipped learner")
+    monkeypatch.setattr("run_all.PRETRAINED", fake)
+    with pytest.raises(SystemExit, match="damaged or was changed"):
+        install_pretrained("x", tmp_path / "other")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
+def test_a_cuda_learner_without_cuda_fails_before_any_work(tmp_path):
+    proc = run("train_online.py", f"run_dir={tmp_path}", "learner.device=cuda", check=False)
+    assert proc.returncode != 0 and "no usable CUDA device" in proc.stderr + proc.stdout
+    assert not (tmp_path / "online").exists()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_cuda_learner_trains_and_resumes(tiny_run, tmp_path):
+    shutil.copytree(tiny_run / "mpc_data", tmp_path / "mpc_data")
+    shutil.copytree(tiny_run / "pretrain", tmp_path / "pretrain")
+    for total in (40, 60):
+        run("train_online.py", f"run_dir={tmp_path}", f"online.total_steps={total}", "learner.device=cuda", *TINY_TRAIN)
+    summary = json.loads((tmp_path / "online" / "full_seed0" / "summary.json").read_text())
+    assert summary["online_steps"] == 60 and summary["updates"] == 60

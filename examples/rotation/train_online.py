@@ -26,6 +26,7 @@ fresh optimisers), e.g. to adapt a trained policy to a new object (``examples/ad
 """
 from __future__ import annotations
 
+import copy
 import json
 import random
 import time
@@ -76,8 +77,27 @@ ONLINE_EPISODE_OFFSET = 1_000_000  # online episode ids start here (offline ids 
 REPLAY_PREFIX = "replay/online"    # the online buffer's chunk files inside a checkpoint generation
 
 
+def learner_device(cfg: DictConfig) -> torch.device:
+    """``learner.device`` as a torch device; a CUDA device that this machine lacks is a clear error."""
+    name = str(cfg.learner.device)
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"learner.device={name!r} is not a device: use cpu, cuda or cuda:N") from err
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"learner.device={name!r} is not supported: use cpu, cuda or cuda:N")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"learner.device={name!r} but this machine has no usable CUDA device (torch "
+                             f"{torch.__version__}, torch.cuda.is_available() is False): use learner.device=cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"learner.device={name!r} but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return device
+
+
 def check_config(cfg: DictConfig, run_dir: Path) -> None:
-    """Fail before any long work: bad types, bad schedule, bad ratio, missing inputs."""
+    """Fail before any long work: bad types, bad schedule, bad ratio, bad device, missing inputs."""
+    learner_device(cfg)
     ChunkSchedule(p0=cfg.schedule.p0, ramp_steps=cfg.schedule.ramp_steps, chunk_length=cfg.schedule.chunk_length)
     o = cfg.online
     require(cfg, "online.offline_ratio", float, lambda v: 0.0 <= v < 1.0, "a number in [0, 1)")
@@ -162,6 +182,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
     logger = make_logger(cfg, out, "online")
 
     # -- model -----------------------------------------------------------------------------------
+    device = learner_device(cfg)
     actor, sac_loss = make_learner(cfg)
     start_from = None
     if cfg.init_checkpoint:
@@ -173,6 +194,10 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
         state = load_learner_file(start_from)
         compatible(state.get("config", {}), fingerprint(cfg), start_from)
         apply_learner_state(state, source=str(start_from), actor=actor, sac_loss=sac_loss)
+    actor, sac_loss = actor.to(device), sac_loss.to(device)
+    # The plant acts with a CPU copy of the actor (refreshed after each batch of updates); on a CPU
+    # learner it is the learner's actor itself.
+    plant_actor = actor if device.type == "cpu" else copy.deepcopy(actor).cpu()
     actor_params = list(sac_loss.actor_network_params.values(True, True))
     critic_params = list(sac_loss.qvalue_network_params.values(True, True))
     optimizers = dict(
@@ -192,10 +217,10 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
             action=Bounded(-1, 1, shape=(16,)), loc=Unbounded((16,)), scale=Unbounded((16,)),
             action_log_prob=Unbounded(()), **{k: v for k, v in mpc.spec.items() if k != "action"},
         )
-        policy = ChunkedMixturePolicy(actor, mpc, ChunkSchedule(p0=s.p0, ramp_steps=s.ramp_steps, chunk_length=s.chunk_length),
+        policy = ChunkedMixturePolicy(plant_actor, mpc, ChunkSchedule(p0=s.p0, ramp_steps=s.ramp_steps, chunk_length=s.chunk_length),
                                       spec=spec, seed=cfg.seed)
     else:
-        policy = actor
+        policy = plant_actor
 
     # -- replay ----------------------------------------------------------------------------------
     offline, dataset_id = load_mpc_buffer(run_dir) if (a.replay or a.pretrain) else (None, None)
@@ -242,7 +267,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
 
     def evaluate() -> None:
         eval_env.set_seed(cfg.seed + 10_000 + counters["online_steps"])  # the same episodes after a resume
-        metrics = evaluate_task(cfg, eval_env, actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)
+        metrics = evaluate_task(cfg, eval_env, plant_actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)
         metrics.pop("speeds_deg_s", None)  # per-episode list: the table keeps scalars
         row = dict(online_steps=counters["online_steps"], online_minutes=counters["online_steps"] / 600.0,
                    wall_s=counters["wall_s"], updates=counters["updates"], drops=counters["drops"],
@@ -302,7 +327,9 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
 
             if replay.can_sample():
                 for _ in range(o.utd * steps):
-                    last_losses.update(update(replay.sample()))
+                    last_losses.update(update(replay.sample().to(device)))
+                if plant_actor is not actor:
+                    plant_actor.load_state_dict(actor.state_dict())
             counters["wall_s"] = time.perf_counter() - start
             if counters["online_steps"] >= counters["next_eval"]:
                 evaluate()

@@ -66,6 +66,10 @@ eval:
   episodes: 5                 # policy-only episodes per evaluation (paper: 5)
   max_steps: 900              # 90 s
 
+learner:
+  device: cpu                 # cpu | cuda | cuda:N: networks, losses, optimisers and sampled batches live here;
+                              # the plant's actor is a CPU copy, refreshed after every batch of updates
+
 checkpoint_every_steps: 600
 snapshot_steps: [12000]       # also keep the learner as it was at these online steps (20 min: extended evaluation)
 

@@ -1,0 +1,76 @@
+"""ScaffoldedCollector: the chunked mixture on TorchRL's Collector, in-process and with plants in worker processes."""
+import functools
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+
+from torchrl_mpc.collectors import CONTROLLER_KEY, MPC, ChunkSchedule, ScaffoldedCollector
+from torchrl_mpc.envs import make_env
+from torchrl_mpc.modules import MPCPolicy, make_actor
+
+
+class CountingModule(TensorDictModule):
+    """A constant controller that counts its calls (the MPC stand-in)."""
+
+    def __init__(self, value):
+        super().__init__(lambda obs: torch.full_like(obs, value), ["observation"], ["action"])
+        self.calls = 0
+
+    def forward(self, td, *args, **kwargs):
+        self.calls += 1
+        return super().forward(td, *args, **kwargs)
+
+
+def test_mock_env_mixture_measures_the_mpc_share_and_never_plans_at_construction():
+    env = ContinuousActionVecMockEnv()
+    learned = TensorDictModule(lambda obs: torch.zeros_like(obs), ["observation"], ["action"])
+    mpc = CountingModule(0.5)
+    collector = ScaffoldedCollector(env, learned, mpc, ChunkSchedule(p0=0.5, ramp_steps=60, chunk_length=4),
+                                    frames_per_batch=10, total_frames=80, seed=0)
+    assert mpc.calls == 0  # the spec came from the learned policy and the env, not from a plan
+    mpc_steps = 0
+    for batch in collector:
+        is_mpc = batch[CONTROLLER_KEY] == MPC
+        mpc_steps += int(is_mpc.sum())
+        assert (batch["action"][is_mpc] == 0.5).all() and (batch["action"][~is_mpc] == 0).all()
+    collector.shutdown()
+    assert 0 < mpc_steps < 80 and collector.mpc_fraction == pytest.approx(mpc_steps / 80)
+    assert collector.policy.measured_mpc_fraction == pytest.approx(mpc_steps / 80)
+    assert collector.policy.mpc_fraction == 0.0  # the schedule's probability after the ramp: a different figure
+
+
+def test_several_plants_need_a_backend():
+    fns = [functools.partial(ContinuousActionVecMockEnv)] * 2
+    learned = TensorDictModule(lambda obs: torch.zeros_like(obs), ["observation"], ["action"])
+    with pytest.raises(ValueError, match="need a backend"):
+        ScaffoldedCollector(fns, learned, CountingModule(1.0), ChunkSchedule(p0=0.5, ramp_steps=10, chunk_length=2),
+                            frames_per_batch=10)
+
+
+def test_two_local_plants_feed_one_learner_and_receive_its_weights():
+    plants = [functools.partial(make_env, "rotation", gap="nominal", seed=s) for s in (0, 1)]
+    actor = make_actor(60, 16, num_cells=(16,))
+    mpc = MPCPolicy("hex45", horizon=2, num_samples=4, num_elites=2, iterations=1, seed=0)
+    collector = ScaffoldedCollector(plants, actor, mpc, ChunkSchedule(p0=0.5, ramp_steps=40, chunk_length=5),
+                                    frames_per_batch=20, total_frames=120, seed=0, backend="process", sync=False)
+    traj_ids, actions_after_publish = set(), []
+    published = False
+    for i, batch in enumerate(collector):
+        assert batch.shape == (20,) and batch.get(("next", "observation")).shape == (20, 60)
+        traj_ids.update(batch["collector", "traj_ids"].unique().tolist())
+        if published:
+            actions_after_publish.append(batch["action"][batch[CONTROLLER_KEY] != MPC])
+        if i == 1:
+            with torch.no_grad():  # the learner's new weights: a policy whose mean saturates at +1
+                for name, p in actor.named_parameters():
+                    p.zero_()
+                    if "loc_head.bias" in name:
+                        p.fill_(20.0)
+            collector.update_policy_weights_()
+            published = True
+    collector.shutdown()
+    assert len(traj_ids) >= 2  # both plants contributed episodes
+    last = actions_after_publish[-1]  # batches already in flight at the publish may hold the old weights
+    assert last.numel() and (last > 0.9).float().mean() > 0.9  # the workers act with the published weights
