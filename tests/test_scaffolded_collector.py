@@ -4,6 +4,7 @@ import functools
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
+from torchrl.data import Composite, Unbounded
 from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
 from torchrl_mpc.collectors import CONTROLLER_KEY, MPC, ChunkSchedule, ScaffoldedCollector
@@ -12,11 +13,16 @@ from torchrl_mpc.modules import MPCPolicy, make_actor
 
 
 class CountingModule(TensorDictModule):
-    """A constant controller that counts its calls (the MPC stand-in)."""
+    """A constant controller with an output spec, like the MPC, that counts its calls."""
 
-    def __init__(self, value):
+    def __init__(self, value, dim=7):
         super().__init__(lambda obs: torch.full_like(obs, value), ["observation"], ["action"])
         self.calls = 0
+        self.dim = dim
+
+    @property
+    def spec(self):
+        return Composite(action=Unbounded((self.dim,)))
 
     def forward(self, td, *args, **kwargs):
         self.calls += 1
