@@ -55,6 +55,7 @@ class InsufficientDiskSpace(CheckpointError, OSError):
 
 
 def _fsync_dir(path: Path) -> None:
+    """fsync a directory, so a rename inside it survives a power cut (a no-op where unsupported)."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:

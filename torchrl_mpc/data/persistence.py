@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from torchrl_mpc.data.generations import CheckpointStore
+from torchrl_mpc.data.generations import CheckpointStore, _fsync_dir
 from torchrl_mpc.data.safe_io import CheckpointError, check_finite, load_tensors
 
 __all__ = [
@@ -33,19 +33,6 @@ __all__ = [
 
 #: The learner's file inside a checkpoint generation.
 LEARNER_FILE = "learner.pt"
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # not supported on this platform/filesystem
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
