@@ -32,9 +32,10 @@ def test_failures_count_no_speed():
     env = scripted_env(0.01, max_episode_steps=30)
     metrics = evaluate_rotation(env, HOLD, episodes=2)
     assert metrics["speeds_deg_s"] == []
-    assert {k: v for k, v in metrics.items() if k != "speeds_deg_s"} == pytest.approx(dict(
+    assert {k: v for k, v in metrics.items() if k not in ("speeds_deg_s", "max_rotation_deg")} == pytest.approx(dict(
         success_rate=0.0, rotation_speed_deg_s=0.0, eval_drops=0, eval_return=metrics["eval_return"],
         eval_steps=60, trials=2, successes=0))
+    assert metrics["max_rotation_deg"] == pytest.approx(math.degrees(0.01 * 30), abs=1e-3)  # 30 steps of 0.01 rad
     dropping = scripted_env(0.01, drop_at=5)
     assert evaluate_rotation(dropping, HOLD, episodes=1)["eval_drops"] == 1
 

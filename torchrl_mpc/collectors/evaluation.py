@@ -49,12 +49,15 @@ def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int
                       until_successes: int | None = None) -> dict:
     """Policy-only rotation episodes; returns success_rate, rotation_speed_deg_s, eval_drops, eval_return.
 
-    Also ``eval_steps``, ``trials`` (episodes run), ``successes`` and ``speeds_deg_s`` (one per
-    successful episode).
+    Also ``eval_steps``, ``trials`` (episodes run), ``successes``, ``speeds_deg_s`` (one per
+    successful episode) and ``max_rotation_deg``: the largest rotation reached per episode, averaged
+    over episodes (the paper's pretrained policy reached 140 deg on average over 10 trials).
     """
     rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes)
     speeds = [360.0 / (td.shape[-1] / 10.0) for td in rollouts if bool(td["next", "success"][-1])]
-    return dict(shared, rotation_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0, speeds_deg_s=speeds)
+    reached = [float(np.degrees(td["next", "psi"].max())) for td in rollouts]
+    return dict(shared, rotation_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0, speeds_deg_s=speeds,
+                max_rotation_deg=float(np.mean(reached)))
 
 
 def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
