@@ -306,3 +306,15 @@ def test_a_cuda_learner_trains_and_resumes(tiny_run, tmp_path):
         run("train_online.py", f"run_dir={tmp_path}", f"online.total_steps={total}", "learner.device=cuda", *TINY_TRAIN)
     summary = json.loads((tmp_path / "online" / "full_seed0" / "summary.json").read_text())
     assert summary["online_steps"] == 60 and summary["updates"] == 60
+
+
+def test_on_a_wall_clock_plant_the_loop_counts_missed_ticks_per_controller(tiny_run, tmp_path):
+    shutil.copytree(tiny_run / "mpc_data", tmp_path / "mpc_data")
+    shutil.copytree(tiny_run / "pretrain", tmp_path / "pretrain")
+    # 10 ms ticks: the updates between two batches always outlast one, so the next command is late.
+    run("train_online.py", f"run_dir={tmp_path}", "online.total_steps=40", "env.clock=wall", "env.time_scale=10",
+        *TINY_TRAIN)
+    summary = json.loads((tmp_path / "online" / "full_seed0" / "summary.json").read_text())
+    assert summary["misses_policy"] + summary["misses_mpc"] >= 1
+    header = (tmp_path / "online" / "full_seed0" / "evaluations.csv").read_text().splitlines()[0].split(",")
+    assert {"misses_policy", "misses_mpc"} <= set(header)

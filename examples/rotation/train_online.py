@@ -117,6 +117,9 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
     if cfg.checkpoint_every_steps % o.frames_per_batch:
         raise ValueError(f"checkpoint_every_steps ({cfg.checkpoint_every_steps}) must be a multiple of "
                          f"online.frames_per_batch ({o.frames_per_batch}): checkpoints are taken between batches")
+    if cfg.env.clock not in ("lockstep", "wall"):
+        raise ValueError(f"env.clock={cfg.env.clock!r} is not allowed: it must be lockstep or wall")
+    require(cfg, "env.time_scale", float, lambda v: v > 0, "a number > 0 (1 = real time)")
     if cfg.env.continuous and cfg.env.task != "rotation":
         raise ValueError(f"env.continuous applies to the rotation task only, env.task is {cfg.env.task!r}")
     a = cfg.ablation
@@ -208,7 +211,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
     actor_warmup = linear_warmup(optimizers["actor"], cfg.optim.actor_warmup_updates)
 
     # -- collection: the plant, the MPC and the schedule ------------------------------------------
-    env = make_train_env(cfg, continuous=cfg.env.continuous)
+    env = make_train_env(cfg, continuous=cfg.env.continuous, on_clock=True)
     eval_env = make_train_env(cfg, seed_offset=10_000)  # its own plant: eval never touches training counters
     if a.guidance:
         mpc = make_mpc(cfg)
@@ -233,6 +236,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
                       **{f"optim_{k}": v for k, v in optimizers.items()},
                       **({"schedule": policy} if a.guidance else {}))
     counters = dict(online_steps=0, updates=0, actor_updates=0, drops=0, mpc_drops=0, episodes=0, mpc_steps=0, wall_s=0.0,
+                    misses_policy=0, misses_mpc=0,  # steps whose command missed its tick (wall-clock plant)
                     next_eval=0, eval_rows=0,
                     next_checkpoint=cfg.checkpoint_every_steps)
     if resuming:
@@ -273,7 +277,8 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
                    wall_s=counters["wall_s"], updates=counters["updates"], drops=counters["drops"],
                    mpc_drops=counters["mpc_drops"],
                    mpc_fraction=policy.mpc_fraction if a.guidance else 0.0,
-                   mpc_steps=counters["mpc_steps"], **metrics, **last_losses)
+                   mpc_steps=counters["mpc_steps"], misses_policy=counters["misses_policy"],
+                   misses_mpc=counters["misses_mpc"], **metrics, **last_losses)
         table.append(row)
         counters["eval_rows"] += 1
         for key, value in row.items():
@@ -323,6 +328,9 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
             counters["drops"] += int(dropped.sum())
             counters["mpc_drops"] += int((dropped & (batch[CONTROLLER_KEY] != POLICY)).sum())  # in MPC chunks
             counters["mpc_steps"] += int((batch[CONTROLLER_KEY] != POLICY).sum())
+            missed = batch["next", "deadline_missed"].reshape(batch.shape)
+            counters["misses_policy"] += int((missed & (batch[CONTROLLER_KEY] == POLICY)).sum())
+            counters["misses_mpc"] += int((missed & (batch[CONTROLLER_KEY] != POLICY)).sum())
             bar.update(steps)
 
             if replay.can_sample():

@@ -32,9 +32,12 @@ TRANSITION_KEYS = [
 ]
 
 
-def make_train_env(cfg, seed_offset: int = 0, continuous: bool = False):
-    """The plant as the task's TorchRL env; ``continuous`` (rotation only) lets episodes go on after a rotation."""
+def make_train_env(cfg, seed_offset: int = 0, continuous: bool = False, on_clock: bool = False):
+    """The plant as the task's TorchRL env; ``continuous`` (rotation only) lets episodes go on after a rotation;
+    ``on_clock`` gives it ``env.clock`` and ``env.time_scale`` (evaluation plants stay in lockstep)."""
     kwargs = dict(continuous=True) if continuous else {}
+    if on_clock and cfg.env.get("clock", "lockstep") != "lockstep":
+        kwargs.update(clock=cfg.env.clock, time_scale=cfg.env.time_scale)
     return make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + seed_offset,
                     max_episode_steps=cfg.env.max_steps, **kwargs)
 

@@ -16,6 +16,9 @@ env:
   obj: hex45
   gap: hardware-like          # the plant ("real world")
   max_steps: 900              # 90 s episodes
+  clock: lockstep             # lockstep: the plant waits for the learner (deterministic) | wall: its ticks run on
+                              # the clock while this loop learns between batches, so misses are counted
+  time_scale: 1.0             # wall clock only: 1 = real time, 4 = four times faster than real time
   continuous: false           # true: training episodes go on after each full rotation (psi restarts),
                               # so the policy also sees the states after a rotation; evaluation
                               # episodes always end at one rotation
