@@ -311,9 +311,11 @@ def test_a_cuda_learner_trains_and_resumes(tiny_run, tmp_path):
 def test_on_a_wall_clock_plant_the_loop_counts_missed_ticks_per_controller(tiny_run, tmp_path):
     shutil.copytree(tiny_run / "mpc_data", tmp_path / "mpc_data")
     shutil.copytree(tiny_run / "pretrain", tmp_path / "pretrain")
-    # 10 ms ticks: the updates between two batches always outlast one, so the next command is late.
-    run("train_online.py", f"run_dir={tmp_path}", "online.total_steps=40", "env.clock=wall", "env.time_scale=10",
-        *TINY_TRAIN)
+    # 5 ms ticks: the updates and the evaluation between two batches of one checkpoint interval always
+    # outlast one, so the next command is late (a new interval starts with a reset: nothing is late there).
+    tiny = [a for a in TINY_TRAIN if not a.startswith("checkpoint_every_steps")] + ["checkpoint_every_steps=40"]
+    run("train_online.py", f"run_dir={tmp_path}", "online.total_steps=40", "env.clock=wall", "env.time_scale=20",
+        *tiny)
     summary = json.loads((tmp_path / "online" / "full_seed0" / "summary.json").read_text())
     assert summary["misses_policy"] + summary["misses_mpc"] >= 1
     header = (tmp_path / "online" / "full_seed0" / "evaluations.csv").read_text().splitlines()[0].split(",")
