@@ -324,13 +324,14 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
             add_next_action(batch)
             replay.extend(select_transitions(batch).reshape(-1))
             counters["online_steps"] += steps
+            by_mpc = batch[CONTROLLER_KEY] != POLICY
             dropped = batch["next", "dropped"].reshape(batch.shape)
             counters["drops"] += int(dropped.sum())
-            counters["mpc_drops"] += int((dropped & (batch[CONTROLLER_KEY] != POLICY)).sum())  # in MPC chunks
-            counters["mpc_steps"] += int((batch[CONTROLLER_KEY] != POLICY).sum())
+            counters["mpc_drops"] += int((dropped & by_mpc).sum())  # in MPC chunks
+            counters["mpc_steps"] += int(by_mpc.sum())
             missed = batch["next", "deadline_missed"].reshape(batch.shape)
-            counters["misses_policy"] += int((missed & (batch[CONTROLLER_KEY] == POLICY)).sum())
-            counters["misses_mpc"] += int((missed & (batch[CONTROLLER_KEY] != POLICY)).sum())
+            counters["misses_policy"] += int((missed & ~by_mpc).sum())
+            counters["misses_mpc"] += int((missed & by_mpc).sum())
             bar.update(steps)
 
             if replay.can_sample():

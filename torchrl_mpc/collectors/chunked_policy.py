@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Composite
 
-from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC, POLICY, ChunkSchedule
+from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC, POLICY, ChunkSchedule, mpc_share
 
 __all__ = ["ChunkedMixturePolicy"]
 
@@ -123,8 +123,7 @@ class ChunkedMixturePolicy(TensorDictModuleBase):
     @property
     def measured_mpc_fraction(self) -> float:
         """Share of the steps so far that the MPC actually ran (0 before any step)."""
-        total = int(self.controller_steps.sum())
-        return int(self.controller_steps[MPC]) / total if total else 0.0
+        return mpc_share(self.controller_steps)
 
     # -- acting -------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

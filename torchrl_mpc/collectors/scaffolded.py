@@ -23,7 +23,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_mpc.collectors.chunked_policy import ChunkedMixturePolicy
-from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC, POLICY, ChunkSchedule
+from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, POLICY, ChunkSchedule, mpc_share
 
 __all__ = ["ScaffoldedCollector", "mixture_spec"]
 
@@ -119,8 +119,7 @@ class ScaffoldedCollector:
     @property
     def mpc_fraction(self) -> float:
         """Measured share of the collected steps that the MPC ran (0 before any batch)."""
-        total = int(self.controller_steps.sum())
-        return int(self.controller_steps[MPC]) / total if total else 0.0
+        return mpc_share(self.controller_steps)
 
     @property
     def policy_steps(self) -> int:

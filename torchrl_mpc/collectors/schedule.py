@@ -9,11 +9,17 @@ from __future__ import annotations
 
 import dataclasses
 
-__all__ = ["ChunkSchedule", "CONTROLLER_KEY", "POLICY", "MPC"]
+__all__ = ["ChunkSchedule", "CONTROLLER_KEY", "POLICY", "MPC", "mpc_share"]
 
 CONTROLLER_KEY = "controller"  # on every transition: who acted
 POLICY = 0
 MPC = 1
+
+
+def mpc_share(controller_steps) -> float:
+    """Measured MPC share from steps counted per controller (``[POLICY, MPC]``); 0 before any step."""
+    total = int(controller_steps.sum())
+    return int(controller_steps[MPC]) / total if total else 0.0
 
 
 @dataclasses.dataclass(frozen=True)

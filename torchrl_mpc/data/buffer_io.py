@@ -124,7 +124,6 @@ def save_buffer(buffer: ReplayBuffer, path: str | os.PathLike, *, meta: dict | N
         (10, [0.0, 1.0, 2.0], 1)
     """
     files, buffer_meta = buffer_payload(buffer, "buffer", chunk_rows=chunk_rows)
-    files = files or {"buffer/empty.pt": {}}  # a generation needs a file; an empty buffer has no chunk
     return CheckpointStore(path).save(files, meta=dict(meta or {}, buffer=buffer_meta))
 
 

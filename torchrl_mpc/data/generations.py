@@ -136,11 +136,6 @@ class Generation:
             self._cache[name] = obj
         return self._cache[name]
 
-    def verify(self) -> None:
-        """Check every file against the manifest (raises :class:`CheckpointError` on the first mismatch)."""
-        for name in self.files:
-            self.read_bytes(name)
-
 
 class CheckpointStore:
     """A directory of checkpoint generations with one atomic ``CURRENT`` pointer.
@@ -213,10 +208,10 @@ class CheckpointStore:
 
     def _open(self, name: str, sha256: str | None = None) -> Generation:
         gen = Generation(self.root / name, *self._read_manifest(name, sha256))
-        gen.verify()
-        for fname in gen.files:  # every payload must load (weights_only) and be finite, or the generation is unusable
-            if fname.endswith(".pt"):
-                gen.load(fname)
+        # Every file must match the manifest, and every payload load (weights_only) and be finite, or the
+        # generation is unusable. ``load`` checks the bytes itself, and caches what it loaded for the caller.
+        for fname in gen.files:
+            gen.load(fname) if fname.endswith(".pt") else gen.read_bytes(fname)
         return gen
 
     def load(self) -> Generation:
@@ -305,12 +300,13 @@ class CheckpointStore:
     def save(self, payloads: Mapping[str, Any], *, meta: dict | None = None, check: bool = True) -> Generation:
         """Write ``payloads`` (file name -> object for ``torch.save``, or ``bytes``) as the next generation.
 
+        ``payloads`` may be empty: a generation of ``meta`` alone (e.g. a collection's progress before its
+        first kept episode).
+
         Every floating tensor is checked for NaN/inf first (``check``): a diverged learner raises
         :class:`~torchrl_mpc.data.NonFiniteError` and the previous checkpoint stays current. Free disk
         space is checked before anything is written. ``meta`` (JSON-serialisable) goes into the manifest.
         """
-        if not payloads:
-            raise ValueError("a generation needs at least one file")
         meta = dict(meta or {})
         json.dumps(meta)  # fail before writing anything if it is not JSON
         blobs: dict[str, bytes] = {}

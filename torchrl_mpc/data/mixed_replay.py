@@ -270,7 +270,7 @@ class MixedReplayBuffer:
         if self._offline is not None:
             offline_files, meta["offline"] = buffer_payload(self._offline, "offline")
             files.update(offline_files)
-        CheckpointStore(path).save(files or {"empty.pt": {}}, meta=meta)
+        CheckpointStore(path).save(files, meta=meta)
 
     def loads(self, path) -> None:
         """Load a :meth:`dumps` store into this buffer's (compatible, freshly built, empty) buffers."""
