@@ -1,14 +1,15 @@
 """The demo-scale variants (scripts/demo_variant.sh) as one table: each variant's curve and final evaluation.
 
     python scripts/demo_variants_report.py runs/demo_variants docs/experiments/demo_scale
+    python scripts/demo_variants_report.py runs/std_test docs/experiments/collapse/variants --title collapse
 Copies each run's evaluations.csv / final.json / summary.json and writes <out>/README.md.
 """
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import shutil
-import sys
 from pathlib import Path
 
 CHANGES = {  # what each variant changes on the small scale (2400 steps, UTD 4, actor every 4, ramp 1200)
@@ -16,17 +17,38 @@ CHANGES = {  # what each variant changes on the small scale (2400 steps, UTD 4, 
     "long3600": "6 online minutes, guidance over all of them (total_steps=3600, ramp_steps=3600); stopped at minute 4.6",
     "utd2_10min": "10 online minutes at the grid's UTD 2, the paper's 10-minute ramp (total_steps=6000, utd=2, "
                   "actor_every=2, ramp_steps=6000)",
+    "std135": "online collection starts at std 0.135 (online.start_std; the pretrained learner's is 0.3): the std at "
+              "which its entropy on the MPC data is SAC's target, -16; stopped early",
+    "std05": "online collection starts at std 0.05 (online.start_std=0.05)",
+    "anchor04": "MPC anchor: BC on the minibatch's MPC rows in the actor loss, weight 0.4 x mean|Q| (TD3+BC's 1/2.5), "
+                "annealed to 0 over the run (online.mpc_anchor_weight=0.4, mpc_anchor_steps=2400)",
+    "anchor2": "the MPC anchor at weight 2 (online.mpc_anchor_weight=2.0, mpc_anchor_steps=2400)",
+}
+TITLES = {
+    "demo_scale": ("# Choosing the demo's scale: variants of the small scale, seed 0",
+                   "`python scripts/demo_variants_report.py runs/demo_variants docs/experiments/demo_scale`"),
+    "collapse": ("# The early collapse: variants of the demo's online stage that test its causes",
+                 "`python scripts/demo_variants_report.py runs/std_test docs/experiments/collapse/variants "
+                 "--title collapse`"),
 }
 
 
 def main() -> None:
-    src, out = Path(sys.argv[1]), Path(sys.argv[2])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("src", type=Path, help="the variants' run_dir (RUN_DIR of demo_variant.sh)")
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--title", choices=sorted(TITLES), default="demo_scale")
+    args = parser.parse_args()
+    src, out = args.src, args.out
+    if not (src / "online").is_dir():
+        parser.error(f"{src} has no online/ runs (made by RUN_DIR={src} bash scripts/demo_variant.sh ...)")
+    title, command = TITLES[args.title]
     out.mkdir(parents=True, exist_ok=True)
-    lines = ["# Choosing the demo's scale: variants of the small scale, seed 0", "",
-             "Made by `bash scripts/demo_variant.sh <name> 0 <overrides>` (from the README main job's `runs/demo`: its "
-             "5 MPC trajectories and the shipped learner; one torch thread, beside other runs) and "
-             "`python scripts/demo_variants_report.py runs/demo_variants docs/experiments/demo_scale`. The README "
-             "main job itself (2400 steps at UTD 4) ended at 0/5 on seed 0.", "",
+    lines = [title, "",
+             "Made by `RUN_DIR=<src> bash scripts/demo_variant.sh <name> <seed> <overrides>` (from the README main job's "
+             "`runs/demo`: its 5 MPC trajectories and the shipped learner; one torch thread, beside other runs) and "
+             f"{command}. The README main job itself (2400 steps at UTD 4, 3 episodes per evaluation) ended at 0/5 on "
+             "seed 0.", "",
              "| variant | what changed | success rate at each evaluation (online minute: rate) | "
              "final: successes, speed (deg/s) | training drops |",
              "|---|---|---|---|---|"]

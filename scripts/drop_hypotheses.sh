@@ -7,6 +7,10 @@
 #   warmupgrad the actor's warm-up counted in gradient steps (critic updates), not actor updates
 #   utd4       UTD 4 instead of 2 (actor every 4 critic updates: the same actor updates per env step)
 #   shielded   collection behind the MPC safety shield (shield.enabled=true: its MPC chunks count as the MPC's)
+#   std135     online collection starts at std 0.135 instead of the pretrained 0.3 (online.start_std: the std at
+#              which the pretrained policy's entropy on the MPC data is SAC's target, -16)
+#   std05      online collection starts at std 0.05 (scripts/exploration_noise.py: the pretrained policy sampled at
+#              0.3 drops in 10 of 10 episodes on the plant, at 0.05 in 4 of 10, its mean action in 1 of 10)
 #   bash scripts/drop_hypotheses.sh baseline speedcap warmupgrad
 # Results: runs/drop_hypotheses/online/<variant>/ (evaluations.csv, drops.csv); WAIT=1 waits for them.
 set -euo pipefail
@@ -25,7 +29,9 @@ for variant in "$@"; do
     warmupgrad) extra=(optim.actor_warmup_unit=gradient_steps) ;;
     utd4) extra=(online.utd=4 online.actor_every=4) ;;
     shielded) extra=(shield.enabled=true) ;;
-    *) echo "unknown variant $variant (baseline | speedcap | warmupgrad | utd4 | shielded)" >&2; exit 2 ;;
+    std135) extra=(online.start_std=0.135) ;;
+    std05) extra=(online.start_std=0.05) ;;
+    *) echo "unknown variant $variant (baseline | speedcap | warmupgrad | utd4 | shielded | std135 | std05)" >&2; exit 2 ;;
   esac
   (cd examples/rotation && OMP_NUM_THREADS=${THREADS:-1} MUJOCO_GL=egl $PY train_online.py run_dir="$RUN_DIR" seed=0 \
      run_name="$variant" online.utd=2 online.actor_every=2 online.total_steps=$((MINUTES * 600)) "snapshot_steps=[]" \

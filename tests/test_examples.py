@@ -305,6 +305,76 @@ def test_the_actor_warmup_counts_actor_updates_or_gradient_steps(monkeypatch, un
     assert optimizers["actor"].param_groups[0]["lr"] == pytest.approx((10 * steps_per_actor_update + 1) / 100)
 
 
+@pytest.mark.parametrize("start_std", [None, 0.135])
+def test_the_online_stage_starts_from_the_pretrained_std_or_from_start_std(monkeypatch, tmp_path, start_std):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+    from train_online import start_learner
+    from utils import fingerprint, make_learner
+
+    from torchrl_mpc.data import save_learner_state
+    from torchrl_mpc.modules import set_constant_std
+
+    cfg = OmegaConf.create(dict(seed=0, env=dict(task="rotation"), network=dict(num_cells=[32, 32], ensemble_size=2),
+                                sac=dict(gamma=0.99, tau=0.01, alpha_init=0.05, target_entropy=-16, sub_sample_len=2),
+                                ablation=dict(pretrain=False), online=dict(start_std=start_std),
+                                init_checkpoint=str(tmp_path / "learner.pt")))
+    pretrained, loss = make_learner(cfg)
+    set_constant_std(pretrained, 0.3)
+    save_learner_state(tmp_path / "learner.pt", actor=pretrained, sac_loss=loss, config=fingerprint(cfg))
+    actor, sac_loss = make_learner(cfg)
+    start_learner(cfg, tmp_path, actor, sac_loss)
+    scale = actor(TensorDict({"observation": torch.randn(8, 60)}, [8]))["scale"]
+    assert torch.allclose(scale, torch.full_like(scale, 0.3 if start_std is None else start_std))
+
+
+def test_the_mpc_anchor_clones_only_the_offline_rows_and_anneals_to_zero(monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+    from train_online import MPCAnchor, make_optimizers, sac_update
+    from utils import make_learner
+
+    from torchrl_mpc.data import OFFLINE, ONLINE
+
+    cfg = OmegaConf.create(dict(seed=0, env=dict(task="rotation"), network=dict(num_cells=[32, 32], ensemble_size=2),
+                                sac=dict(gamma=0.99, tau=0.01, alpha_init=0.05, target_entropy=-16, sub_sample_len=2),
+                                optim=dict(actor_lr=1e-2, critic_lr=1e-3, alpha_lr=1e-3, actor_warmup_updates=1)))
+    n = 64
+    torch.manual_seed(0)
+    batch = TensorDict({"observation": torch.randn(n, 60), "action": torch.rand(n, 16) * 1.6 - 0.8,
+                        "source": torch.tensor([OFFLINE] * (n // 2) + [ONLINE] * (n // 2)),
+                        "next": {"observation": torch.randn(n, 60), "reward": torch.randn(n, 1),
+                                 "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+
+    def clone_error(weight):
+        """Post-tanh error of the actor's mean on the offline and on the online rows after 60 updates."""
+        actor, loss = make_learner(cfg)
+        optimizers, warmup = make_optimizers(cfg, loss)
+        anchor = MPCAnchor(actor, weight=weight, steps=10_000) if weight else None
+        counters = dict(updates=0, actor_updates=0, online_steps=0)
+        online = OmegaConf.create(dict(actor_every=1, actor_delay_steps=0))
+        for _ in range(60):
+            out = sac_update(batch, loss, optimizers, warmup, counters, online, anchor=anchor)
+        assert ("loss_anchor" in out) == bool(weight)
+        error = (torch.tanh(actor.module[0](batch.select("observation"))["loc"]) - batch["action"]).abs().mean(-1).detach()
+        return error[: n // 2].mean(), error[n // 2:].mean()
+
+    plain_offline, plain_online = clone_error(0.0)
+    anchored_offline, anchored_online = clone_error(1.0)
+    assert anchored_offline < 0.5 * plain_offline  # the offline rows' actions are cloned ...
+    assert anchored_online > 0.8 * plain_online  # ... the online rows' are not
+
+    actor, _ = make_learner(cfg)
+    anchor = MPCAnchor(actor, weight=2.0, steps=100)
+    assert [anchor.weight(t) for t in (0, 50, 100, 150)] == [2.0, 1.0, 0.0, 0.0]
+    assert anchor.loss(batch, torch.tensor(10.0), online_steps=100) is None
+    assert anchor.loss(batch[n // 2:], torch.tensor(10.0), online_steps=0) is None  # no offline row
+    with pytest.raises(ValueError, match="weight > 0 and steps > 0"):
+        MPCAnchor(actor, weight=0.0, steps=100)
+
+
 def test_the_logged_mpc_fraction_is_the_measured_share_since_the_last_row(monkeypatch):
     monkeypatch.syspath_prepend(str(EXAMPLES))
     from train_online import interval_mpc_share

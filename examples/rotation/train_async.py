@@ -70,6 +70,7 @@ from train_online import (
     check_config,
     interval_mpc_share,
     learner_device,
+    make_anchor,
     make_optimizers,
     make_replay,
     record_batch,
@@ -226,6 +227,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
     # refreshed before every publish; on a CPU learner it is the learner's actor itself.
     plant_actor = actor if device.type == "cpu" else copy.deepcopy(actor).cpu()
     optimizers, actor_warmup = make_optimizers(cfg, sac_loss)
+    anchor = make_anchor(cfg, actor)
     offline, dataset_id = load_mpc_buffer(run_dir) if (a.replay or a.pretrain) else (None, None)
     replay = make_replay(cfg, offline)
     components = dict(actor=actor, sac_loss=sac_loss, actor_warmup=actor_warmup,
@@ -312,9 +314,11 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
         with lock:
             batch = replay.sample()
         last_losses.update(sac_update(batch.to(device), sac_loss, optimizers, actor_warmup, counters, o,
-                                              cfg.optim.actor_warmup_unit))
+                                      cfg.optim.actor_warmup_unit, anchor))
 
     last_losses = dict(loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"), alpha=float("nan"))
+    if anchor is not None:
+        last_losses.update(loss_anchor=float("nan"))
     bar = tqdm(total=o.total_steps, initial=counters["online_steps"], desc=f"async {a.name}", unit="step",
                mininterval=2.0)
     start = time.perf_counter() - counters["wall_s"]

@@ -46,6 +46,7 @@ from torchrl_mpc.data import (
     CheckpointError,
     CheckpointStore,
     DropLog,
+    OFFLINE,
     MixedReplayBuffer,
     RunLock,
     add_next_action,
@@ -56,6 +57,8 @@ from torchrl_mpc.data import (
     restore_buffer,
     save_learner_state,
 )
+from torchrl_mpc.modules import set_constant_std
+from torchrl_mpc.objectives import BCPretrainLoss
 from torchrl_mpc.runtime import configure_cpu_learner
 from utils import (
     MetricsTable,
@@ -128,6 +131,14 @@ def check_config(cfg: DictConfig, run_dir: Path) -> None:
     if cfg.env.continuous and cfg.env.task != "rotation":
         raise ValueError(f"env.continuous applies to the rotation task only, env.task is {cfg.env.task!r}")
     a = cfg.ablation
+    require(cfg, "online.mpc_anchor_weight", float, lambda v: v >= 0, "a number >= 0 (0: no anchor, the paper)")
+    if o.mpc_anchor_steps is not None:
+        require(cfg, "online.mpc_anchor_steps", int, lambda v: v >= 1, "an integer >= 1 or null (schedule.ramp_steps)")
+    if o.start_std is not None:
+        require(cfg, "online.start_std", float, lambda v: 1e-5 <= v <= 5, "a std in [1e-5, 5] or null")
+    if o.mpc_anchor_weight > 0 and not a.replay:
+        raise ValueError(f"online.mpc_anchor_weight={o.mpc_anchor_weight} clones the MPC rows of the mixed replay, "
+                         f"but ablation {a.name!r} has no offline replay (R): set it to 0")
     if a.replay or a.pretrain:
         mpc_dataset_path(run_dir)  # raises with the command to run when the dataset is missing
     if cfg.init_checkpoint:
@@ -213,6 +224,9 @@ def start_learner(cfg: DictConfig, run_dir: Path, actor, sac_loss) -> None:
     state = load_learner_file(start_from)
     compatible(state.get("config", {}), fingerprint(cfg), start_from)
     apply_learner_state(state, source=str(start_from), actor=actor, sac_loss=sac_loss)
+    if cfg.online.get("start_std") is not None:
+        # The exploration noise the online stage starts with (the pretrained learner's constant std otherwise).
+        set_constant_std(actor, float(cfg.online.start_std))
 
 
 def make_optimizers(cfg: DictConfig, sac_loss) -> tuple[dict, torch.optim.lr_scheduler.LRScheduler]:
@@ -265,12 +279,51 @@ def interval_mpc_share(counters: dict) -> float:
     return share
 
 
+class MPCAnchor:
+    """Behaviour cloning on the MPC rows of each minibatch, added to the actor's SAC loss while the critic
+    learns the online data (not in the paper: a test of whether the early collapse is the actor climbing
+    the pretrained critic's extrapolation).
+
+    The term is :class:`~torchrl_mpc.objectives.BCPretrainLoss` (pre-tanh, mean only) on the rows tagged
+    offline by the mixed replay, scaled as in TD3+BC by the batch's mean ``|Q|`` so that ``weight`` has no
+    unit, and annealed linearly from ``weight`` to 0 over ``steps`` online steps.
+    """
+
+    def __init__(self, actor, *, weight: float, steps: int, source_key="source"):
+        if not weight > 0 or not steps > 0:
+            raise ValueError(f"the MPC anchor needs a weight > 0 and steps > 0, got {weight} and {steps}")
+        self.bc = BCPretrainLoss(actor, std=None)  # std=None: the std head is SAC's, BC moves the mean only
+        self.base_weight, self.steps, self.source_key = float(weight), int(steps), source_key
+
+    def weight(self, online_steps: int) -> float:
+        return self.base_weight * max(0.0, 1.0 - online_steps / self.steps)
+
+    def loss(self, batch, q_scale: torch.Tensor, online_steps: int) -> torch.Tensor | None:
+        """``weight * |Q| * L_BC(offline rows)``, or ``None`` once annealed away or with no offline row."""
+        weight = self.weight(online_steps)
+        offline = batch[batch.get(self.source_key) == OFFLINE]
+        if weight == 0.0 or offline.shape[0] == 0:  # (TensorDict.numel() is 1 for an empty batch)
+            return None
+        return weight * q_scale.detach() * self.bc.bc_loss(offline)[0]
+
+
+def make_anchor(cfg: DictConfig, actor) -> MPCAnchor | None:
+    """The MPC anchor of ``online.mpc_anchor_weight`` (``None`` at 0, the paper), annealed over
+    ``online.mpc_anchor_steps`` (the guidance ramp's ``schedule.ramp_steps`` when null)."""
+    weight = cfg.online.get("mpc_anchor_weight") or 0.0
+    if weight == 0.0:
+        return None
+    steps = cfg.online.get("mpc_anchor_steps") or cfg.schedule.ramp_steps
+    return MPCAnchor(actor, weight=weight, steps=steps, source_key="source")
+
+
 def sac_update(batch, sac_loss, optimizers: dict, actor_warmup, counters: dict, online: DictConfig,
-               warmup_unit: str = "actor_updates") -> dict:
+               warmup_unit: str = "actor_updates", anchor: MPCAnchor | None = None) -> dict:
     """One critic update; every ``online.actor_every``-th also updates the actor and alpha (REDQ's
     schedule), once ``online.actor_delay_steps`` online steps are collected. The actor's warm-up advances
-    per actor update or, with ``warmup_unit="gradient_steps"``, per critic update. Returns the losses."""
-    loss_q, _ = sac_loss.qvalue_loss(batch)
+    per actor update or, with ``warmup_unit="gradient_steps"``, per critic update. With ``anchor``, the
+    actor's loss also clones the MPC rows (:class:`MPCAnchor`). Returns the losses."""
+    loss_q, meta_q = sac_loss.qvalue_loss(batch)
     optimizers["critic"].zero_grad(set_to_none=True)
     loss_q.backward()
     optimizers["critic"].step()
@@ -282,9 +335,13 @@ def sac_update(batch, sac_loss, optimizers: dict, actor_warmup, counters: dict, 
     if counters["updates"] % online.actor_every == 0 and counters["online_steps"] >= online.actor_delay_steps:
         loss_pi, meta = sac_loss.actor_loss(batch)
         loss_alpha, _ = sac_loss.alpha_loss(meta["log_prob"])
+        loss_anchor = None if anchor is None else anchor.loss(
+            batch, meta_q["state_action_value"].abs().mean(), counters["online_steps"])
         for key in ("actor", "alpha"):
             optimizers[key].zero_grad(set_to_none=True)
-        (loss_pi + loss_alpha).backward()
+        (loss_pi + loss_alpha + (0.0 if loss_anchor is None else loss_anchor)).backward()
+        if loss_anchor is not None:
+            out.update(loss_anchor=loss_anchor.item())
         optimizers["actor"].step()
         optimizers["alpha"].step()
         if warmup_unit == "actor_updates":
@@ -320,6 +377,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
     # learner it is the learner's actor itself.
     plant_actor = actor if device.type == "cpu" else copy.deepcopy(actor).cpu()
     optimizers, actor_warmup = make_optimizers(cfg, sac_loss)
+    anchor = make_anchor(cfg, actor)
 
     # -- collection: the plant, the MPC and the schedule ------------------------------------------
     env = make_train_env(cfg, continuous=cfg.env.continuous, on_clock=True)
@@ -402,7 +460,7 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
             if replay.can_sample():
                 for _ in range(o.utd * steps):
                     last_losses.update(sac_update(replay.sample().to(device), sac_loss, optimizers, actor_warmup, counters, o,
-                                                              cfg.optim.actor_warmup_unit))
+                                                  cfg.optim.actor_warmup_unit, anchor))
                 if plant_actor is not actor:
                     plant_actor.load_state_dict(actor.state_dict())
             counters["wall_s"] = time.perf_counter() - start
@@ -414,6 +472,8 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
         collector.shutdown()
 
     last_losses = dict(loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"), alpha=float("nan"))
+    if anchor is not None:
+        last_losses.update(loss_anchor=float("nan"))
     bar = tqdm(total=o.total_steps, initial=counters["online_steps"], desc=f"online {a.name}", unit="step",
                mininterval=2.0)
     start = time.perf_counter() - counters["wall_s"]

@@ -33,6 +33,11 @@ online:
   actor_every: 8              # one actor + alpha update per this many critic updates (REDQ / RLPD:
                               # once per env step at UTD 8); 1 updates the actor with every critic step
   batch_size: 256             # transitions per minibatch (paper)
+  mpc_anchor_weight: 0.0      # > 0: the actor's loss also clones the MPC rows of each minibatch (TD3+BC-style, times
+                              # the batch's mean |Q|), annealed to 0 over mpc_anchor_steps (not in the paper: 0)
+  mpc_anchor_steps: null      # online steps of that anneal (null: schedule.ramp_steps, the MPC guidance's ramp)
+  start_std: null             # reset the starting learner's constant std to this before online learning (null: keep
+                              # the pretrained one, pretrain.bc_std); a test of how much exploration noise the plant takes
   offline_ratio: 0.3          # share of each minibatch from the MPC buffer (when R is on)
   learning_starts: 256        # online rows needed before updates start when R is off
   replay_capacity: 1000000    # online buffer rows (paper: 1M)
