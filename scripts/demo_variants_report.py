@@ -20,6 +20,7 @@ CHANGES = {  # what each variant changes on the small scale (2400 steps, UTD 4, 
     "std135": "online collection starts at std 0.135 (online.start_std; the pretrained learner's is 0.3): the std at "
               "which its entropy on the MPC data is SAC's target, -16; stopped early",
     "std05": "online collection starts at std 0.05 (online.start_std=0.05)",
+    "std05_6min": "std 0.05 and 6 online minutes (online.start_std=0.05, total_steps=3600; ramp_steps 1200 as in the demo)",
     "anchor04": "MPC anchor: BC on the minibatch's MPC rows in the actor loss, weight 0.4 x mean|Q| (TD3+BC's 1/2.5), "
                 "annealed to 0 over the run (online.mpc_anchor_weight=0.4, mpc_anchor_steps=2400)",
     "anchor2": "the MPC anchor at weight 2 (online.mpc_anchor_weight=2.0, mpc_anchor_steps=2400)",

@@ -305,8 +305,9 @@ def test_the_actor_warmup_counts_actor_updates_or_gradient_steps(monkeypatch, un
     assert optimizers["actor"].param_groups[0]["lr"] == pytest.approx((10 * steps_per_actor_update + 1) / 100)
 
 
-@pytest.mark.parametrize("start_std", [None, 0.135])
-def test_the_online_stage_starts_from_the_pretrained_std_or_from_start_std(monkeypatch, tmp_path, start_std):
+@pytest.mark.parametrize("start_std, target_entropy", [(None, -16), (0.135, -16), (0.05, -32)])
+def test_the_online_stage_starts_from_the_pretrained_std_or_from_start_std(monkeypatch, tmp_path, start_std,
+                                                                           target_entropy):
     monkeypatch.syspath_prepend(str(EXAMPLES))
     from omegaconf import OmegaConf
     from tensordict import TensorDict
@@ -323,10 +324,15 @@ def test_the_online_stage_starts_from_the_pretrained_std_or_from_start_std(monke
     pretrained, loss = make_learner(cfg)
     set_constant_std(pretrained, 0.3)
     save_learner_state(tmp_path / "learner.pt", actor=pretrained, sac_loss=loss, config=fingerprint(cfg))
+    cfg.sac.target_entropy = target_entropy  # the online stage's own: a starting learner may differ there
     actor, sac_loss = make_learner(cfg)
     start_learner(cfg, tmp_path, actor, sac_loss)
     scale = actor(TensorDict({"observation": torch.randn(8, 60)}, [8]))["scale"]
     assert torch.allclose(scale, torch.full_like(scale, 0.3 if start_std is None else start_std))
+    assert float(sac_loss.target_entropy) == target_entropy
+    cfg.sac.gamma = 0.9  # what the critics learned does depend on it
+    with pytest.raises(ValueError, match="checkpoint was written with sac"):
+        start_learner(cfg, tmp_path, *make_learner(cfg))
 
 
 def test_the_mpc_anchor_clones_only_the_offline_rows_and_anneals_to_zero(monkeypatch):
@@ -430,6 +436,8 @@ def test_the_main_job_is_the_small_scale_from_the_shipped_learner(monkeypatch, t
 
     scales = load_scales()
     assert build_parser(scales).get_default("scale") == "small" and "small" in scales
+    # The demo collects at a low std (the plant drops the object under the paper's 0.3: docs/experiments/collapse).
+    assert "online.start_std=0.05" in scales["small"]["train"] and "online.total_steps=3600" in scales["small"]["train"]
     meta = json.loads((PRETRAINED / f"{scales['small']['start_from']}.json").read_text())
     shipped = PRETRAINED / meta["file"]
     assert shipped.stat().st_size <= 10 * 2**20 and hashlib.sha256(shipped.read_bytes()).hexdigest() == meta["sha256"]

@@ -222,8 +222,13 @@ def start_learner(cfg: DictConfig, run_dir: Path, actor, sac_loss) -> None:
     else:
         return
     state = load_learner_file(start_from)
-    compatible(state.get("config", {}), fingerprint(cfg), start_from)
+    # The target entropy is the online stage's own: pretraining never uses it, so a starting learner may differ there.
+    saved = state.get("config", {})
+    saved = dict(saved, sac=dict(saved["sac"], target_entropy=cfg.sac.target_entropy)) if "sac" in saved else saved
+    compatible(saved, fingerprint(cfg), start_from)
+    target_entropy = sac_loss.target_entropy.clone()  # this run's (the loaded state holds the starting learner's)
     apply_learner_state(state, source=str(start_from), actor=actor, sac_loss=sac_loss)
+    sac_loss.target_entropy.copy_(target_entropy)
     if cfg.online.get("start_std") is not None:
         # The exploration noise the online stage starts with (the pretrained learner's constant std otherwise).
         set_constant_std(actor, float(cfg.online.start_std))
