@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # One variant of the demo's online stage, for choosing the demo's scale by measurement: the small scale's
-# online settings plus the given overrides, from the shipped learner and the demo's MPC data (made by the
+# online settings as they were before the collapse experiments (2400 steps at UTD 4, ramp 1200, the pretrained
+# std 0.3; the small scale now runs 3600 steps at std 0.05) plus the given overrides, so that the commands in
+# docs/experiments/{demo_scale,actor_delay,collapse} reproduce their runs; from the shipped learner and the demo's MPC data (made by the
 # README's main job in runs/demo), then the demo's final evaluation (5 policy-only episodes; the MPC is left out: the main job measures it).
 # One torch thread, so another run or the test suite can share the machine.
 #   bash scripts/demo_variant.sh ramp2400 0 schedule.ramp_steps=2400

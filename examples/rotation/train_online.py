@@ -286,8 +286,8 @@ def interval_mpc_share(counters: dict) -> float:
 
 class MPCAnchor:
     """Behaviour cloning on the MPC rows of each minibatch, added to the actor's SAC loss while the critic
-    learns the online data (not in the paper: a test of whether the early collapse is the actor climbing
-    the pretrained critic's extrapolation).
+    learns the online data. Not in the paper: a test of whether the early collapse is the actor climbing the
+    pretrained critic's extrapolation. At weights 0.4 and 2 it did not stop it (docs/experiments/collapse).
 
     The term is :class:`~torchrl_mpc.objectives.BCPretrainLoss` (pre-tanh, mean only) on the rows tagged
     offline by the mixed replay, scaled as in TD3+BC by the batch's mean ``|Q|`` so that ``weight`` has no

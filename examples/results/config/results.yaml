@@ -124,7 +124,10 @@ target_notes:                 # what we think limits a missed target (shown only
     phase a few minutes into the online stage where the policy stops rotating and re-learns (the curves); the drops climb
     once it rotates fast again. A higher update budget helped once: the real-time run at UTD 4.6 had 32 drops in 45
     minutes against 34 to 55 at UTD 2 (one seed). Training behind the MPC safety shield had 8 drops in 15 minutes
-    against the baseline's 14, all of them in MPC chunks, but learned more slowly (drop hypotheses section).
+    against the baseline's 14, all of them in MPC chunks, but learned more slowly (drop hypotheses section). The
+    paper's exploration noise (std 0.3) is more than our plant takes: sampled at it, the pretrained policy drops the
+    prism in every episode, and collecting at std 0.05 instead shortened the early collapse and delayed the first drops,
+    but the drops climbed once the guidance had ended (the std05 rows; docs/experiments/collapse).
   speed_ratio: >-
     Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
   consecutive: >-
@@ -148,9 +151,13 @@ hypotheses:                   # the drop-gap hypothesis runs: the same start and
     shielded: >-
       collection behind the MPC safety shield (shield.enabled=true; 2 torch threads, the others 1); its MPC chunks are
       stored and counted as the MPC's
+    std05: >-
+      the policy collects at std 0.05 instead of the pretrained 0.3 (online.start_std=0.05): sampled at 0.3 the
+      pretrained policy drops the prism in every plant episode (docs/experiments/exploration_noise)
   command: >-
     MINUTES=15 bash scripts/drop_hypotheses.sh baseline speedcap warmupgrad;
-    MINUTES=15 THREADS=2 bash scripts/drop_hypotheses.sh shielded
+    MINUTES=15 THREADS=2 bash scripts/drop_hypotheses.sh shielded;
+    MINUTES=15 bash scripts/drop_hypotheses.sh std05
   consecutive_5: >-
     The same drops as in training: the fastest learners drop most (see the drops target). Continuous training
     episodes cut the drops most, at a lower speed (1 seed).

@@ -34,10 +34,12 @@ online:
                               # once per env step at UTD 8); 1 updates the actor with every critic step
   batch_size: 256             # transitions per minibatch (paper)
   mpc_anchor_weight: 0.0      # > 0: the actor's loss also clones the MPC rows of each minibatch (TD3+BC-style, times
-                              # the batch's mean |Q|), annealed to 0 over mpc_anchor_steps (not in the paper: 0)
+                              # the batch's mean |Q|), annealed to 0 over mpc_anchor_steps (not in the paper: 0; at
+                              # 0.4 and 2 it did not stop the early collapse, docs/experiments/collapse)
   mpc_anchor_steps: null      # online steps of that anneal (null: schedule.ramp_steps, the MPC guidance's ramp)
   start_std: null             # reset the starting learner's constant std to this before online learning (null: keep
-                              # the pretrained one, pretrain.bc_std); a test of how much exploration noise the plant takes
+                              # the pretrained one, pretrain.bc_std = the paper's 0.3). The plant takes less noise than
+                              # that: the demo (scales.yaml small) uses 0.05 (docs/experiments/collapse)
   offline_ratio: 0.3          # share of each minibatch from the MPC buffer (when R is on)
   learning_starts: 256        # online rows needed before updates start when R is off
   replay_capacity: 1000000    # online buffer rows (paper: 1M)

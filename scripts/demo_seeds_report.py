@@ -1,0 +1,65 @@
+"""The README's main job on several seeds, as one table: each run's final evaluation, curve and drops.
+
+    OMP_NUM_THREADS=1 python examples/rotation/run_all.py --scale small --seed 1 --run-dir runs/demo_seed1
+    python scripts/demo_seeds_report.py runs/demo runs/demo_seed1 runs/demo_seed2 --note "..."
+Copies each run's report.md, curves.png and online files to docs/experiments/demo_seeds/<run>/ and writes
+its README.md; the last line is the summary.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "docs" / "experiments" / "demo_seeds"
+ONLINE_FILES = ("evaluations.csv", "final.json", "summary.json", "drops.csv")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dirs", type=Path, nargs="+", help="run_all.py --run-dir folders (ablation full)")
+    parser.add_argument("--note", default="", help="how the runs were made (threads, what ran beside them)")
+    args = parser.parse_args()
+    runs = {}
+    for run_dir in args.run_dirs:
+        online = sorted((run_dir / "online").glob("full_seed*"))
+        if len(online) != 1 or not (online[0] / "final.json").exists():
+            parser.error(f"{run_dir}: expected one finished online/full_seed<k> run with final.json, found {online}")
+        runs[run_dir] = online[0]
+    lines = ["# The README's main job on three seeds", "",
+             f"`python scripts/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}`. {args.note}", "",
+             "| run | seed | final: policy successes, speed (deg/s) | MPC successes, speed (deg/s) | policy / MPC speed | "
+             "training drops | success rate at each evaluation (online minute: rate) |",
+             "|---|---|---|---|---|---|---|"]
+    summary = []
+    for run_dir, online in runs.items():
+        dest = OUT / run_dir.name
+        dest.mkdir(parents=True, exist_ok=True)
+        for f in ("report.md", "curves.png"):
+            if (run_dir / f).exists():
+                shutil.copy2(run_dir / f, dest / f)
+        for f in ONLINE_FILES:
+            if (online / f).exists():
+                shutil.copy2(online / f, dest / f)
+        final = json.loads((online / "final.json").read_text())
+        drops = json.loads((online / "summary.json").read_text())["drops"]
+        rows = list(csv.DictReader((online / "evaluations.csv").open()))
+        policy, mpc = final["policy"], final.get("mpc", {})
+        ratio = policy["rotation_speed_deg_s"] / mpc["rotation_speed_deg_s"] if mpc.get("rotation_speed_deg_s") else None
+        curve = ", ".join(f"{float(r['online_minutes']):.0f}: {float(r['success_rate']):.2f}" for r in rows)
+        lines.append(f"| {run_dir.name} | {online.name.rsplit('seed', 1)[1]} | {policy['successes']}/{policy['trials']}, "
+                     f"{policy['rotation_speed_deg_s']:.1f} | "
+                     f"{mpc.get('successes', '-')}/{mpc.get('trials', '-')}, {mpc.get('rotation_speed_deg_s', 0):.1f} | "
+                     f"{'-' if ratio is None else f'{ratio:.1f}x'} | {drops} | {curve} |")
+        summary.append(f"{online.name}: {policy['successes']}/{policy['trials']} at {policy['rotation_speed_deg_s']:.1f} deg/s "
+                       f"(MPC {mpc.get('rotation_speed_deg_s', 0):.1f}), {drops} drops")
+    lines += ["", "Each run's `report.md` and `curves.png` are in its folder (the videos are not kept here)."]
+    (OUT / "README.md").write_text("\n".join(lines) + "\n")
+    print("; ".join(summary))
+
+
+if __name__ == "__main__":
+    main()
