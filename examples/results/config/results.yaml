@@ -126,8 +126,10 @@ target_notes:                 # what we think limits a missed target (shown only
     minutes against 34 to 55 at UTD 2 (one seed). Training behind the MPC safety shield had 8 drops in 15 minutes
     against the baseline's 14, all of them in MPC chunks, but learned more slowly (drop hypotheses section). The
     paper's exploration noise (std 0.3) is more than our plant takes: sampled at it, the pretrained policy drops the
-    prism in every episode, and collecting at std 0.05 instead shortened the early collapse and delayed the first drops,
-    but the drops climbed once the guidance had ended (the std05 rows; docs/experiments/collapse).
+    prism in every episode. Collecting at std 0.05 instead shortened the early collapse and delayed the first drops,
+    but they climbed once the temperature had raised the noise back to SAC's target entropy; with the target lowered
+    to that std's entropy as well, the drops nearly stopped (the std05 rows, one seed, 15 minutes; the 3-seed
+    45-minute runs with it are still to do; docs/experiments/collapse).
   speed_ratio: >-
     Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
   consecutive: >-
@@ -154,10 +156,14 @@ hypotheses:                   # the drop-gap hypothesis runs: the same start and
     std05: >-
       the policy collects at std 0.05 instead of the pretrained 0.3 (online.start_std=0.05): sampled at 0.3 the
       pretrained policy drops the prism in every plant episode (docs/experiments/exploration_noise)
+    std05_ent32: >-
+      std 0.05 and SAC's target entropy at -32, the pretrained policy's entropy at that std (online.start_std=0.05
+      sac.target_entropy=-32); at -16 the temperature raises the noise back to the entropy of std 0.135
   command: >-
     MINUTES=15 bash scripts/drop_hypotheses.sh baseline speedcap warmupgrad;
     MINUTES=15 THREADS=2 bash scripts/drop_hypotheses.sh shielded;
-    MINUTES=15 bash scripts/drop_hypotheses.sh std05
+    MINUTES=15 bash scripts/drop_hypotheses.sh std05;
+    MINUTES=15 bash scripts/drop_hypotheses.sh std05_ent32
   consecutive_5: >-
     The same drops as in training: the fastest learners drop most (see the drops target). Continuous training
     episodes cut the drops most, at a lower speed (1 seed).
