@@ -138,6 +138,8 @@ def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, sta
         f"Started from {'the shipped learner `pretrained/' + start_from + '.pt`' if start_from else 'its own pretraining'}; "
         f"{summary['online_minutes']:.1f} simulated online minutes of MPC-guided SAC ({summary['drops']} training drops, "
         f"{summary['updates']} critic updates), then the learned policy alone beside the MPC on fresh plant episodes.", "",
+        f"The `{args.scale}` scale's online settings (`config/scales.yaml`): "
+        f"`{' '.join(load_scales()[args.scale]['train']) or 'the paper defaults'}`.", "",
         "| controller | successes | rotation speed (deg/s) | drops | decision time (ms) |", "|---|---|---|---|---|",
         row("learned policy", policy, final["policy_decision_ms"]),
         *([row("MPC (CEM on the twin)", mpc, final.get("mpc_decision_ms", float("nan")))] if mpc else []), "",
