@@ -20,10 +20,9 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_mpc.data import CheckpointStore, load_buffer, load_learner_state, write_json
+from torchrl_mpc.data import CheckpointError, load_learner_state, load_mpc_buffer, mpc_dataset_path, write_json
 from torchrl_mpc.modules import make_actor, make_critic
 from torchrl_mpc.objectives import EnsembleSACLoss
 
@@ -84,12 +83,11 @@ def main() -> None:
     for name, path in named.items():
         if not Path(path).exists():
             parser.error(f"learner {name}: {path} does not exist")
-    dataset = args.mpc_data / "mpc_data" / "dataset"
-    if not CheckpointStore(dataset).exists():
-        parser.error(f"no MPC dataset at {dataset}")
+    try:
+        buffer, _ = load_mpc_buffer(args.mpc_data)
+    except (FileNotFoundError, CheckpointError) as error:
+        parser.error(str(error))
     torch.set_num_threads(1)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(100_000))
-    load_buffer(buffer, dataset)
     data = buffer[: len(buffer)]
     obs, mpc_action = data["observation"], data["action"]
 
@@ -119,7 +117,7 @@ def main() -> None:
             dq_da_mean_over_states=[round(float(v), 1) for v in grad.mean(0)],
             dq_da_consistency=round(float(grad.mean(0).norm() / grad.norm(dim=-1).mean()), 3),
         )
-    result = dict(mpc_data=str(dataset), states=len(obs), reference=ref, learners=rows)
+    result = dict(mpc_data=str(mpc_dataset_path(args.mpc_data)), states=len(obs), reference=ref, learners=rows)
     if args.replay is not None:
         result["online_replay"] = online_replay(args.replay, learners)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_mpc.data import CheckpointStore, load_buffer, load_learner_state, write_json
+from torchrl_mpc.data import CheckpointError, load_learner_state, load_mpc_buffer, write_json
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.modules import make_actor, set_constant_std
 
@@ -61,14 +61,11 @@ def main() -> None:
     args = parser.parse_args()
     if args.episodes < 1 or any(not 0 < s <= 5 for s in args.stds):
         parser.error(f"need --episodes >= 1 and stds in (0, 5], got {args.episodes} and {args.stds}")
-    dataset = args.mpc_data / "mpc_data" / "dataset"
-    if not CheckpointStore(dataset).exists():
-        parser.error(f"no MPC dataset at {dataset} (run examples/rotation/collect_mpc_data.py run_dir={args.mpc_data})")
+    try:
+        buffer, _ = load_mpc_buffer(args.mpc_data)
+    except (FileNotFoundError, CheckpointError) as error:
+        parser.error(str(error))
     torch.set_num_threads(1)
-    from torchrl.data import LazyTensorStorage, ReplayBuffer
-
-    buffer = ReplayBuffer(storage=LazyTensorStorage(100_000))
-    load_buffer(buffer, dataset)
     observations = buffer[: len(buffer)]["observation"]
 
     actor = make_actor(60, 16)

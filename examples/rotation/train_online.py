@@ -319,7 +319,7 @@ def make_anchor(cfg: DictConfig, actor) -> MPCAnchor | None:
     if weight == 0.0:
         return None
     steps = cfg.online.get("mpc_anchor_steps") or cfg.schedule.ramp_steps
-    return MPCAnchor(actor, weight=weight, steps=steps, source_key="source")
+    return MPCAnchor(actor, weight=weight, steps=steps)
 
 
 def sac_update(batch, sac_loss, optimizers: dict, actor_warmup, counters: dict, online: DictConfig,

@@ -12,7 +12,7 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_mpc.collectors import CONTROLLER_KEY
-from torchrl_mpc.data import MetricsTable, write_json  # noqa: F401  (the stage scripts import them from here)
+from torchrl_mpc.data import MetricsTable, load_mpc_buffer, mpc_dataset_path, write_json  # noqa: F401  (the stage scripts import them from here)
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.modules import MPCPolicy, SafetyShield
 
@@ -109,34 +109,6 @@ def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_succ
 
     evaluate = evaluate_rotation if cfg.env.task == "rotation" else evaluate_reorientation
     return evaluate(env, policy, episodes=episodes, max_steps=max_steps, until_successes=until_successes)
-
-
-def mpc_dataset_path(run_dir) -> Path:
-    """``<run_dir>/mpc_data/dataset`` (a checkpoint store), or a clear error saying how to make it."""
-    from torchrl_mpc.data import CheckpointError, CheckpointStore
-
-    path = Path(run_dir) / "mpc_data" / "dataset"
-    if CheckpointStore(path).exists():
-        return path
-    if (path.parent / "buffer").exists():
-        raise CheckpointError(
-            f"{path.parent / 'buffer'} is an MPC dataset in TorchRL's dump format, written by an older torchrl_mpc; "
-            "it holds a pickle that would run code when loaded, so it is not read. Collect the dataset again "
-            f"(examples/rotation/collect_mpc_data.py run_dir={run_dir})"
-        )
-    raise FileNotFoundError(
-        f"no MPC dataset at {path}: run examples/rotation/collect_mpc_data.py run_dir={run_dir} first "
-        "(or turn offline replay R and pretraining P off)"
-    )
-
-
-def load_mpc_buffer(run_dir, capacity: int = 100_000) -> tuple[ReplayBuffer, str]:
-    """The fixed offline buffer written by collect_mpc_data.py and its identity (the manifest's sha256)."""
-    from torchrl_mpc.data import load_buffer
-
-    buffer = make_buffer(capacity)
-    meta = load_buffer(buffer, mpc_dataset_path(run_dir))
-    return buffer, meta["manifest_sha256"]
 
 
 def linear_warmup(optimizer, steps: int):

@@ -10,6 +10,7 @@ from torchrl_mpc.data.metrics_table import MetricsTable
 from torchrl_mpc.data.episode_sampler import ReturnWeightedEpisodeSampler
 from torchrl_mpc.data.generations import CheckpointStore, Generation, InsufficientDiskSpace
 from torchrl_mpc.data.mixed_replay import OFFLINE, ONLINE, MixedReplayBuffer
+from torchrl_mpc.data.mpc_dataset import load_mpc_buffer, mpc_dataset_path
 from torchrl_mpc.data.next_action import AddNextAction, add_next_action
 from torchrl_mpc.data.persistence import (
     LEARNER_FILE,
@@ -49,7 +50,9 @@ __all__ = [
     "load_buffer",
     "load_learner_file",
     "load_learner_state",
+    "load_mpc_buffer",
     "load_tensors",
+    "mpc_dataset_path",
     "read_json",
     "restore_buffer",
     "save_buffer",
