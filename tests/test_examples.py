@@ -405,18 +405,27 @@ def test_targets_table_is_computed_from_the_figures(monkeypatch):
     ext = dict(speeds(60.0), mpc=dict(rotation_speed_deg_s=10.0))
     long_test = {"a": dict(rotations=1000, drops=0, steps=36000),  # 1000 rotations in 3600 s: 100 deg/s
                  "b": dict(rotations=1000, drops=2, steps=60000, shield={}, intervention_rate=0.05)}
-    safety = dict(cylinder=dict(drops=9, successes=20, trials=20),
+    safety = dict(cylinder={"adapt_cylinder55_seed0": dict(drops=9, successes=20, trials=20)},
                   reorientation=dict(successes=100, trials=103, success_rate=100 / 103))
-    doc = "\n".join(targets_lines(grid, ext, {"full_seed1": speeds(40.0)}, long_test, {"speed_ratio": "MPC too fast"},
+    doc = "\n".join(targets_lines({"grid": ("", grid)}, ext, {"full_seed1": speeds(40.0)}, long_test, {"speed_ratio": "MPC too fast"},
                                   safety=safety))
     assert "| 4.0 min (2/2 seeds reach 5/5) | yes |" in doc and "| 2.5 (2, 3) | yes |" in doc
     assert "| 6.00x, 4.00x (1 of 2 seeds) | no | MPC too fast |" in doc  # a note shows only while missed
     assert "a: 1000 rotations, 0 drops | yes |" in doc and "paper full < no_pretrain | yes |" in doc
     assert "a: 0 drops at 100.0 deg/s | yes |" in doc  # at most 5 drops at 55 deg/s or more
     assert "b: 1000 rotations, 2 drops at 60.0 deg/s, 5.0 % of checks intervened | no |" in doc  # the shield: 0 drops
-    assert "| 9 drops, 20/20 | no |" in doc and "| 100/103 (97.1 %) | yes |" in doc
+    assert "| adapt_cylinder55_seed0: 9 drops, 20/20 | no |" in doc and "| 100/103 (97.1 %) | yes |" in doc
     grid["full_seed1"] = figures(None, 40)  # a seed that never reaches 5/5 fails the time target
-    assert "| 2.0 min (1/2 seeds reach 5/5) | no |" in "\n".join(targets_lines(grid, None, {}, {}))
+    assert "| 2.0 min (1/2 seeds reach 5/5) | no |" in "\n".join(targets_lines({"grid": ("", grid)}, None, {}, {}))
+    # A second experiment (another setting) gets rows of its own, labelled, with its own note where one is given.
+    low = {"full_seed0": figures(3.0, 1), "full_seed1": figures(5.0, 2)}
+    doc = "\n".join(targets_lines({"grid": ("paper", grid), "low": ("low noise", low)}, None, {}, {},
+                                  {"drops": "noise", "drops:low": "other"}))
+    assert "| full method (paper): at most 3 drops in the window (mean of seeds) | 21.0 (2, 40) | no | noise |" in doc
+    assert "| full method (low noise): at most 3 drops in the window (mean of seeds) | 1.5 (1, 2) | yes |  |" in doc
+    assert "| full method (low noise): first 5/5 within 7.4 online minutes (mean of seeds) | 4.0 min" in doc
+    doc = "\n".join(targets_lines({}, ext, {"full_seed1": speeds(40.0), "low/full_seed0": speeds(70.0)}, {}))
+    assert "| 6.00x, 4.00x, low/full_seed0 7.00x (2 of 3 seeds) | no |" in doc
 
 
 def test_the_demo_writes_its_plot_report_and_video(tiny_run):
@@ -539,6 +548,15 @@ def _compose(run_dir, *overrides):
 
     with initialize_config_dir(config_dir=str(EXAMPLES / "config"), version_base="1.3"):
         return compose("train", overrides=[f"run_dir={run_dir}", *TINY_ASYNC, *overrides])
+
+
+@pytest.mark.parametrize("preset, start_std, target_entropy", [(None, None, -16), ("paper", None, -16),
+                                                                ("low_noise", 0.05, -32)])
+def test_the_exploration_presets_set_the_online_std_and_entropy_target(tmp_path, preset, start_std, target_entropy):
+    cfg = _compose(tmp_path, *([f"exploration={preset}"] if preset else []))
+    assert cfg.online.start_std == start_std and cfg.sac.target_entropy == target_entropy
+    # A command-line override still wins over the preset (the demo's scale sets online.start_std alone).
+    assert _compose(tmp_path, "exploration=low_noise", "online.start_std=0.1").online.start_std == 0.1
 
 
 def test_a_failing_learner_stops_the_plants_and_commits_its_checkpoint(tiny_run, tmp_path, monkeypatch):

@@ -14,6 +14,8 @@ evaluation runs again on every call (so it always describes the last checkpoint)
 
     python examples/adaptation/run_adaptation.py
     python examples/adaptation/run_adaptation.py --objects hex35 --source runs/rotation/online/full_seed0/checkpoint
+    python examples/adaptation/run_adaptation.py --run-dir runs/adaptation_low_noise --tag low_noise \
+        --source runs/safety/online/full_seed0/checkpoint train:exploration=low_noise
 """
 from __future__ import annotations
 
@@ -44,9 +46,12 @@ def main() -> None:
     parser.add_argument("--source", default=cfg["source"], help="checkpoint of the trained hex45 learner")
     parser.add_argument("--objects", default=",".join(cfg["objects"]), help="comma-separated, e.g. hex35,cylinder55")
     parser.add_argument("--seed", type=int, default=cfg["seed"])
+    parser.add_argument("--tag", default="", help="names the runs adapt_<obj>_<tag>_seed<k> (e.g. the setting they change)")
     parser.add_argument("overrides", nargs="*", help="extra overrides: train:key=value or evaluate:key=value")
     args = parser.parse_args()
     args.objects = args.objects.split(",")
+    if args.tag and not args.tag.replace("_", "").isalnum():
+        raise SystemExit(f"--tag {args.tag!r} is not allowed: letters, digits and underscores only (it names a folder)")
     unknown = sorted(set(args.objects) - set(OBJECTS))
     if unknown:
         raise SystemExit(f"unknown objects {unknown}; valid objects: {sorted(OBJECTS)}")
@@ -57,7 +62,7 @@ def main() -> None:
     run_dir = Path(args.run_dir).absolute()
     extra = {key: [o.split(":", 1)[1] for o in args.overrides if o.startswith(f"{key}:")] for key in ("train", "evaluate")}
     for obj in args.objects:
-        name = f"adapt_{obj}_seed{args.seed}"
+        name = f"adapt_{obj}{'_' + args.tag if args.tag else ''}_seed{args.seed}"
         out = run_dir / "online" / name
         common = [f"run_dir={run_dir}", f"seed={args.seed}", f"env.obj={obj}", f"run_name={name}"]
         evaluate = [*common, *cfg["evaluate"], *extra["evaluate"]]

@@ -46,15 +46,18 @@ def copy_files(src: Path, dest: Path, patterns) -> bool:
     return bool(found)
 
 
-def copy_runs(run_dir: str, target: Path) -> None:
-    """The result files of every ``online/*_seed*`` run and the MPC dataset summary (stale copies replaced)."""
+def copy_runs(run_dir: str, target: Path, clean: bool = True) -> None:
+    """The result files of every ``online/*_seed*`` run and the MPC dataset summary (stale copies replaced:
+    all of ``target`` when ``clean``, else only the folders of this run_dir's runs)."""
     run_dir = ROOT / run_dir  # an absolute run_dir stays as it is
     if not run_dir.exists():
         print(f"skipping {run_dir}: not here (the committed copy in {target} is kept)")
         return
-    shutil.rmtree(target, ignore_errors=True)
+    if clean:
+        shutil.rmtree(target, ignore_errors=True)
     for run in sorted(run_dir.glob("online/*_seed*")):
         if (run / "evaluations.csv").exists():
+            shutil.rmtree(target / run.name, ignore_errors=True)
             copy_files(run, target / run.name, RUN_FILES)
     copy_files(run_dir / "mpc_data", target, ["summary.json"])
 
@@ -66,6 +69,8 @@ def collect(cfg: dict, docs: Path) -> None:
     for section in ("adaptation", "reorientation"):
         if cfg.get(section):
             copy_runs(cfg[section]["run_dir"], docs / section)
+            for more in cfg[section].get("also", []):  # runs of another setting, named apart (run_adaptation --tag)
+                copy_runs(more["run_dir"], docs / section, clean=False)
     if cfg.get("hypotheses") and (ROOT / cfg["hypotheses"]["run_dir"]).exists():
         target = docs / "drop_hypotheses"
         shutil.rmtree(target, ignore_errors=True)
@@ -140,8 +145,8 @@ def main() -> None:
         run = docs / "runs" / ext_cfg["experiment"] / ext_cfg["run"]
         ext = read_json(run / ext_cfg["file"])
         others = ext_cfg.get("other_seeds") or {}
-        other_seeds = {name: r for name in others.get("runs", [])
-                       if (r := read_json(run.parent / name / ext_cfg["file"]))}
+        other_seeds = {name: r for name in others.get("runs", [])  # a run of this experiment, or <experiment>/<run>
+                       if (r := read_json((docs / "runs" / name if "/" in name else run.parent / name) / ext_cfg["file"]))}
         for test in ext_cfg.get("consecutive", []):  # one long test per learner (another run if the test names one)
             test_run = docs / "runs" / test.get("experiment", ext_cfg["experiment"]) / test.get("run", ext_cfg["run"])
             result = (read_json(test_run / test["file"]) or {}).get(test.get("key", "consecutive"))
@@ -162,7 +167,10 @@ def main() -> None:
                               read_json(ROOT / "benchmarks" / "results" / "shield.json"))
         commands += long_commands
     if ext_cfg:  # the project's targets, up front
-        lines[header_end:header_end] = targets_lines(all_figures.get(ext_cfg["experiment"], {}), ext, other_seeds,
+        windows = {name: (label, all_figures[name])  # the experiments whose full-method runs the window targets use
+                   for name, label in (cfg.get("window_targets") or {ext_cfg["experiment"]: ""}).items()
+                   if name in all_figures}
+        lines[header_end:header_end] = targets_lines(windows, ext, other_seeds,
                                                      consecutive, cfg.get("target_notes"),
                                                      safety=safety_figures(docs, cfg))
     if cfg.get("hypotheses") and (docs / "drop_hypotheses").exists():
@@ -181,7 +189,7 @@ def main() -> None:
         if cfg.get(section) and runs:
             plot_experiment(runs, docs / f"curves_{section}.png")
             lines += make_lines(docs / section, runs) + [f"![curves {section}](results/curves_{section}.png)", ""]
-            commands.append(cfg[section]["command"])
+            commands += [cfg[section]["command"], *(more["command"] for more in cfg[section].get("also", []))]
     lines += ["## Regenerate", "", "```bash", *commands,
               "python examples/results/make_results.py          # or --from-docs, from the committed files", "```", ""]
     (docs.parent / "results.md").write_text("\n".join(lines))

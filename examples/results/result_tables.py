@@ -106,34 +106,44 @@ def ablation_lines(figures: dict[str, dict]) -> list[str]:
     return lines
 
 
-def targets_lines(figures: dict[str, dict], ext: dict | None, other_seeds: dict[str, dict],
+def targets_lines(windows: dict[str, tuple[str, dict[str, dict]]], ext: dict | None, other_seeds: dict[str, dict],
                   consecutive: dict[str, dict], notes: dict[str, str] | None = None,
                   safety: dict | None = None) -> list[str]:
-    """The targets, each with the measured figure and whether it is met (computed, never typed in);
-    ``notes`` maps a target (first_5of5, drops, speed_ratio, consecutive, consecutive_5, shield, cylinder,
-    reorientation, ordering) to what we think limits it; ``safety`` is :func:`safety_figures`."""
+    """The targets, each with the measured figure and whether it is met (computed, never typed in).
+
+    ``windows`` maps an experiment to (label, its runs' :func:`run_figures`): the window targets are checked on each
+    experiment's full-method runs (the label says what its runs changed; ``""`` for none), the ablation ordering on
+    the first. ``notes`` maps a target (first_5of5, drops, speed_ratio, consecutive, consecutive_5, shield, cylinder,
+    reorientation, ordering; ``drops:<experiment>`` for one experiment's row) to what we think limits it;
+    ``safety`` is :func:`safety_figures`."""
     notes = notes or {}
-    by_ablation = _by_ablation(figures)
-    full = by_ablation.get("full", [])
     lines = ["## Targets", "", "| target | measured | met | what we think limits it |", "|---|---|---|---|"]
 
-    def row(key, target, measured, met):
-        lines.append(f"| {target} | {measured} | {'yes' if met else 'no'} | {notes.get(key, '') if not met else ''} |")
+    def row(key, target, measured, met, experiment=None):
+        note = notes.get(f"{key}:{experiment}", notes.get(key, "")) if not met else ""
+        lines.append(f"| {target} | {measured} | {'yes' if met else 'no'} | {note} |")
 
-    if full:
+    for experiment, (label, figures) in windows.items():
+        full = _by_ablation(figures).get("full", [])
+        if not full:
+            continue
+        name = f"full method ({label})" if label else "full method"
         first = [f["first_5of5_min"] for f in full]
         reached, mean_first = sum(x is not None for x in first), _mean(first)
         drops = [f["drops_total"] for f in full]
         paper = PAPER["full"]
-        row("first_5of5", f"full method: first 5/5 within {paper['first_5of5_min']} online minutes (mean of seeds)",
+        row("first_5of5", f"{name}: first 5/5 within {paper['first_5of5_min']} online minutes (mean of seeds)",
             f"{fmt(mean_first)} min ({reached}/{len(full)} seeds reach 5/5)",
-            reached == len(full) and mean_first <= paper["first_5of5_min"])
-        row("drops", f"full method: at most {paper['drops']:g} drops in the window (mean of seeds)",
-            f"{_mean(drops):.1f} ({', '.join(f'{d:.0f}' for d in drops)})", _mean(drops) <= paper["drops"])
+            reached == len(full) and mean_first <= paper["first_5of5_min"], experiment)
+        row("drops", f"{name}: at most {paper['drops']:g} drops in the window (mean of seeds)",
+            f"{_mean(drops):.1f} ({', '.join(f'{d:.0f}' for d in drops)})", _mean(drops) <= paper["drops"], experiment)
     if ext and ext.get("mpc", {}).get("rotation_speed_deg_s"):
         ratios = speed_ratios(ext, other_seeds)
+        # Runs of another experiment (keys <experiment>/<run>) are named, so that no ratio is read as another setting's.
+        names = ["", *(f"{name} " if "/" in name else "" for name in other_seeds)]
         row("speed_ratio", "learned policy at least 5x the MPC's speed over 20 rotations",
-            ", ".join(f"{r:.2f}x" for r in ratios) + f" ({sum(r >= 5 for r in ratios)} of {len(ratios)} seeds)",
+            ", ".join(f"{name}{r:.2f}x" for name, r in zip(names, ratios))
+            + f" ({sum(r >= 5 for r in ratios)} of {len(ratios)} seeds)",
             all(r >= 5 for r in ratios))
     plain = {label: c for label, c in consecutive.items() if "shield" not in c}
     shielded = {label: c for label, c in consecutive.items() if "shield" in c}
@@ -153,15 +163,16 @@ def targets_lines(figures: dict[str, dict], ext: dict | None, other_seeds: dict[
             any(c["rotations"] >= 1000 and c["drops"] == 0 for c in shielded.values()))
     safety = safety or {}
     if safety.get("cylinder"):
-        c, p = safety["cylinder"], _FIGURES["adaptation"]["cylinder55"]
+        runs, p = safety["cylinder"], _FIGURES["adaptation"]["cylinder55"]
         row("cylinder", f"cylinder adaptation: at most {p['drops']} training drops and 20/20",
-            f"{c['drops']:.0f} drops, {c['successes']}/{c['trials']}",
-            c["drops"] <= p["drops"] and c["successes"] >= 20 and c["trials"] == c["successes"])
+            "; ".join(f"{name}: {c['drops']:.0f} drops, {c['successes']}/{c['trials']}" for name, c in runs.items()),
+            any(c["drops"] <= p["drops"] and c["successes"] >= 20 and c["trials"] == c["successes"] for c in runs.values()))
     if safety.get("reorientation"):
         r, p = safety["reorientation"], _FIGURES["targets"]["reorientation"]
         row("reorientation", f"reorientation: at least {100 * p['success_rate']:.0f} % success",
             f"{r['successes']}/{r['trials']} ({100 * r['success_rate']:.1f} %)", r["success_rate"] >= p["success_rate"])
-    if len(by_ablation) > 1:
+    figures = next(iter(windows.values()))[1] if windows else {}
+    if len(_by_ablation(figures)) > 1:
         ours, paper = ablation_order(figures)
         row("ordering", "the ablation ordering holds", f"ours {' < '.join(ours)}; paper {' < '.join(paper)}", ours == paper)
     return lines + [""]
@@ -173,13 +184,13 @@ def _test_speed(c: dict) -> float:
 
 
 def safety_figures(docs: Path, cfg: dict) -> dict:
-    """The cylinder adaptation's training drops and final evaluation, and reorientation's final evaluation."""
+    """The cylinder adaptations' training drops and final evaluations (by run), and reorientation's final evaluation."""
     out = {}
     for run in sorted((docs / "adaptation").glob("*cylinder*_seed*")) if cfg.get("adaptation") else []:
         rows, final = read_rows(run / "evaluations.csv"), read_json(run / "final.json") or {}
         if rows and final.get("policy"):
-            out["cylinder"] = dict(drops=rows[-1]["drops"], successes=final["policy"]["successes"],
-                                   trials=final["policy"]["trials"])
+            out.setdefault("cylinder", {})[run.name] = dict(drops=rows[-1]["drops"], successes=final["policy"]["successes"],
+                                                            trials=final["policy"]["trials"])
     for run in sorted((docs / "reorientation").glob("*_seed*")) if cfg.get("reorientation") else []:
         final = read_json(run / "final.json") or {}
         if final.get("policy"):
@@ -376,14 +387,14 @@ def adaptation_lines(root: Path, runs: list[Path]) -> list[str]:
              "| object | transferred policy | adaptation: minutes, training drops, first 5/5 (min) | after adaptation | "
              "100 consecutive: rotations, drops | paper: speed before -> after, drops |", "|---|---|---|---|---|---|"]
     for run in runs:
-        obj = run.name.removeprefix("adapt_").rsplit("_seed", 1)[0]
+        obj, _, tag = run.name.removeprefix("adapt_").rsplit("_seed", 1)[0].partition("_")  # adapt_<obj>[_<tag>]_seed<k>
         f = run_figures(run)
         before = (read_json(run / "transfer.json") or {}).get("policy")
         after, consecutive = f["final"].get("policy"), f["final"].get("consecutive")
         long_test = "-" if not consecutive else f"{consecutive['rotations']}, {consecutive['drops']}"
         paper = PAPER_ADAPTATION.get(obj, {})
         lines.append(
-            f"| {obj} | {_trials(before)} | {f['online_minutes']:.1f}, {f['drops_total']:.0f}, {fmt(f['first_5of5_min'])} | "
+            f"| {obj}{f' ({tag})' if tag else ''} | {_trials(before)} | {f['online_minutes']:.1f}, {f['drops_total']:.0f}, {fmt(f['first_5of5_min'])} | "
             f"{_trials(after)} | {long_test} | "
             f"{fmt(paper.get('before'))} -> {fmt(paper.get('after'))}, {paper.get('drops', '-')} (all 20/20, 100/100) |")
     return lines + [""]

@@ -34,6 +34,18 @@ experiments:
       - >-
         OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/continuous ablation=full seed=0
         online.utd=2 online.actor_every=2 env.continuous=true
+  low_noise_utd2:
+    run_dir: runs/safety
+    title: Full method with low-noise exploration over the 45-minute window (UTD 2)
+    note: >-
+      As the grid's full runs (UTD 2, one torch thread each, three runs side by side), with exploration=low_noise:
+      online collection starts at std 0.05 instead of the pretrained 0.3 and SAC's entropy target is -32 instead of
+      -16 (config/exploration/low_noise.yaml says why). Not the paper's setting. All three seeds start from the same
+      pretrained learner (runs/paper/pretrain, the demo's shipped learner's) on the same MPC dataset (runs/paper/mpc_data);
+      the seeds differ in the online stage only (plant draws, schedule, sampling), unlike the grid's seeds 1 and 2.
+    commands:
+      - mkdir -p runs/safety && cp -r runs/paper/mpc_data runs/paper/pretrain runs/safety/
+      - SHARED_PRETRAIN=1 RUN_DIR=runs/safety OVERRIDES=exploration=low_noise bash scripts/grid_utd2.sh full:0 full:1 full:2
   async_wall:
     run_dir: runs/paper
     title: Full method on the clock (asynchronous actor and learner, real time)
@@ -51,6 +63,9 @@ experiments:
       - >-
         python examples/rotation/train_async.py run_dir=runs/paper run_name=async_full_seed0 env.clock=wall
         env.time_scale=1 online.total_steps=27000 seed=0
+window_targets:               # experiments whose full-method runs the window targets are checked on (label: their setting)
+  grid_utd2: the paper's exploration
+  low_noise_utd2: exploration=low_noise
 extended:                     # the extended evaluation after 20 online minutes and the 1000-rotation test
   experiment: grid_utd2
   run: full_seed0
@@ -59,9 +74,12 @@ extended:                     # the extended evaluation after 20 online minutes 
     python examples/rotation/evaluate.py run_dir=runs/grid_utd2 evaluate.checkpoint=snapshot_step12000.pt
     evaluate.output=extended.json evaluate.episodes=40 evaluate.until_successes=20 evaluate.mpc_episodes=40
   other_seeds:                # the same protocol, policy only, on the other seeds' 20-minute snapshots
-    runs: [full_seed1, full_seed2]
+    runs: [full_seed1, full_seed2, low_noise_utd2/full_seed0, low_noise_utd2/full_seed1, low_noise_utd2/full_seed2]
     command: >-
       for s in 1 2; do python examples/rotation/evaluate.py run_dir=runs/grid_utd2 seed=$s
+      evaluate.checkpoint=snapshot_step12000.pt evaluate.output=extended.json evaluate.episodes=40
+      evaluate.until_successes=20; done;
+      for s in 0 1 2; do python examples/rotation/evaluate.py run_dir=runs/safety seed=$s
       evaluate.checkpoint=snapshot_step12000.pt evaluate.output=extended.json evaluate.episodes=40
       evaluate.until_successes=20; done
   consecutive:                # the 1000-rotation test, one per learner (experiment, run: another run than the above)
@@ -94,6 +112,32 @@ extended:                     # the extended evaluation after 20 online minutes 
       command: >-
         python examples/rotation/evaluate.py run_dir=runs/continuous evaluate.checkpoint=checkpoint
         evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000
+    - label: exploration=low_noise full_seed0 at 45 online minutes
+      experiment: low_noise_utd2
+      run: full_seed0
+      file: consecutive_shield.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/safety evaluate.episodes=5
+        evaluate.consecutive_rotations=1000 shield.enabled=true evaluate.output=consecutive_shield.json
+    - label: exploration=low_noise full_seed0 at 45 online minutes, behind the MPC safety shield
+      experiment: low_noise_utd2
+      run: full_seed0
+      file: consecutive_shield.json
+      key: consecutive_shield
+    - label: exploration=low_noise full_seed1 at 45 online minutes
+      experiment: low_noise_utd2
+      run: full_seed1
+      file: consecutive_45min.json
+      command: >-
+        for s in 1 2; do python examples/rotation/evaluate.py run_dir=runs/safety seed=$s evaluate.checkpoint=checkpoint
+        evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000; done
+    - label: exploration=low_noise full_seed2 at 45 online minutes
+      experiment: low_noise_utd2
+      run: full_seed2
+      file: consecutive_45min.json
+      command: >-
+        for s in 1 2; do python examples/rotation/evaluate.py run_dir=runs/safety seed=$s evaluate.checkpoint=checkpoint
+        evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000; done
     - label: async full_seed0 at 45 online minutes (real time)
       experiment: async_wall
       run: async_full_seed0
@@ -112,6 +156,11 @@ ppo:
 adaptation:                   # hex35 and cylinder55 from the full-method policy, guidance only
   run_dir: runs/adaptation
   command: python examples/adaptation/run_adaptation.py
+  also:                       # the same from the low-noise full method's learner, adapting with low-noise exploration
+    - run_dir: runs/adaptation_low_noise
+      command: >-
+        python examples/adaptation/run_adaptation.py --run-dir runs/adaptation_low_noise --tag low_noise
+        --source runs/safety/online/full_seed0/checkpoint --objects cylinder55 train:exploration=low_noise
 reorientation:                # goal-conditioned reorientation, full method
   run_dir: runs/reorientation
   command: python examples/reorientation/run_reorientation.py

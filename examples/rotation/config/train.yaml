@@ -6,8 +6,9 @@ defaults:
   - mpc: cem_gait             # config/mpc: the MPC (hydra-instantiated)
   - shield: default           # config/shield: the MPC safety shield (off unless shield.enabled=true)
   - ablation: full            # full | no_pretrain | guidance_only | no_guidance | replay_only | rl_only
-  - override hydra/job_logging: stdout  # log to the terminal, not to files under run_dir
   - _self_
+  - exploration: paper        # paper | low_noise: the online std and SAC's entropy target (config/exploration)
+  - override hydra/job_logging: stdout  # log to the terminal, not to files under run_dir
 
 run_dir: runs/rotation        # reads mpc_data/ and pretrain/, writes online/<ablation>_seed<seed>/
 seed: 0                       # seeds the plant, the schedule's draws, the learner's init and sampling
@@ -37,9 +38,8 @@ online:
                               # the batch's mean |Q|), annealed to 0 over mpc_anchor_steps (not in the paper: 0; at
                               # 0.4 and 2 it did not stop the early collapse, docs/experiments/collapse)
   mpc_anchor_steps: null      # online steps of that anneal (null: schedule.ramp_steps, the MPC guidance's ramp)
-  start_std: null             # reset the starting learner's constant std to this before online learning (null: keep
-                              # the pretrained one, pretrain.bc_std = the paper's 0.3). The plant takes less noise than
-                              # that: the demo (scales.yaml small) uses 0.05 (docs/experiments/collapse)
+  # start_std (set by config/exploration): reset the starting learner's constant std to this before online learning
+  # (null: keep the pretrained one, pretrain.bc_std = the paper's 0.3)
   offline_ratio: 0.3          # share of each minibatch from the MPC buffer (when R is on)
   learning_starts: 256        # online rows needed before updates start when R is off
   replay_capacity: 1000000    # online buffer rows (paper: 1M)
