@@ -633,3 +633,24 @@ def test_an_async_cuda_learner_feeds_cpu_plants(tiny_run, tmp_path):
     run("train_async.py", f"run_dir={run_dir}", "online.total_steps=40", *TINY_ASYNC, "learner.device=cuda")
     summary = json.loads((run_dir / "online" / "full_seed0" / "summary.json").read_text())
     assert summary["online_steps"] >= 40 and summary["updates"] >= 1 and summary["publishes"] >= 1
+
+
+def test_the_drop_report_groups_scripted_drops(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(RESULTS))
+    from drop_report import report
+
+    from torchrl_mpc.data.drop_log import DROP_FIELDS
+
+    fields = ("online_step", "controller", "steps_since_mpc", "speed_deg_s_1s", "psi_deg", "episode_step",
+              "rotations", "tip_contacts")
+    assert set(fields) <= set(DROP_FIELDS)  # the columns the report reads are the ones DropLog writes
+    drops = [(10, "policy", 10, 80.0, 310.0, 30, 0, 3), (20, "mpc", 0, -5.0, 20.0, 40, 0, 2),
+             (30, "policy", 50, 130.0, 350.0, 60, 0, 4)]
+    with (tmp_path / "drops.csv").open("w") as f:
+        f.write(",".join(fields) + "\n" + "".join(",".join(map(str, d)) + "\n" for d in drops))
+    (tmp_path / "summary.json").write_text(json.dumps(dict(online_steps=1000, mpc_steps=200)))
+    text = report([tmp_path])
+    assert "3 training drops." in text and "policy 2.50 (2 in 800 steps), MPC 5.00 (1 in 200 steps)" in text
+    psi = text.split("### Rotation reached")[1].split("###")[0]
+    assert "| 300-360 | 2 | 67% |" in psi and "| 0-60 | 1 | 33% |" in psi
+    assert "| < 0 | 1 | 33% |" in text.split("### Rotation speed")[1].split("###")[0]

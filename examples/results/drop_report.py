@@ -2,8 +2,8 @@
 
 Each online run (``train_online.py``, ``train_async.py``) logs a row per training drop
 (``torchrl_mpc.data.DropLog``). This script groups them by who was in charge, by how fast the object
-turned over the last second, by how long since the MPC last acted, by the episode step and rotations
-done, and by the grasp on the step before the drop, and normalises by the steps each controller ran
+turned over the last second, by how long since the MPC last acted, by the episode step, the rotation
+reached and the rotations done, and by the grasp on the step before the drop, and normalises by the steps each controller ran
 (``summary.json``) where it can.
 
     python examples/results/drop_report.py runs/paper/online/async_full_seed0 [more run dirs] [--out drops.md]
@@ -19,6 +19,7 @@ from pathlib import Path
 SPEED_BINS = (-float("inf"), 0, 30, 60, 90, 120, 180, float("inf"))  # deg/s over the second before the drop
 SINCE_MPC_BINS = (0, 1, 40, 200, 1000, float("inf"))        # steps since the MPC last acted on the plant
 EPISODE_STEP_BINS = (0, 50, 100, 200, 400, 900, float("inf"))
+PSI_BINS = (-float("inf"), 0, 60, 120, 180, 240, 300, 360, float("inf"))  # rotation reached in the episode (deg)
 
 
 def _bin(value: str, edges) -> str:
@@ -80,6 +81,8 @@ def report(run_dirs: list[Path]) -> str:
                     Counter(_bin(r["steps_since_mpc"], SINCE_MPC_BINS) for r in rows), total, _ordered(SINCE_MPC_BINS))
     lines += _table("Episode step of the drop", Counter(_bin(r["episode_step"], EPISODE_STEP_BINS) for r in rows),
                     total, _ordered(EPISODE_STEP_BINS))
+    lines += _table("Rotation reached in the episode when it dropped (deg; an episode ends at 360 unless continuous)",
+                    Counter(_bin(r["psi_deg"], PSI_BINS) for r in rows), total, _ordered(PSI_BINS))
     lines += _table("Full rotations done earlier in the episode", Counter(r["rotations"] or "n/a" for r in rows), total)
     lines += _table("Fingertips touching the object on the step before", Counter(r["tip_contacts"] or "n/a" for r in rows),
                     total)
