@@ -280,7 +280,7 @@ def extended_lines(ext: dict, ppo: dict | None, run_label: str, bench: dict | No
         row(f"PPO sim-to-real ({t['frames'] / 1e6:.2f}M sim steps)", "plant", ppo["plant"], PAPER_EXTENDED["ppo"])
     if "mpc" in ext and ext["mpc"]["rotation_speed_deg_s"] > 0:
         ratios = speed_ratios(ext, other_seeds)
-        over_seeds = (f"; over the {len(ratios)} seeds' policies {min(ratios):.2f}x to {max(ratios):.2f}x"
+        over_seeds = (f"; over the {len(ratios)} policies {min(ratios):.2f}x to {max(ratios):.2f}x"
                       if other_seeds else "")
         paper_ratio = PAPER_EXTENDED["policy"]["speed"] / PAPER_EXTENDED["mpc"]["speed"]
         lines += ["", f"Speed ratio policy / MPC: {ratios[0]:.2f}x{over_seeds} (paper {paper_ratio:.1f}x; "

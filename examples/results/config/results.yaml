@@ -43,6 +43,7 @@ experiments:
       -16 (config/exploration/low_noise.yaml says why). Not the paper's setting. All three seeds start from the same
       pretrained learner (runs/paper/pretrain, the demo's shipped learner's) on the same MPC dataset (runs/paper/mpc_data);
       the seeds differ in the online stage only (plant draws, schedule, sampling), unlike the grid's seeds 1 and 2.
+      The evaluation at minute 0 is that pretrained learner's, before any online step.
     commands:
       - mkdir -p runs/safety && cp -r runs/paper/mpc_data runs/paper/pretrain runs/safety/
       - SHARED_PRETRAIN=1 RUN_DIR=runs/safety OVERRIDES=exploration=low_noise bash scripts/grid_utd2.sh full:0 full:1 full:2
@@ -177,8 +178,15 @@ target_notes:                 # what we think limits a missed target (shown only
     paper's exploration noise (std 0.3) is more than our plant takes: sampled at it, the pretrained policy drops the
     prism in every episode. Collecting at std 0.05 instead shortened the early collapse and delayed the first drops,
     but they climbed once the temperature had raised the noise back to SAC's target entropy; with the target lowered
-    to that std's entropy as well, the drops nearly stopped (the std05 rows, one seed, 15 minutes; the 3-seed
-    45-minute runs with it are still to do; docs/experiments/collapse).
+    to that std's entropy as well (exploration=low_noise), the drops fell most: the next row, three seeds over the
+    window, and docs/experiments/collapse.
+  drops:low_noise_utd2: >-
+    The drops still climb through the window once the policy is fast, at about the same pace on every seed (the
+    low-noise section's curves). Almost all of them come from the policy in the first 50 steps of an episode and in
+    the last third of the rotation (each run's drops.md), while it turns faster than the paper's policy does. Two
+    readings, not yet told apart by a run: episodes end at the full rotation and its bonus, so the states near the end
+    are where the critic pays most for haste; or the object drifts over a fast rotation until the fingers lose it.
+    Low-noise runs with continuous episodes or with the speed cap would decide it; they are not done. UTD 2, not 8.
   speed_ratio: >-
     Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
   consecutive: >-
