@@ -393,8 +393,9 @@ def adaptation_lines(root: Path, runs: list[Path]) -> list[str]:
         after, consecutive = f["final"].get("policy"), f["final"].get("consecutive")
         long_test = "-" if not consecutive else f"{consecutive['rotations']}, {consecutive['drops']}"
         paper = PAPER_ADAPTATION.get(obj, {})
+        label = f"{obj} ({tag})" if tag else obj
         lines.append(
-            f"| {obj}{f' ({tag})' if tag else ''} | {_trials(before)} | {f['online_minutes']:.1f}, {f['drops_total']:.0f}, {fmt(f['first_5of5_min'])} | "
+            f"| {label} | {_trials(before)} | {f['online_minutes']:.1f}, {f['drops_total']:.0f}, {fmt(f['first_5of5_min'])} | "
             f"{_trials(after)} | {long_test} | "
             f"{fmt(paper.get('before'))} -> {fmt(paper.get('after'))}, {paper.get('drops', '-')} (all 20/20, 100/100) |")
     return lines + [""]
