@@ -407,8 +407,8 @@ def test_targets_table_is_computed_from_the_figures(monkeypatch):
                  "b": dict(rotations=1000, drops=2, steps=60000, shield={}, intervention_rate=0.05)}
     safety = dict(cylinder={"adapt_cylinder55_seed0": dict(drops=9, successes=20, trials=20)},
                   reorientation=dict(successes=100, trials=103, success_rate=100 / 103))
-    doc = "\n".join(targets_lines({"grid": ("", grid)}, ext, {"full_seed1": speeds(40.0)}, long_test, {"speed_ratio": "MPC too fast"},
-                                  safety=safety))
+    doc = "\n".join(targets_lines({"grid": ("", grid)}, ext, {"full_seed1": speeds(40.0)}, long_test,
+                                  {"speed_ratio": "MPC too fast"}, safety=safety))
     assert "| 4.0 min (2/2 seeds reach 5/5) | yes |" in doc and "| 2.5 (2, 3) | yes |" in doc
     assert "| 6.00x, 4.00x (1 of 2 seeds) | no | MPC too fast |" in doc  # a note shows only while missed
     assert "a: 1000 rotations, 0 drops | yes |" in doc and "paper full < no_pretrain | yes |" in doc
