@@ -193,6 +193,11 @@ target_notes:                 # what we think limits a missed target (shown only
     The first rotation after a reset almost never fails (last column of the consecutive table); training episodes
     end at one rotation, so the states after it are never trained on. Continuous training episodes cut the drops
     most, at a lower speed (1 seed).
+  cylinder: >-
+    Both learners rotate the cylinder before adapting (the adaptation table's transfer column; the low-noise one at
+    20/20 without a drop). The drops come while guidance-only adaptation learns on the new object, with no replay of
+    the prism's data; the low-noise run ended below its own transfer. Not yet tried: adapting with replay of the source
+    run's buffer, or a shorter adaptation.
   ordering: >-
     No Guidance starts from a pretrained actor that already rotates, so it ranks second; Guidance Only learns from
     scratch with a quarter of the paper's updates and never reaches 5/5 (1 seed).
