@@ -12,7 +12,8 @@
 #   std05      online collection starts at std 0.05 (scripts/exploration_noise.py: the pretrained policy sampled at
 #              0.3 drops in 10 of 10 episodes on the plant, at 0.05 in 4 of 10, its mean action in 1 of 10)
 #   std05_ent32 as std05, with SAC's target entropy at -32 (the pretrained policy's entropy at std 0.05) instead of
-#              -16, so that the temperature does not raise the noise back to the entropy of std 0.135
+#              -16, so that the temperature does not raise the noise back to the entropy of std 0.135: the
+#              exploration=low_noise preset (config/exploration/low_noise.yaml)
 #   bash scripts/drop_hypotheses.sh baseline speedcap warmupgrad
 # Results: runs/drop_hypotheses/online/<variant>/ (evaluations.csv, drops.csv); WAIT=1 waits for them.
 set -euo pipefail
@@ -33,7 +34,7 @@ for variant in "$@"; do
     shielded) extra=(shield.enabled=true) ;;
     std135) extra=(online.start_std=0.135) ;;
     std05) extra=(online.start_std=0.05) ;;
-    std05_ent32) extra=(online.start_std=0.05 sac.target_entropy=-32) ;;
+    std05_ent32) extra=(exploration=low_noise) ;;  # online.start_std=0.05 sac.target_entropy=-32
     *) echo "unknown variant $variant (baseline | speedcap | warmupgrad | utd4 | shielded | std135 | std05 | std05_ent32)" >&2; exit 2 ;;
   esac
   (cd examples/rotation && OMP_NUM_THREADS=${THREADS:-1} MUJOCO_GL=egl $PY train_online.py run_dir="$RUN_DIR" seed=0 \

@@ -219,8 +219,8 @@ hypotheses:                   # the drop-gap hypothesis runs: the same start and
       the policy collects at std 0.05 instead of the pretrained 0.3 (online.start_std=0.05): sampled at 0.3 the
       pretrained policy drops the prism in every plant episode (docs/experiments/exploration_noise)
     std05_ent32: >-
-      std 0.05 and SAC's target entropy at -32, the pretrained policy's entropy at that std (online.start_std=0.05
-      sac.target_entropy=-32); at -16 the temperature raises the noise back to the entropy of std 0.135
+      std 0.05 and SAC's target entropy at -32, the pretrained policy's entropy at that std (exploration=low_noise:
+      online.start_std=0.05 sac.target_entropy=-32); at -16 the temperature raises the noise back to the entropy of std 0.135
   command: >-
     MINUTES=15 bash scripts/drop_hypotheses.sh baseline speedcap warmupgrad;
     MINUTES=15 THREADS=2 bash scripts/drop_hypotheses.sh shielded;
