@@ -144,7 +144,9 @@ def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_r
     run("../ppo_baseline/train_ppo.py", f"run_dir={tmp_path / 'ppo'}", "ppo.total_frames=16", *TINY_PPO)
     config = tmp_path / "results.yaml"
     config.write_text(json.dumps(dict(
-        experiments=dict(tiny=dict(run_dir=str(tiny_run), title="Tiny", commands=["run tiny"])),
+        experiments=dict(tiny=dict(run_dir=str(tiny_run), title="Tiny", commands=["run tiny"]),
+                         # an experiment of some runs of a shared run_dir
+                         tiny_one=dict(run_dir=str(tiny_run), runs=["full_seed1"], title="Tiny one", commands=[])),
         extended=dict(experiment="tiny", run="full_seed0", file="extended.json", command="evaluate tiny",
                       other_seeds=dict(runs=["full_seed1"], command="evaluate seed 1"),
                       consecutive=[dict(label="snapshot", file="consecutive.json", command="long test tiny"),
@@ -160,6 +162,10 @@ def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_r
     assert re.search(r"\| snapshot \|.*\| \d+ of \d+ \|\n", doc)  # failures before a run's first rotation
     assert (doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny") < doc.index("evaluate seed 1")
             < doc.index("long test tiny") < doc.index("long 1"))
+    copied = tmp_path / "docs" / "results" / "runs"
+    assert sorted(p.name for p in (copied / "tiny_one").glob("*_seed*")) == ["full_seed1"]
+    assert sorted(p.name for p in (copied / "tiny").glob("*_seed*")) == ["full_seed0", "full_seed1"]
+    assert "## Tiny one" in doc
     for png in ("curves_tiny.png", "ppo_training.png", "consecutive.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 0
 

@@ -46,9 +46,10 @@ def copy_files(src: Path, dest: Path, patterns) -> bool:
     return bool(found)
 
 
-def copy_runs(run_dir: str, target: Path, clean: bool = True) -> None:
-    """The result files of every ``online/*_seed*`` run and the MPC dataset summary (stale copies replaced:
-    all of ``target`` when ``clean``, else only the folders of this run_dir's runs)."""
+def copy_runs(run_dir: str, target: Path, clean: bool = True, only: list[str] | None = None) -> None:
+    """The result files of every ``online/*_seed*`` run (of the runs named in ``only``, if given) and the MPC
+    dataset summary (stale copies replaced: all of ``target`` when ``clean``, else only the folders of the runs
+    copied)."""
     run_dir = ROOT / run_dir  # an absolute run_dir stays as it is
     if not run_dir.exists():
         print(f"skipping {run_dir}: not here (the committed copy in {target} is kept)")
@@ -56,6 +57,8 @@ def copy_runs(run_dir: str, target: Path, clean: bool = True) -> None:
     if clean:
         shutil.rmtree(target, ignore_errors=True)
     for run in sorted(run_dir.glob("online/*_seed*")):
+        if only is not None and run.name not in only:
+            continue
         if (run / "evaluations.csv").exists():
             shutil.rmtree(target / run.name, ignore_errors=True)
             copy_files(run, target / run.name, RUN_FILES)
@@ -65,7 +68,7 @@ def copy_runs(run_dir: str, target: Path, clean: bool = True) -> None:
 def collect(cfg: dict, docs: Path) -> None:
     """Copy the small result files of every experiment in ``cfg`` into docs/results/."""
     for name, exp in cfg["experiments"].items():
-        copy_runs(exp["run_dir"], docs / "runs" / name)
+        copy_runs(exp["run_dir"], docs / "runs" / name, only=exp.get("runs"))  # runs: some of a shared run_dir
     for section in ("adaptation", "reorientation"):
         if cfg.get(section):
             copy_runs(cfg[section]["run_dir"], docs / section)

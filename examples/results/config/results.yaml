@@ -1,5 +1,6 @@
 # What docs/results.md reports (read by make_results.py). Each experiment is a run_dir whose online runs
-# are tabulated and plotted together; the commands are printed in the doc as the way to regenerate it.
+# are tabulated and plotted together (runs: only the runs named, where experiments share a run_dir); the commands
+# are printed in the doc as the way to regenerate it.
 experiments:
   paper_utd8:
     run_dir: runs/rotation
@@ -36,6 +37,7 @@ experiments:
         online.utd=2 online.actor_every=2 env.continuous=true
   low_noise_utd2:
     run_dir: runs/safety
+    runs: [full_seed0, full_seed1, full_seed2]
     title: Full method with low-noise exploration over the 45-minute window (UTD 2)
     note: >-
       As the grid's full runs (UTD 2, one torch thread each, three runs side by side), with exploration=low_noise:
@@ -47,6 +49,23 @@ experiments:
     commands:
       - mkdir -p runs/safety && cp -r runs/paper/mpc_data runs/paper/pretrain runs/safety/
       - SHARED_PRETRAIN=1 RUN_DIR=runs/safety OVERRIDES=exploration=low_noise bash scripts/grid_utd2.sh full:0 full:1 full:2
+  low_noise_variants:
+    run_dir: runs/safety
+    runs: [continuous_low_noise_seed0, shield_low_noise_seed0]
+    title: "Low-noise exploration, one change each: continuous episodes, collection behind the shield (45 minutes, UTD 2, seed 0)"
+    note: >-
+      As the low-noise full_seed0 above (the same MPC data and pretrained learner, exploration=low_noise, UTD 2, one
+      torch thread, seed 0), with one change each. continuous_low_noise: training episodes go on after each full rotation
+      (env.continuous=true) until a drop or the 90 s cap, so the episode's end and its bonus no longer sit at the end of
+      the rotation. shield_low_noise: the policy collects behind the MPC safety shield (shield.enabled=true); the shield's
+      MPC chunks are stored and counted as the MPC's. Three runs side by side on the 2 cores (the wall column).
+    commands:
+      - >-
+        OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full seed=0
+        run_name=continuous_low_noise_seed0 online.utd=2 online.actor_every=2 exploration=low_noise env.continuous=true
+      - >-
+        OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full seed=0
+        run_name=shield_low_noise_seed0 online.utd=2 online.actor_every=2 exploration=low_noise shield.enabled=true
   async_wall:
     run_dir: runs/paper
     title: Full method on the clock (asynchronous actor and learner, real time)
