@@ -213,6 +213,11 @@ def tiny_adaptation(tiny_run, tmp_path_factory):
     return run_dir, source
 
 
+def test_a_bad_reorientation_tag_fails_before_any_work(tmp_path):
+    proc = run("../reorientation/run_reorientation.py", "--run-dir", str(tmp_path), "--tag", "a/b", check=False)
+    assert proc.returncode != 0 and "--tag 'a/b' is not allowed" in proc.stderr and not any(tmp_path.iterdir())
+
+
 def test_reorientation_pipeline_runs_every_stage(tiny_reorientation):
     online = tiny_reorientation / "online" / "full_seed0"
     header = (online / "evaluations.csv").read_text().splitlines()[0].split(",")
@@ -237,17 +242,28 @@ def test_adaptation_starts_from_the_source_learner_without_offline_data(tiny_ada
 
 
 def test_results_doc_reports_adaptation_and_reorientation(tiny_run, tiny_adaptation, tiny_reorientation, tmp_path):
+    # A second reorientation run of another setting in its own run_dir, named apart by --tag.
+    tagged = Path(shutil.copytree(tiny_reorientation, tmp_path / "tagged", ignore=shutil.ignore_patterns("online")))
+    run("../reorientation/run_reorientation.py", "--run-dir", str(tagged), "--tag", "other", *tiny_overrides(
+        collect=["collect.max_minutes=null"], evaluate=["evaluate.until_successes=null", "evaluate.mpc_episodes=0"]))
+    assert sorted(p.name for p in (tagged / "online").iterdir()) == ["full_other_seed0"]
     config = tmp_path / "results.yaml"
     config.write_text(json.dumps(dict(
         experiments=dict(tiny=dict(run_dir=str(tiny_run), title="Tiny", commands=[])),
         adaptation=dict(run_dir=str(tiny_adaptation[0]), command="adapt tiny"),
-        reorientation=dict(run_dir=str(tiny_reorientation), command="reorient tiny"),
+        reorientation=dict(run_dir=str(tiny_reorientation), command="reorient tiny",
+                           also=[dict(run_dir=str(tagged), command="reorient other")]),
+        extended=dict(experiment="tiny", run="full_seed0", file="none.json", command="-"),  # the targets table
     )))
     run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
     doc = (tmp_path / "docs" / "results.md").read_text()
     assert "## Geometry adaptation" in doc and "| hex35 |" in doc and "51.0 -> 74.1" in doc
-    assert "## Goal-conditioned reorientation" in doc and "| paper (learned policy) | 100/103 | 0.971 |" in doc
-    assert (tmp_path / "docs" / "results" / "reorientation" / "full_seed0" / "final.json").exists()
+    assert "## Goal-conditioned reorientation" in doc and doc.count("| paper (learned policy) | 100/103 | 0.971 |") == 2
+    copied = tmp_path / "docs" / "results" / "reorientation"
+    assert (copied / "full_seed0" / "final.json").exists() and (copied / "full_other_seed0" / "mpc_summary.json").exists()
+    assert "MPC data of `full_other_seed0` (its own run_dir)" in doc and "reorient other" in doc
+    target = next(line for line in doc.splitlines() if line.startswith("| reorientation: at least 97 % success"))
+    assert re.search(r"\| full_other_seed0: \d/1 \([\d.]+ %\); full_seed0: \d/1 \(", target)  # one entry per run
     for png in ("curves_adaptation.png", "curves_reorientation.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 0
 

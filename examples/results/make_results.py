@@ -62,7 +62,11 @@ def copy_runs(run_dir: str, target: Path, clean: bool = True, only: list[str] | 
         if (run / "evaluations.csv").exists():
             shutil.rmtree(target / run.name, ignore_errors=True)
             copy_files(run, target / run.name, RUN_FILES)
-    copy_files(run_dir / "mpc_data", target, ["summary.json"])
+            dataset = run_dir / "mpc_data" / "summary.json"
+            if not clean and dataset.exists():  # a run beside another run_dir's: its own MPC dataset, kept with it
+                shutil.copy2(dataset, target / run.name / "mpc_summary.json")
+    if clean:
+        copy_files(run_dir / "mpc_data", target, ["summary.json"])
 
 
 def collect(cfg: dict, docs: Path) -> None:

@@ -168,9 +168,10 @@ def targets_lines(windows: dict[str, tuple[str, dict[str, dict]]], ext: dict | N
             "; ".join(f"{name}: {c['drops']:.0f} drops, {c['successes']}/{c['trials']}" for name, c in runs.items()),
             any(c["drops"] <= p["drops"] and c["successes"] >= 20 and c["trials"] == c["successes"] for c in runs.values()))
     if safety.get("reorientation"):
-        r, p = safety["reorientation"], _FIGURES["targets"]["reorientation"]
+        runs, p = safety["reorientation"], _FIGURES["targets"]["reorientation"]
         row("reorientation", f"reorientation: at least {100 * p['success_rate']:.0f} % success",
-            f"{r['successes']}/{r['trials']} ({100 * r['success_rate']:.1f} %)", r["success_rate"] >= p["success_rate"])
+            "; ".join(f"{name}: {r['successes']}/{r['trials']} ({100 * r['success_rate']:.1f} %)" for name, r in runs.items()),
+            any(r["success_rate"] >= p["success_rate"] for r in runs.values()))
     figures = next(iter(windows.values()))[1] if windows else {}
     if len(_by_ablation(figures)) > 1:
         ours, paper = ablation_order(figures)
@@ -194,7 +195,7 @@ def safety_figures(docs: Path, cfg: dict) -> dict:
     for run in sorted((docs / "reorientation").glob("*_seed*")) if cfg.get("reorientation") else []:
         final = read_json(run / "final.json") or {}
         if final.get("policy"):
-            out["reorientation"] = final["policy"]
+            out.setdefault("reorientation", {})[run.name] = final["policy"]
     return out
 
 
@@ -403,15 +404,20 @@ def adaptation_lines(root: Path, runs: list[Path]) -> list[str]:
 
 def reorientation_lines(root: Path, runs: list[Path]) -> list[str]:
     lines = ["## Goal-conditioned reorientation (full method)", ""]
-    dataset = read_json(root / "summary.json")
-    if dataset:
-        lines += [f"MPC data: {dataset['trajectories']} successful episodes kept of {dataset['attempts']} attempts, "
-                  f"{dataset['online_minutes']:.2f} simulated minutes of MPC interaction (paper: about 7), "
-                  f"{dataset['drops']} drops"
-                  + (f", mean final heading error {dataset['final_heading_error_deg']:.1f} deg."
-                     if dataset.get("final_heading_error_deg") is not None else "."), ""]
+
+    def dataset_line(dataset: dict | None, whose: str) -> list[str]:
+        if not dataset:
+            return []
+        return [f"MPC data{whose}: {dataset['trajectories']} successful episodes kept of {dataset['attempts']} attempts, "
+                f"{dataset['online_minutes']:.2f} simulated minutes of MPC interaction (paper: about 7), "
+                f"{dataset['drops']} drops"
+                + (f", mean final heading error {dataset['final_heading_error_deg']:.1f} deg."
+                   if dataset.get("final_heading_error_deg") is not None else "."), ""]
+
+    lines += dataset_line(read_json(root / "summary.json"), "")
     p = PAPER_REORIENTATION
     for run in runs:
+        lines += dataset_line(read_json(run / "mpc_summary.json"), f" of `{run.name}` (its own run_dir)")
         rows = read_rows(run / "evaluations.csv")
         picked = [r for r in rows if round(r["online_minutes"]) % 5 == 0 or r is rows[-1]]
         lines += [f"`{run.name}`: mean final heading error at every 5th evaluation (5 episodes each; all of them are in "
