@@ -666,8 +666,8 @@ def test_the_drop_report_groups_scripted_drops(monkeypatch, tmp_path):
     fields = ("online_step", "controller", "steps_since_mpc", "speed_deg_s_1s", "psi_deg", "episode_step",
               "rotations", "tip_contacts")
     assert set(fields) <= set(DROP_FIELDS)  # the columns the report reads are the ones DropLog writes
-    drops = [(10, "policy", 10, 80.0, 310.0, 30, 0, 3), (20, "mpc", 0, -5.0, 20.0, 40, 0, 2),
-             (30, "policy", 50, 130.0, 350.0, 60, 0, 4)]
+    drops = [(10, "policy", 10, 80.0, 310.0, 30, 10, 3), (20, "mpc", 0, -5.0, 20.0, 40, 2, 2),
+             (30, "policy", 50, 130.0, 350.0, 60, 2, 4)]
     with (tmp_path / "drops.csv").open("w") as f:
         f.write(",".join(fields) + "\n" + "".join(",".join(map(str, d)) + "\n" for d in drops))
     (tmp_path / "summary.json").write_text(json.dumps(dict(online_steps=1000, mpc_steps=200)))
@@ -676,3 +676,5 @@ def test_the_drop_report_groups_scripted_drops(monkeypatch, tmp_path):
     psi = text.split("### Rotation reached")[1].split("###")[0]
     assert "| 300-360 | 2 | 67% |" in psi and "| 0-60 | 1 | 33% |" in psi
     assert "| < 0 | 1 | 33% |" in text.split("### Rotation speed")[1].split("###")[0]
+    rotations = text.split("### Full rotations")[1].split("###")[0]
+    assert rotations.index("| 2 | 2 | 67% |") < rotations.index("| 10 | 1 | 33% |")  # in numeric order

@@ -33,12 +33,20 @@ def _bin(value: str, edges) -> str:
 
 
 def _table(title: str, counts: Counter, total: int, order=None) -> list[str]:
-    keys = order or sorted(counts, key=lambda k: (k == "n/a", k))
+    keys = order or sorted(counts, key=_natural)
     lines = [f"### {title}", "", "| group | drops | share |", "|---|---|---|"]
     for key in keys:
         if counts.get(key):
             lines.append(f"| {key} | {counts[key]} | {counts[key] / max(total, 1):.0%} |")
     return lines + [""]
+
+
+def _natural(key: str):
+    """Counts before ``n/a``, numbers in numeric order (2 before 10), other labels after them."""
+    try:
+        return (key == "n/a", 0, float(key), "")
+    except ValueError:
+        return (key == "n/a", 1, 0.0, key)
 
 
 def _label(lo: float, hi: float) -> str:
@@ -81,7 +89,8 @@ def report(run_dirs: list[Path]) -> str:
                     Counter(_bin(r["steps_since_mpc"], SINCE_MPC_BINS) for r in rows), total, _ordered(SINCE_MPC_BINS))
     lines += _table("Episode step of the drop", Counter(_bin(r["episode_step"], EPISODE_STEP_BINS) for r in rows),
                     total, _ordered(EPISODE_STEP_BINS))
-    lines += _table("Rotation reached in the episode when it dropped (deg; an episode ends at 360 unless continuous)",
+    lines += _table("Rotation reached when it dropped (deg; an episode ends at 360 unless continuous, then since the last full "
+                    "rotation)",
                     Counter(_bin(r["psi_deg"], PSI_BINS) for r in rows), total, _ordered(PSI_BINS))
     lines += _table("Full rotations done earlier in the episode", Counter(r["rotations"] or "n/a" for r in rows), total)
     lines += _table("Fingertips touching the object on the step before", Counter(r["tip_contacts"] or "n/a" for r in rows),
