@@ -657,6 +657,32 @@ def test_an_async_cuda_learner_feeds_cpu_plants(tiny_run, tmp_path):
     assert summary["online_steps"] >= 40 and summary["updates"] >= 1 and summary["publishes"] >= 1
 
 
+@pytest.mark.parametrize("change, message", [
+    (lambda c: c["hypotheses"].update(shield="a note indented one level too far"), "['shield'] in hypotheses"),
+    (lambda c: c["target_notes"].update(drop="misspelt"), "['drop'] in target_notes"),
+    (lambda c: c["target_notes"].update({"drops:nowhere": "no such experiment"}), "['nowhere'] in target_notes"),
+    (lambda c: c["experiments"]["grid_utd2"].update(run="full_seed0"), "['run'] in experiments.grid_utd2"),
+])
+def test_a_results_config_with_an_unknown_key_fails_before_any_copy(tmp_path, change, message):
+    import yaml
+
+    cfg = yaml.safe_load((RESULTS / "config" / "results.yaml").read_text())
+    change(cfg)
+    config = tmp_path / "results.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    proc = run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"), check=False)
+    assert proc.returncode != 0 and message in proc.stderr and not (tmp_path / "docs").exists()
+
+
+def test_the_shipped_results_config_is_well_formed(monkeypatch):
+    import yaml
+
+    monkeypatch.syspath_prepend(str(RESULTS))
+    from make_results import check_config
+
+    check_config(yaml.safe_load((RESULTS / "config" / "results.yaml").read_text()))  # raises SystemExit otherwise
+
+
 def test_the_drop_report_groups_scripted_drops(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(RESULTS))
     from drop_report import report

@@ -35,6 +35,35 @@ ROOT = HERE.parents[1]
 RUN_FILES = ("evaluations.csv", "summary.json", "final.json", "extended.json", "consecutive*.json", "transfer.json",
              "realtime.json", "plants.csv", "drops.csv")
 PPO_FILES = ("training.csv", "final.json")
+# What a results.yaml section may hold: a misspelt or misplaced key (a target note indented under hypotheses:)
+# would otherwise be dropped without a word.
+TARGET_KEYS = ("first_5of5", "drops", "speed_ratio", "consecutive", "consecutive_5", "shield", "cylinder",
+               "reorientation", "ordering")
+SECTION_KEYS = dict(
+    top=("experiments", "window_targets", "extended", "ppo", "adaptation", "reorientation", "target_notes", "hypotheses"),
+    experiment=("run_dir", "runs", "title", "note", "commands"),
+    hypotheses=("run_dir", "title", "note", "runs", "command"),
+)
+
+
+def check_config(cfg: dict) -> None:
+    """Refuse unknown keys in ``results.yaml`` before any file is copied, naming what is allowed."""
+    def unknown(where: str, keys, allowed) -> None:
+        bad = sorted(set(keys) - set(allowed))
+        if bad:
+            raise SystemExit(f"results config: unknown key(s) {bad} in {where}; allowed: {list(allowed)}")
+
+    unknown("the top level", cfg, SECTION_KEYS["top"])
+    for name, exp in cfg.get("experiments", {}).items():
+        unknown(f"experiments.{name}", exp, SECTION_KEYS["experiment"])
+    unknown("hypotheses", cfg.get("hypotheses") or {}, SECTION_KEYS["hypotheses"])
+    notes = cfg.get("target_notes") or {}
+    experiments = set(cfg.get("experiments", {}))
+    unknown("target_notes", [k for k in notes if ":" not in k], TARGET_KEYS)
+    # The window targets' rows take a note per experiment: first_5of5:<experiment>, drops:<experiment>.
+    unknown("target_notes (<target>:<experiment>)", [k.split(":", 1)[0] for k in notes if ":" in k],
+            ("first_5of5", "drops"))
+    unknown("target_notes (<target>:<experiment>)", [k.split(":", 1)[1] for k in notes if ":" in k], sorted(experiments))
 
 
 def copy_files(src: Path, dest: Path, patterns) -> bool:
@@ -105,6 +134,7 @@ def main() -> None:
     parser.add_argument("--docs-dir", default=str(ROOT / "docs"), help="where results.md and results/ go")
     args = parser.parse_args()
     cfg = yaml.safe_load(Path(args.config).read_text())
+    check_config(cfg)
     docs = Path(args.docs_dir) / "results"
     if args.run_dir:
         cfg = dict(experiments={"runs": dict(run_dir=str(Path(args.run_dir).absolute()), title=f"Runs in {args.run_dir}",

@@ -158,6 +158,18 @@ extended:                     # the extended evaluation after 20 online minutes 
       command: >-
         for s in 1 2; do python examples/rotation/evaluate.py run_dir=runs/safety seed=$s evaluate.checkpoint=checkpoint
         evaluate.output=consecutive_45min.json evaluate.episodes=1 evaluate.consecutive_rotations=1000; done
+    - label: exploration=low_noise, continuous training episodes, 45 online minutes
+      experiment: low_noise_variants
+      run: continuous_low_noise_seed0
+      file: consecutive_shield.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/safety run_name=continuous_low_noise_seed0 evaluate.episodes=5
+        evaluate.consecutive_rotations=1000 shield.enabled=true evaluate.output=consecutive_shield.json
+    - label: exploration=low_noise, continuous training episodes, 45 online minutes, behind the MPC safety shield
+      experiment: low_noise_variants
+      run: continuous_low_noise_seed0
+      file: consecutive_shield.json
+      key: consecutive_shield
     - label: async full_seed0 at 45 online minutes (real time)
       experiment: async_wall
       run: async_full_seed0
@@ -184,6 +196,11 @@ adaptation:                   # hex35 and cylinder55 from the full-method policy
 reorientation:                # goal-conditioned reorientation, full method
   run_dir: runs/reorientation
   command: python examples/reorientation/run_reorientation.py
+  also:                       # the same with low-noise exploration in the online stage (its own MPC data and pretraining)
+    - run_dir: runs/reorientation_low_noise
+      command: >-
+        python examples/reorientation/run_reorientation.py --run-dir runs/reorientation_low_noise --tag low_noise
+        train:exploration=low_noise
 target_notes:                 # what we think limits a missed target (shown only while it is missed; no figures
                               # here: every number in the doc comes from the result files)
   drops: >-
@@ -202,16 +219,27 @@ target_notes:                 # what we think limits a missed target (shown only
   drops:low_noise_utd2: >-
     The drops still climb through the window once the policy is fast, at about the same pace on every seed (the
     low-noise section's curves). Almost all of them come from the policy in the first 50 steps of an episode and in
-    the last third of the rotation (each run's drops.md), while it turns faster than the paper's policy does. Two
-    readings, not yet told apart by a run: episodes end at the full rotation and its bonus, so the states near the end
-    are where the critic pays most for haste; or the object drifts over a fast rotation until the fingers lose it.
-    Low-noise runs with continuous episodes or with the speed cap would decide it; they are not done. UTD 2, not 8.
+    the last third of the rotation (each run's drops.md), while it turns faster than the paper's policy does. Not the
+    episode's end at the full rotation and its bonus: the same run with continuous episodes dropped more, not less
+    (continuous_low_noise, the low-noise variants section), as continuous episodes did with the paper's exploration
+    (the continuous section against the grid's full_seed0). Behind the MPC safety shield the same run dropped less
+    (shield_low_noise, the same section). Not yet run: the speed cap with low noise, and UTD 8 (here UTD 2).
   speed_ratio: >-
     Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
   consecutive: >-
-    The first rotation after a reset almost never fails (last column of the consecutive table); training episodes
-    end at one rotation, so the states after it are never trained on. Continuous training episodes cut the drops
-    most, at a lower speed (1 seed).
+    The first rotation after a reset almost never fails (last column of the consecutive table): the long test's
+    drops come from the states after a full rotation, which episodic training never reaches. Continuous training
+    episodes cut these drops most (with the paper's exploration and with low noise, 1 seed each), at a lower speed,
+    while they raise the training drops (the low-noise variants section).
+  consecutive_5: >-
+    The learners that drop least in the long test are the slow ones (continuous training episodes); the fast ones
+    drop most. The low-noise learner with continuous episodes comes closest: above the speed, not near the drops.
+  shield: >-
+    The shield predicts with the nominal twin: most of the remaining drops come a few steps after a late intervention
+    (the twin did not see the drop coming from a state the plant had already lost) or in the MPC's chunk that follows
+    one; a second look-ahead on a twin at the gap's edges did not help (docs/experiments/shield_calibration). It
+    helps most behind a learner that is already steady (the continuous low-noise learner: fewest drops, and it
+    intervened least).
   cylinder: >-
     Both learners rotate the cylinder before adapting (the adaptation table's transfer column; the low-noise one at
     20/20 without a drop). The drops come while guidance-only adaptation learns on the new object, with no replay of
@@ -245,17 +273,3 @@ hypotheses:                   # the drop-gap hypothesis runs: the same start and
     MINUTES=15 THREADS=2 bash scripts/drop_hypotheses.sh shielded;
     MINUTES=15 bash scripts/drop_hypotheses.sh std05;
     MINUTES=15 bash scripts/drop_hypotheses.sh std05_ent32
-  consecutive_5: >-
-    The same drops as in training: the fastest learners drop most (see the drops target). Continuous training
-    episodes cut the drops most, at a lower speed (1 seed).
-  shield: >-
-    The shield predicts with the nominal twin: most of the remaining drops come a few steps after a late intervention
-    (the twin did not see the drop coming from a state the plant had already lost) or in the MPC's chunk that follows
-    one; a second look-ahead on a twin at the gap's edges did not help (docs/experiments/shield_calibration).
-  cylinder: >-
-    Measured before the safety changes and not rerun (the adaptation starts from a UTD-2 grid learner); the shield was
-    not used there.
-  reorientation: >-
-    Measured before the safety changes and not rerun; the reorientation policy succeeds 100 of 137 trials (its MPC's
-    share is in its section).
-
