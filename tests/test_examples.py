@@ -428,7 +428,7 @@ def test_targets_table_is_computed_from_the_figures(monkeypatch):
     long_test = {"a": dict(rotations=1000, drops=0, steps=36000),  # 1000 rotations in 3600 s: 100 deg/s
                  "b": dict(rotations=1000, drops=2, steps=60000, shield={}, intervention_rate=0.05)}
     safety = dict(cylinder={"adapt_cylinder55_seed0": dict(drops=9, successes=20, trials=20)},
-                  reorientation=dict(successes=100, trials=103, success_rate=100 / 103))
+                  reorientation={"full_seed0": dict(successes=100, trials=103, success_rate=100 / 103)})
     doc = "\n".join(targets_lines({"grid": ("", grid)}, ext, {"full_seed1": speeds(40.0)}, long_test,
                                   {"speed_ratio": "MPC too fast"}, safety=safety))
     assert "| 4.0 min (2/2 seeds reach 5/5) | yes |" in doc and "| 2.5 (2, 3) | yes |" in doc
@@ -436,7 +436,7 @@ def test_targets_table_is_computed_from_the_figures(monkeypatch):
     assert "a: 1000 rotations, 0 drops | yes |" in doc and "paper full < no_pretrain | yes |" in doc
     assert "a: 0 drops at 100.0 deg/s | yes |" in doc  # at most 5 drops at 55 deg/s or more
     assert "b: 1000 rotations, 2 drops at 60.0 deg/s, 5.0 % of checks intervened | no |" in doc  # the shield: 0 drops
-    assert "| adapt_cylinder55_seed0: 9 drops, 20/20 | no |" in doc and "| 100/103 (97.1 %) | yes |" in doc
+    assert "| adapt_cylinder55_seed0: 9 drops, 20/20 | no |" in doc and "| full_seed0: 100/103 (97.1 %) | yes |" in doc
     grid["full_seed1"] = figures(None, 40)  # a seed that never reaches 5/5 fails the time target
     assert "| 2.0 min (1/2 seeds reach 5/5) | no |" in "\n".join(targets_lines({"grid": ("", grid)}, None, {}, {}))
     # A second experiment (another setting) gets rows of its own, labelled, with its own note where one is given.
@@ -446,6 +446,10 @@ def test_targets_table_is_computed_from_the_figures(monkeypatch):
     assert "| full method (paper): at most 3 drops in the window (mean of seeds) | 21.0 (2, 40) | no | noise |" in doc
     assert "| full method (low noise): at most 3 drops in the window (mean of seeds) | 1.5 (1, 2) | yes |  |" in doc
     assert "| full method (low noise): first 5/5 within 7.4 online minutes (mean of seeds) | 4.0 min" in doc
+    # <experiment>/<ablation>: the window targets on another group of that experiment's runs.
+    low["shielded_seed0"] = figures(4.0, 9)
+    doc = "\n".join(targets_lines({"low/shielded": ("behind the shield", low)}, None, {}, {}))
+    assert "| full method (behind the shield): at most 3 drops in the window (mean of seeds) | 9.0 (9) | no |" in doc
     doc = "\n".join(targets_lines({}, ext, {"full_seed1": speeds(40.0), "low/full_seed0": speeds(70.0)}, {}))
     assert "| 6.00x, 4.00x, low/full_seed0 7.00x (2 of 3 seeds) | no |" in doc
 

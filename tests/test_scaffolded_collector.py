@@ -58,18 +58,19 @@ def test_several_plants_need_a_backend():
 
 
 def test_two_local_plants_feed_one_learner_and_receive_its_weights():
-    plants = [functools.partial(make_env, "rotation", gap="nominal", seed=s) for s in (0, 1)]
+    plants = [functools.partial(_tagged_plant, s) for s in (0, 1)]
     actor = make_actor(60, 16, num_cells=(16,))
     mpc = make_allegro_mpc("hex45", horizon=2, num_samples=4, num_elites=2, iterations=1, seed=0)
+    # Workers stream as soon as each is up, so under load one plant may fill the first batches alone: collect
+    # until each plant has sent two batches after the publish (the frame budget is only a cap).
     collector = ScaffoldedCollector(plants, actor, mpc, ChunkSchedule(p0=0.5, ramp_steps=40, chunk_length=5),
-                                    frames_per_batch=20, total_frames=120, seed=0, backend="process", sync=False)
-    traj_ids, actions_after_publish = set(), []
+                                    frames_per_batch=20, total_frames=4000, seed=0, backend="process", sync=False)
+    after_publish = {0: [], 1: []}  # per plant: its policy steps' actions in batches after the publish
     published = False
     for i, batch in enumerate(collector):
         assert batch.shape == (20,) and batch.get(("next", "observation")).shape == (20, 60)
-        traj_ids.update(batch["collector", "traj_ids"].unique().tolist())
         if published:
-            actions_after_publish.append(batch["action"][batch[CONTROLLER_KEY] != MPC])
+            after_publish[int(batch[PLANT_ID_KEY][0])].append(batch["action"][batch[CONTROLLER_KEY] != MPC])
         if i == 1:
             with torch.no_grad():  # the learner's new weights: a policy whose mean saturates at +1
                 for name, p in actor.named_parameters():
@@ -78,10 +79,13 @@ def test_two_local_plants_feed_one_learner_and_receive_its_weights():
                         p.fill_(20.0)
             collector.update_policy_weights_()
             published = True
+        if all(len(actions) >= 2 for actions in after_publish.values()):
+            break
     collector.shutdown()
-    assert len(traj_ids) >= 2  # both plants contributed episodes
-    last = actions_after_publish[-1]  # batches already in flight at the publish may hold the old weights
-    assert last.numel() and (last > 0.9).float().mean() > 0.9  # the workers act with the published weights
+    assert all(len(actions) >= 2 for actions in after_publish.values())  # both plants fed the learner
+    for actions in after_publish.values():  # a batch in flight at the publish may hold the old weights, not the last
+        last = torch.cat(actions[1:])
+        assert last.numel() and (last > 0.9).float().mean() > 0.9  # each worker acts with the published weights
 
 
 def _tagged_plant(seed):
@@ -93,8 +97,9 @@ def test_publishing_sends_the_actor_only_and_each_plant_keeps_its_schedule():
     actor = make_actor(60, 16, num_cells=(16,))
     mpc = make_allegro_mpc("hex45", horizon=2, num_samples=4, num_elites=2, iterations=1, seed=0)
     ramp = 40  # per plant: after 40 of its own steps a plant never runs the MPC again
+    # The frame budget is a cap: collect until both plants are past their ramp (one may start late under load).
     collector = ScaffoldedCollector(plants, actor, mpc, ChunkSchedule(p0=0.0, ramp_steps=ramp, chunk_length=5),
-                                    frames_per_batch=20, total_frames=200, seed=0, backend="process", sync=False)
+                                    frames_per_batch=20, total_frames=4000, seed=0, backend="process", sync=False)
     late_mpc_steps, versions, plant_steps = 0, [], {0: 0, 1: 0}
     for i, batch in enumerate(collector):
         versions.append(int(batch[WEIGHTS_VERSION_KEY].max()))
@@ -103,6 +108,8 @@ def test_publishing_sends_the_actor_only_and_each_plant_keeps_its_schedule():
             late_mpc_steps += int((batch[CONTROLLER_KEY] == MPC).sum())
         plant_steps[plant] += batch.numel()
         collector.publish(version=i + 1)  # the learner's counters (all zero) must not reset the workers'
+        if min(plant_steps.values()) > ramp + 40:
+            break
     collector.shutdown()
     assert min(plant_steps.values()) > ramp  # both plants got past the ramp
     assert late_mpc_steps == 0

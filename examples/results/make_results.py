@@ -63,7 +63,10 @@ def check_config(cfg: dict) -> None:
     # The window targets' rows take a note per experiment: first_5of5:<experiment>, drops:<experiment>.
     unknown("target_notes (<target>:<experiment>)", [k.split(":", 1)[0] for k in notes if ":" in k],
             ("first_5of5", "drops"))
-    unknown("target_notes (<target>:<experiment>)", [k.split(":", 1)[1] for k in notes if ":" in k], sorted(experiments))
+    unknown("target_notes (<target>:<experiment>)", [k.split(":", 1)[1].split("/")[0] for k in notes if ":" in k],
+            sorted(experiments))
+    unknown("window_targets (<experiment>[/<ablation>])", [k.split("/")[0] for k in cfg.get("window_targets") or {}],
+            sorted(experiments))
 
 
 def copy_files(src: Path, dest: Path, patterns) -> bool:
@@ -204,9 +207,10 @@ def main() -> None:
                               read_json(ROOT / "benchmarks" / "results" / "shield.json"))
         commands += long_commands
     if ext_cfg:  # the project's targets, up front
-        windows = {name: (label, all_figures[name])  # the experiments whose full-method runs the window targets use
+        # The experiments whose full-method runs (or <experiment>/<ablation>: other runs) the window targets use.
+        windows = {name: (label, all_figures[name.split("/")[0]])
                    for name, label in (cfg.get("window_targets") or {ext_cfg["experiment"]: ""}).items()
-                   if name in all_figures}
+                   if name.split("/")[0] in all_figures}
         lines[header_end:header_end] = targets_lines(windows, ext, other_seeds,
                                                      consecutive, cfg.get("target_notes"),
                                                      safety=safety_figures(docs, cfg))

@@ -112,10 +112,10 @@ def targets_lines(windows: dict[str, tuple[str, dict[str, dict]]], ext: dict | N
     """The targets, each with the measured figure and whether it is met (computed, never typed in).
 
     ``windows`` maps an experiment to (label, its runs' :func:`run_figures`): the window targets are checked on each
-    experiment's full-method runs (the label says what its runs changed; ``""`` for none), the ablation ordering on
-    the first. ``notes`` maps a target (first_5of5, drops, speed_ratio, consecutive, consecutive_5, shield, cylinder,
-    reorientation, ordering; ``drops:<experiment>`` for one experiment's row) to what we think limits it;
-    ``safety`` is :func:`safety_figures`."""
+    experiment's full-method runs, or on its ``<ablation>_seed<k>`` runs for a key ``<experiment>/<ablation>`` (the
+    label says what its runs changed; ``""`` for none), the ablation ordering on the first. ``notes`` maps a target
+    (first_5of5, drops, speed_ratio, consecutive, consecutive_5, shield, cylinder, reorientation, ordering;
+    ``drops:<window key>`` for one window's row) to what we think limits it; ``safety`` is :func:`safety_figures`."""
     notes = notes or {}
     lines = ["## Targets", "", "| target | measured | met | what we think limits it |", "|---|---|---|---|"]
 
@@ -124,7 +124,7 @@ def targets_lines(windows: dict[str, tuple[str, dict[str, dict]]], ext: dict | N
         lines.append(f"| {target} | {measured} | {'yes' if met else 'no'} | {note} |")
 
     for experiment, (label, figures) in windows.items():
-        full = _by_ablation(figures).get("full", [])
+        full = _by_ablation(figures).get(experiment.partition("/")[2] or "full", [])
         if not full:
             continue
         name = f"full method ({label})" if label else "full method"

@@ -83,9 +83,11 @@ experiments:
       - >-
         python examples/rotation/train_async.py run_dir=runs/paper run_name=async_full_seed0 env.clock=wall
         env.time_scale=1 online.total_steps=27000 seed=0
-window_targets:               # experiments whose full-method runs the window targets are checked on (label: their setting)
+window_targets:               # experiments whose full-method runs the window targets are checked on (label: their setting;
+                              # <experiment>/<ablation>: its <ablation>_seed<k> runs instead)
   grid_utd2: the paper's exploration
   low_noise_utd2: exploration=low_noise
+  low_noise_variants/shield_low_noise: exploration=low_noise, trained behind the MPC safety shield
 extended:                     # the extended evaluation after 20 online minutes and the 1000-rotation test
   experiment: grid_utd2
   run: full_seed0
@@ -224,6 +226,11 @@ target_notes:                 # what we think limits a missed target (shown only
     (continuous_low_noise, the low-noise variants section), as continuous episodes did with the paper's exploration
     (the continuous section against the grid's full_seed0). Behind the MPC safety shield the same run dropped less
     (shield_low_noise, the same section). Not yet run: the speed cap with low noise, and UTD 8 (here UTD 2).
+  drops:low_noise_variants/shield_low_noise: >-
+    Every one of these drops came in an MPC chunk (the low-noise variants section: MPC drops): the shield handed over
+    when the twin predicted a drop, and the MPC could not save a grasp the plant had already begun to lose, or lost it
+    within its chunk. The policy itself did not drop the prism while it was in charge. One seed; the shield's own
+    limits are in its row below.
   speed_ratio: >-
     Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
   consecutive: >-
@@ -245,6 +252,10 @@ target_notes:                 # what we think limits a missed target (shown only
     20/20 without a drop). The drops come while guidance-only adaptation learns on the new object, with no replay of
     the prism's data; the low-noise run ended below its own transfer. Not yet tried: adapting with replay of the source
     run's buffer, or a shorter adaptation.
+  reorientation: >-
+    The failures are episodes that end without holding the goal, not drops (the final evaluation's drops column).
+    Low-noise exploration raised the success rate and cut the training drops (the reorientation section: two runs of
+    the same pipeline, each with its own MPC data and pretraining); one seed each, UTD 2 instead of 8.
   ordering: >-
     No Guidance starts from a pretrained actor that already rotates, so it ranks second; Guidance Only learns from
     scratch with a quarter of the paper's updates and never reaches 5/5 (1 seed).
