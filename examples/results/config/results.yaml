@@ -58,7 +58,9 @@ experiments:
       torch thread, seed 0), with one change each. continuous_low_noise: training episodes go on after each full rotation
       (env.continuous=true) until a drop or the 90 s cap, so the episode's end and its bonus no longer sit at the end of
       the rotation. shield_low_noise: the policy collects behind the MPC safety shield (shield.enabled=true); the shield's
-      MPC chunks are stored and counted as the MPC's. Three runs side by side on the 2 cores (the wall column).
+      MPC chunks are stored and counted as the MPC's. Both start from the pretrained learner that the evaluation at
+      minute 0 finds at 5/5. Three runs side by side on the 2 cores (these two and the low-noise reorientation run;
+      the shielded one at the lowest CPU priority for its first 45 minutes of wall time): the wall column is not a speed figure.
     commands:
       - >-
         OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full seed=0
@@ -170,6 +172,18 @@ extended:                     # the extended evaluation after 20 online minutes 
     - label: exploration=low_noise, continuous training episodes, 45 online minutes, behind the MPC safety shield
       experiment: low_noise_variants
       run: continuous_low_noise_seed0
+      file: consecutive_shield.json
+      key: consecutive_shield
+    - label: exploration=low_noise, trained behind the MPC safety shield, 45 online minutes
+      experiment: low_noise_variants
+      run: shield_low_noise_seed0
+      file: consecutive_shield.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/safety run_name=shield_low_noise_seed0 evaluate.episodes=5
+        evaluate.consecutive_rotations=1000 shield.enabled=true evaluate.output=consecutive_shield.json
+    - label: exploration=low_noise, trained behind the MPC safety shield, 45 online minutes, behind the shield
+      experiment: low_noise_variants
+      run: shield_low_noise_seed0
       file: consecutive_shield.json
       key: consecutive_shield
     - label: async full_seed0 at 45 online minutes (real time)
