@@ -18,7 +18,6 @@ own copy of the mixture, so each plant's schedule ramps over its own steps.
 """
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -32,8 +31,6 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from torchrl_mpc.collectors.chunked_policy import ChunkedMixturePolicy
 from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, POLICY, ChunkSchedule, mpc_share
-
-WORKER_WEIGHTS_TIMEOUT_S = 600.0  # how long a plant worker waits for its first weights (torchrl: 60)
 
 __all__ = ["ScaffoldedCollector", "mixture_spec"]
 
@@ -121,10 +118,6 @@ class ScaffoldedCollector:
                     if v is not None}
         if backend == "process":
             collector_kwargs.setdefault("weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(atomic=True)})
-            # A worker gives up when its first weights take more than torchrl's 60 s to arrive; on a loaded
-            # 2-core machine spawning the plants (imports, MuJoCo models, the MPC) can take that long. The
-            # workers read the variable when they import torchrl; a value the user set is kept.
-            os.environ.setdefault("WEIGHT_SYNC_TIMEOUT", str(WORKER_WEIGHTS_TIMEOUT_S))
         self.collector = Collector(create_env_fn, self.policy, frames_per_batch=frames_per_batch,
                                    total_frames=total_frames, **selector, **collector_kwargs)
         self.controller_steps = torch.zeros(2, dtype=torch.int64)  # POLICY, MPC steps in the yielded batches

@@ -241,9 +241,9 @@ target_notes:                 # what we think limits a missed target (shown only
     (the continuous section against the grid's full_seed0). Behind the MPC safety shield the same run dropped less
     (shield_low_noise, the same section). Not yet run: the speed cap with low noise, and UTD 8 (here UTD 2).
   drops:low_noise_variants/shield_low_noise: >-
-    Every one of these drops came in an MPC chunk (the low-noise variants section: MPC drops): the shield handed over
-    when the twin predicted a drop, and the MPC could not save a grasp the plant had already begun to lose, or lost it
-    within its chunk. The policy itself did not drop the prism while it was in charge. One seed; the shield's own
+    Every one of these drops came with the MPC in charge (the run's drops.md), most of them after the schedule had
+    stopped running the MPC, so in chunks the shield handed over when the twin predicted a drop: the MPC could not
+    save a grasp the plant had already begun to lose, or lost it within its chunk. The policy itself did not drop the prism while it was in charge. One seed; the shield's own
     limits are in its row below.
   speed_ratio: >-
     Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
