@@ -99,9 +99,9 @@ def ablation_lines(figures: dict[str, dict]) -> list[str]:
             f"{fmt(_mean([f['drops_at_first_5of5'] for f in fs]))} | "
             f"{fmt(_mean([f['drops_total'] for f in fs]))} ({per_seed}) | {fmt(paper.get('drops'))} |")
     ours, paper_order = ablation_order(figures)
-    short = [a for a in by_ablation if min(f["online_minutes"] for f in by_ablation[a]) < WINDOW_MIN]
     if len(paper_order) < 2:  # runs that are not the paper's ablations: no ordering to compare
         return lines + [""]
+    short = [a for a in by_ablation if min(f["online_minutes"] for f in by_ablation[a]) < WINDOW_MIN]
     lines += ["", f"Ordering (all seeds at 5/5 first, by mean time; then by mean drops): ours {' < '.join(ours)}; "
                   f"paper {' < '.join(paper_order)}; {'same' if ours == paper_order else 'different'}"
                   + (f" (provisional: {', '.join(short)} not yet at {WINDOW_MIN} minutes)." if short else "."), ""]
