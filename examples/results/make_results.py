@@ -78,26 +78,30 @@ def copy_files(src: Path, dest: Path, patterns) -> bool:
     return bool(found)
 
 
-def copy_runs(run_dir: str, target: Path, clean: bool = True, only: list[str] | None = None) -> None:
-    """The result files of every ``online/*_seed*`` run (of the runs named in ``only``, if given) and the MPC
-    dataset summary (stale copies replaced: all of ``target`` when ``clean``, else only the folders of the runs
-    copied)."""
+def copy_runs(run_dir: str, target: Path, only: list[str] | None = None, beside: bool = False) -> None:
+    """Copy the result files of every ``online/*_seed*`` run (of the runs named in ``only``, if given) and the
+    MPC dataset summary into ``target``.
+
+    ``beside=False``: ``target`` is this run_dir's alone, so all of it is replaced and the dataset summary sits
+    at its top. ``beside=True``: the runs join another run_dir's in ``target`` (another setting, named apart), so
+    only their own folders are replaced and each keeps its own dataset summary as ``<run>/mpc_summary.json``.
+    """
     run_dir = ROOT / run_dir  # an absolute run_dir stays as it is
     if not run_dir.exists():
         print(f"skipping {run_dir}: not here (the committed copy in {target} is kept)")
         return
-    if clean:
+    if not beside:
         shutil.rmtree(target, ignore_errors=True)
+    dataset = run_dir / "mpc_data" / "summary.json"
     for run in sorted(run_dir.glob("online/*_seed*")):
         if only is not None and run.name not in only:
             continue
         if (run / "evaluations.csv").exists():
             shutil.rmtree(target / run.name, ignore_errors=True)
             copy_files(run, target / run.name, RUN_FILES)
-            dataset = run_dir / "mpc_data" / "summary.json"
-            if not clean and dataset.exists():  # a run beside another run_dir's: its own MPC dataset, kept with it
+            if beside and dataset.exists():
                 shutil.copy2(dataset, target / run.name / "mpc_summary.json")
-    if clean:
+    if not beside:
         copy_files(run_dir / "mpc_data", target, ["summary.json"])
 
 
@@ -109,7 +113,7 @@ def collect(cfg: dict, docs: Path) -> None:
         if cfg.get(section):
             copy_runs(cfg[section]["run_dir"], docs / section)
             for more in cfg[section].get("also", []):  # runs of another setting, named apart (run_adaptation --tag)
-                copy_runs(more["run_dir"], docs / section, clean=False)
+                copy_runs(more["run_dir"], docs / section, beside=True)
     if cfg.get("hypotheses") and (ROOT / cfg["hypotheses"]["run_dir"]).exists():
         target = docs / "drop_hypotheses"
         shutil.rmtree(target, ignore_errors=True)
