@@ -51,23 +51,32 @@ experiments:
       - SHARED_PRETRAIN=1 RUN_DIR=runs/safety OVERRIDES=exploration=low_noise bash scripts/grid_utd2.sh full:0 full:1 full:2
   low_noise_variants:
     run_dir: runs/safety
-    runs: [continuous_low_noise_seed0, shield_low_noise_seed0]
-    title: "Low-noise exploration, one change each: continuous episodes, collection behind the shield (45 minutes, UTD 2, seed 0)"
+    runs: [continuous_low_noise_seed0, shield_low_noise_seed0, shield_low_noise_seed1, shield_low_noise_seed2,
+           speedcap_low_noise_seed0]
+    title: "Low-noise exploration, one change each: continuous episodes, collection behind the shield, the speed cap (45 minutes, UTD 2)"
     note: >-
-      As the low-noise full_seed0 above (the same MPC data and pretrained learner, exploration=low_noise, UTD 2, one
-      torch thread, seed 0), with one change each. continuous_low_noise: training episodes go on after each full rotation
-      (env.continuous=true) until a drop or the 90 s cap, so the episode's end and its bonus no longer sit at the end of
-      the rotation. shield_low_noise: the policy collects behind the MPC safety shield (shield.enabled=true); the shield's
-      MPC chunks are stored and counted as the MPC's. Both start from the pretrained learner that the evaluation at
-      minute 0 finds at 5/5. Three runs side by side on the 2 cores (these two and the low-noise reorientation run;
-      the shielded one at the lowest CPU priority for its first 45 minutes of wall time): the wall column is not a speed figure.
+      As the low-noise full runs above (the same MPC data and pretrained learner, exploration=low_noise, UTD 2, one
+      torch thread; seed k as their full_seed<k>), with one change each. continuous_low_noise: training episodes go on
+      after each full rotation (env.continuous=true) until a drop or the 90 s cap, so the episode's end and its bonus no
+      longer sit at the end of the rotation. shield_low_noise: the policy collects behind the MPC safety shield
+      (shield.enabled=true); the shield's MPC chunks are stored and counted as the MPC's. speedcap_low_noise: rotation
+      beyond 60 deg/s earns no reward (env.reward_speed_cap_deg_s=60; the paper's policy turns at 55). All start from
+      the pretrained learner that the evaluation at minute 0 finds at 5/5 on seed 0. Three runs side by side on the 2
+      cores each time (seed 0's two with the low-noise reorientation run, the shielded one at the lowest CPU priority
+      for its first 45 minutes of wall time; then shield seeds 1 and 2 with the speed cap): the wall column is not a
+      speed figure.
     commands:
       - >-
         OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full seed=0
         run_name=continuous_low_noise_seed0 online.utd=2 online.actor_every=2 exploration=low_noise env.continuous=true
       - >-
+        for s in 0 1 2; do OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full
+        seed=$s run_name=shield_low_noise_seed$s online.utd=2 online.actor_every=2 exploration=low_noise
+        shield.enabled=true; done
+      - >-
         OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full seed=0
-        run_name=shield_low_noise_seed0 online.utd=2 online.actor_every=2 exploration=low_noise shield.enabled=true
+        run_name=speedcap_low_noise_seed0 online.utd=2 online.actor_every=2 exploration=low_noise
+        env.reward_speed_cap_deg_s=60
   async_wall:
     run_dir: runs/paper
     title: Full method on the clock (asynchronous actor and learner, real time)
@@ -76,8 +85,8 @@ experiments:
       beside it learns as fast as it can, capped at the paper's UTD 8, and publishes the actor's weights every 40
       critic updates; the MPC plans inside the plant's 100 ms ticks while the learner runs. Same MPC dataset and
       pretrained learner as the demo's shipped learner (runs/paper). The lockstep rows above freeze the plant while
-      they learn; this one does not, so its UTD is what 2 cores achieve in real time. 15 of its 16 MPC misses fell in
-      the first 2.5 online minutes, while lint and compile commands ran beside it on the same 2 cores (realtime.json
+      they learn; this one does not, so its UTD is what 2 cores achieve in real time. Most of its MPC misses fell in
+      its first online minutes, while lint and compile commands ran beside it on the same 2 cores (realtime.json
       lists the first misses with their online step); benchmarks/realtime.py, run on an idle machine, is the clean figure.
     commands:
       - python examples/rotation/collect_mpc_data.py run_dir=runs/paper    # the shipped learner's inputs
@@ -174,18 +183,49 @@ extended:                     # the extended evaluation after 20 online minutes 
       run: continuous_low_noise_seed0
       file: consecutive_shield.json
       key: consecutive_shield
-    - label: exploration=low_noise, trained behind the MPC safety shield, 45 online minutes
+    - label: exploration=low_noise, trained behind the MPC safety shield, seed 0, 45 online minutes
       experiment: low_noise_variants
       run: shield_low_noise_seed0
       file: consecutive_shield.json
       command: >-
         python examples/rotation/evaluate.py run_dir=runs/safety run_name=shield_low_noise_seed0 evaluate.episodes=5
         evaluate.consecutive_rotations=1000 shield.enabled=true evaluate.output=consecutive_shield.json
-    - label: exploration=low_noise, trained behind the MPC safety shield, 45 online minutes, behind the shield
+    - label: exploration=low_noise, trained behind the MPC safety shield, seed 0, 45 online minutes, behind the shield
       experiment: low_noise_variants
       run: shield_low_noise_seed0
       file: consecutive_shield.json
       key: consecutive_shield
+    - label: exploration=low_noise, trained behind the MPC safety shield, seed 1, 45 online minutes
+      experiment: low_noise_variants
+      run: shield_low_noise_seed1
+      file: consecutive_shield.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/safety run_name=shield_low_noise_seed1 seed=1
+        evaluate.episodes=5 evaluate.consecutive_rotations=1000 shield.enabled=true evaluate.output=consecutive_shield.json
+    - label: exploration=low_noise, trained behind the MPC safety shield, seed 1, 45 online minutes, behind the shield
+      experiment: low_noise_variants
+      run: shield_low_noise_seed1
+      file: consecutive_shield.json
+      key: consecutive_shield
+    - label: exploration=low_noise, trained behind the MPC safety shield, seed 2, 45 online minutes
+      experiment: low_noise_variants
+      run: shield_low_noise_seed2
+      file: consecutive_shield.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/safety run_name=shield_low_noise_seed2 seed=2
+        evaluate.episodes=5 evaluate.consecutive_rotations=1000 shield.enabled=true evaluate.output=consecutive_shield.json
+    - label: exploration=low_noise, trained behind the MPC safety shield, seed 2, 45 online minutes, behind the shield
+      experiment: low_noise_variants
+      run: shield_low_noise_seed2
+      file: consecutive_shield.json
+      key: consecutive_shield
+    - label: exploration=low_noise, speed reward capped at 60 deg/s, 45 online minutes
+      experiment: low_noise_variants
+      run: speedcap_low_noise_seed0
+      file: consecutive_45min.json
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/safety run_name=speedcap_low_noise_seed0 evaluate.episodes=5
+        evaluate.consecutive_rotations=1000 evaluate.output=consecutive_45min.json
     - label: async full_seed0 at 45 online minutes (real time)
       experiment: async_wall
       run: async_full_seed0
@@ -220,18 +260,18 @@ reorientation:                # goal-conditioned reorientation, full method
 target_notes:                 # what we think limits a missed target (shown only while it is missed; no figures
                               # here: every number in the doc comes from the result files)
   drops: >-
-    Not the speed reward: capping it at 60 deg/s left the drops unchanged (14 against 14 in 15 minutes, one seed; drop
-    hypotheses section), and most drops come while the object turns slowly or backwards over the second before them, not
-    while it spins fast. Not the plant's finger speed either (docs/experiments/plant_fidelity). Every run goes through a
-    phase a few minutes into the online stage where the policy stops rotating and re-learns (the curves); the drops climb
-    once it rotates fast again. A higher update budget helped once: the real-time run at UTD 4.6 had 32 drops in 45
-    minutes against 34 to 55 at UTD 2 (one seed). Training behind the MPC safety shield had 8 drops in 15 minutes
-    against the baseline's 14, all of them in MPC chunks, but learned more slowly (drop hypotheses section). The
-    paper's exploration noise (std 0.3) is more than our plant takes: sampled at it, the pretrained policy drops the
-    prism in every episode. Collecting at std 0.05 instead shortened the early collapse and delayed the first drops,
-    but they climbed once the temperature had raised the noise back to SAC's target entropy; with the target lowered
-    to that std's entropy as well (exploration=low_noise), the drops fell most: the next row, three seeds over the
-    window, and docs/experiments/collapse.
+    Not the speed reward: capping it at 60 deg/s left the drops about where they were in 15 minutes (drop hypotheses
+    section), and most drops come while the object turns slowly or backwards over the second before them, not while it
+    spins fast. Not the plant's finger speed either (docs/experiments/plant_fidelity). Every run goes through a phase a
+    few minutes into the online stage where the policy stops rotating and re-learns (the curves); the drops climb once
+    it rotates fast again. A higher update budget helped once: the real-time run, whose learner reached a higher UTD on
+    the clock than these runs' 2, dropped less than any of them (the on-the-clock section; one seed). Training behind
+    the MPC safety shield dropped less than the baseline in 15 minutes, only in MPC chunks, but learned more slowly
+    (drop hypotheses section). The paper's exploration noise (std 0.3) is more than our plant takes: sampled at it, the
+    pretrained policy drops the prism in every episode (docs/experiments/exploration_noise). Collecting at std 0.05
+    instead shortened the early collapse and delayed the first drops, but they climbed once the temperature had raised
+    the noise back to SAC's target entropy; with the target lowered to that std's entropy as well
+    (exploration=low_noise), the drops fell most: the next row, three seeds over the window, and docs/experiments/collapse.
   drops:low_noise_utd2: >-
     The drops still climb through the window once the policy is fast, at about the same pace on every seed (the
     low-noise section's curves). Almost all of them come from the policy in the first 50 steps of an episode and in
