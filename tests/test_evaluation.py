@@ -78,6 +78,28 @@ def test_consecutive_rotations_go_on_after_a_drop_and_count_it():
     assert metrics["speed_deg_s"] == pytest.approx(5 * 360.0 / 6.0)  # the 2 x 0.5 s before the drops count
 
 
+def test_consecutive_drops_are_logged_with_who_was_in_charge(tmp_path):
+    from torchrl_mpc.collectors import MPC
+    from torchrl_mpc.data import DropLog
+
+    env = scripted_env(2 * math.pi / 10 + 1e-4, drop_at=25, continuous=True)
+    log = DropLog(tmp_path / "drops.csv")
+    metrics = evaluate_consecutive(env, HOLD, rotations=5, max_steps=1000, drop_log=log)
+    rows = log.rows()
+    assert metrics["drops_by_controller"] == {"policy": 2, "mpc": 0} and len(rows) == metrics["drops"]
+    # numbered by the test's steps: each run drops at its 25th step, and the second run starts after the first's 25
+    assert [int(r["online_step"]) for r in rows] == [24, 49] and {r["controller"] for r in rows} == {"policy"}
+    assert [r["rotations"] for r in rows] == ["2", "2"]  # each run dropped after its 2 rotations
+    # A policy that says the MPC acted (as the safety shield does on its MPC steps): its drops are the MPC's.
+    shielded = TensorDictModule(lambda obs: (torch.zeros(*obs.shape[:-1], 16), torch.tensor(MPC)),
+                                ["observation"], ["action", "controller"])
+    env = scripted_env(2 * math.pi / 10 + 1e-4, drop_at=25, continuous=True)
+    log = DropLog(tmp_path / "shielded.csv")
+    metrics = evaluate_consecutive(env, shielded, rotations=5, max_steps=1000, drop_log=log)
+    assert metrics["drops_by_controller"] == {"policy": 0, "mpc": 2}
+    assert [r["controller"] for r in log.rows()] == ["mpc", "mpc"] and log.rows()[0]["steps_since_mpc"] == "0"
+
+
 def test_a_stalled_run_is_reset_and_counted():
     # Rotations at steps 10 and 20, then the object is held still: after 15 steps without a rotation
     # the run stops as a stall and a fresh one starts.

@@ -234,13 +234,17 @@ def shield_lines(shielded: dict[str, dict], bench: dict | None = None) -> list[s
              "The policy behind `torchrl_mpc.modules.SafetyShield`: every step its next actions are played forward on "
              "the nominal twin from the measured state; when the object would leave the hand, the MPC takes over for a "
              "chunk. Same learner and plant seed as the test without it (the consecutive table).", "",
-             "| learner | look-ahead (steps) | MPC chunk (steps) | rotations | drops | speed over the test (deg/s) | "
-             "interventions (share of checks) | MPC share of steps | decision p50 / p95 / max (ms) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| learner | look-ahead (steps) | MPC chunk (steps) | rotations | drops | drops with the policy / the MPC "
+             "in charge | speed over the test (deg/s) | interventions (share of checks) | MPC share of steps | "
+             "decision p50 / p95 / max (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for label, c in shielded.items():
         s = c["shield"]
+        by = c.get("drops_by_controller")  # absent from tests run before evaluate.py logged who was in charge
+        who = f"{by['policy']} / {by['mpc']}" if by else "-"
         lines.append(f"| {label} | {s['lookahead']} | {s['chunk_length']} | {c['rotations']} of {c['target_rotations']} | "
-                     f"{c['drops']} | {_test_speed(c):.1f} | {c['interventions']} ({100 * c['intervention_rate']:.1f} %) | "
+                     f"{c['drops']} | {who} | {_test_speed(c):.1f} | "
+                     f"{c['interventions']} ({100 * c['intervention_rate']:.1f} %) | "
                      f"{100 * c['mpc_share']:.1f} % | {c['decision_ms_p50']:.1f} / {c['decision_ms_p95']:.1f} / "
                      f"{c['decision_ms_max']:.1f} |")
     lines += ["", "Decision time: the policy, the look-ahead and, on the MPC's steps, its plan; the budget is the 100 ms "

@@ -12,7 +12,9 @@ and, on plants seeded apart from training:
   plant seed with the policy behind the MPC safety shield (:class:`~torchrl_mpc.modules.SafetyShield`);
 - times the policy's and the MPC's decision latency.
 
-Writes ``final.json`` (``evaluate.output``) next to the checkpoint. The training curves are drawn by
+Writes ``final.json`` (``evaluate.output``) next to the checkpoint, and each consecutive test's drops as rows
+(``<output stem>.drops.csv``, behind the shield ``<output stem>.shield.drops.csv``; ``online_step`` counts the
+test's steps). The training curves are drawn by
 ``examples/results/plots.py <run_dir>`` (``run_all.py`` does it after this stage).
 
     python examples/rotation/evaluate.py ablation=full evaluate.episodes=20 evaluate.mpc_episodes=20
@@ -31,7 +33,7 @@ from tensordict import TensorDict
 
 from torchrl_mpc.collectors import evaluate_consecutive
 from torchrl_mpc.envs import make_env
-from torchrl_mpc.data import load_learner_state
+from torchrl_mpc.data import DropLog, load_learner_state
 from utils import evaluate_task, make_learner, make_mpc, make_shield, make_train_env, shield_settings, write_json
 
 
@@ -75,9 +77,10 @@ def evaluate(cfg: DictConfig) -> dict:
                                        until_successes=e.until_successes),
                   policy_decision_ms=decision_ms(actor, env))
     if e.consecutive_rotations:
-        result["consecutive"] = consecutive_test(cfg, actor)
+        stem = Path(e.output).stem
+        result["consecutive"] = consecutive_test(cfg, actor, run / f"{stem}.drops.csv")
         if shield is not None:
-            result["consecutive_shield"] = consecutive_test(cfg, shield)
+            result["consecutive_shield"] = consecutive_test(cfg, shield, run / f"{stem}.shield.drops.csv")
             result["consecutive_shield"].update(
                 shield=shield_settings(cfg), intervention_rate=shield.intervention_rate,
                 mpc_share=shield.stats["mpc_steps"] / max(result["consecutive_shield"]["steps"], 1),
@@ -101,14 +104,15 @@ def evaluate(cfg: DictConfig) -> dict:
     return result
 
 
-def consecutive_test(cfg: DictConfig, policy) -> dict:
-    """The consecutive-rotation test of ``policy`` on a fresh continuous plant, its seed the same for every policy."""
+def consecutive_test(cfg: DictConfig, policy, drops_csv: Path) -> dict:
+    """The consecutive-rotation test of ``policy`` on a fresh continuous plant, its seed the same for every policy;
+    each drop is a row of ``drops_csv`` (``examples/results/drop_report.py`` reads it as a run's drops.csv)."""
     e = cfg.evaluate
     env = make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + e.seed_offset + 1,
                    continuous=True, max_episode_steps=e.consecutive_max_steps)
     start = time.perf_counter()
     out = evaluate_consecutive(env, policy, rotations=e.consecutive_rotations, max_steps=e.consecutive_max_steps,
-                               stall_steps=e.consecutive_stall_steps)
+                               stall_steps=e.consecutive_stall_steps, drop_log=DropLog(drops_csv))
     out["wall_s"] = time.perf_counter() - start
     return out
 

@@ -16,6 +16,9 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC
+from torchrl_mpc.data.drop_log import DropLog
+
 __all__ = ["evaluate_rotation", "evaluate_continuous", "evaluate_consecutive", "evaluate_reorientation"]
 
 
@@ -61,37 +64,52 @@ def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int
 
 
 def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
-                        stall_steps: int | None = None) -> dict:
+                        stall_steps: int | None = None, drop_log: DropLog | None = None, first_step: int = 0) -> dict:
     """One long policy-only run (the env must be built with ``continuous=True``).
 
     Runs until ``rotations`` full rotations, a drop, ``max_steps``, or (with ``stall_steps``) that many
     steps without completing a rotation: the object is held but no longer turned, where an operator
-    would step in. Returns the rotations done, whether it dropped or stalled, the mean speed and the
-    duration of each rotation (s, for speed-over-time plots).
+    would step in. Returns the rotations done, whether it dropped or stalled, who was in charge at the drop
+    (``dropped_by``: ``"policy"``, or ``"mpc"`` where ``policy`` writes ``controller`` as the safety shield
+    does; ``None`` without a drop), the mean speed and the duration of each rotation (s, for speed-over-time
+    plots). With a :class:`~torchrl_mpc.data.DropLog` every step is passed to it, numbered from
+    ``first_step``, so that a drop leaves its row (who was in charge, the speed before it, the grasp).
     """
     if rotations < 1 or max_steps < 1 or (stall_steps is not None and stall_steps < 1):
         raise ValueError(f"need rotations, max_steps and stall_steps >= 1, got {rotations}, {max_steps}, {stall_steps}")
-    completed_at, steps, dropped, stalled, done = [], 0, False, False, 0
+    completed_at, steps, dropped, stalled, done, dropped_by = [], 0, False, False, 0, None
+    pending, logged = [], 0  # steps not yet passed to drop_log, and how many were
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         while steps < max_steps and len(completed_at) < rotations:
             td = env.step(policy(td))
             steps += 1
             nxt = td["next"]
+            if drop_log is not None:
+                pending.append(td)
+                if len(pending) == 50:  # in batches: one stack per 5 s of the plant's time, not one per step
+                    drop_log.add(torch.stack(pending), first_online_step=first_step + logged)
+                    logged, pending = logged + len(pending), []
             if int(nxt["rotations"]) > done:
                 done = int(nxt["rotations"])
                 completed_at.append(steps)
             if bool(nxt["done"].any()):
                 dropped = bool(nxt["dropped"])
+                if dropped:
+                    controller = td.get(CONTROLLER_KEY, None)
+                    dropped_by = "mpc" if controller is not None and int(controller) == MPC else "policy"
                 break
             if stall_steps is not None and steps - (completed_at[-1] if completed_at else 0) >= stall_steps:
                 stalled = True
                 break
             td = step_mdp(td)
+    if pending:
+        drop_log.add(torch.stack(pending), first_online_step=first_step + logged)
     durations = np.diff(np.concatenate([[0], completed_at])) / 10.0
     return dict(
         rotations=len(completed_at),
         dropped=dropped,
+        dropped_by=dropped_by,
         stalled=stalled,
         steps=steps,
         speed_deg_s=360.0 * len(completed_at) / (completed_at[-1] / 10.0) if completed_at else 0.0,
@@ -100,7 +118,8 @@ def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
     )
 
 
-def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int, stall_steps: int = 600) -> dict:
+def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int, stall_steps: int = 600,
+                         drop_log: DropLog | None = None) -> dict:
     """Rotate ``rotations`` times in a row, as on a rig: a drop costs a reset, is counted, and the count goes on.
 
     Chains :func:`evaluate_continuous` runs (the env must be built with ``continuous=True`` and a
@@ -125,12 +144,15 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
     if rotations < 1 or max_steps < 1:
         raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
     durations, drops, stalls, steps, per_run = [], 0, 0, 0, []
+    by_controller = {"policy": 0, "mpc": 0}
     while len(durations) < rotations and steps < max_steps:
         run = evaluate_continuous(env, policy, rotations=rotations - len(durations), max_steps=max_steps - steps,
-                                  stall_steps=stall_steps)
+                                  stall_steps=stall_steps, drop_log=drop_log, first_step=steps)
         per_run.append(run["rotations"])
         steps += run["steps"]
         drops += run["dropped"]
+        if run["dropped_by"] is not None:
+            by_controller[run["dropped_by"]] += 1
         stalls += run["stalled"]
         durations += run["rotation_durations_s"]
         if not (run["dropped"] or run["stalled"]) and run["rotations"] == 0:
@@ -147,6 +169,7 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
         rotation_durations_s=[float(d) for d in durations],
         rotation_completed_at_s=[float(t) for t in times],
         rotations_per_run=per_run,  # where in a run the drops come: before the first rotation, or after
+        drops_by_controller=by_controller,
         target_rotations=rotations,
     )
 
