@@ -279,12 +279,16 @@ target_notes:                 # what we think limits a missed target (shown only
     episode's end at the full rotation and its bonus: the same run with continuous episodes dropped more, not less
     (continuous_low_noise, the low-noise variants section), as continuous episodes did with the paper's exploration
     (the continuous section against the grid's full_seed0). Behind the MPC safety shield the same run dropped less
-    (shield_low_noise, the same section). Not yet run: the speed cap with low noise, and UTD 8 (here UTD 2).
+    (shield_low_noise, the same section). Nor is it the speed reward: with rotation beyond 60 deg/s unpaid, the same
+    run turned slower in its evaluations (still faster than the cap: the discounted bonus at the full rotation pays
+    for reaching it sooner) and dropped no less (speedcap_low_noise, the same section). Not yet run: UTD 8 (here UTD 2).
   drops:low_noise_variants/shield_low_noise: >-
-    Every one of these drops came with the MPC in charge (the run's drops.md), most of them after the schedule had
-    stopped running the MPC, so in chunks the shield handed over when the twin predicted a drop: the MPC could not
-    save a grasp the plant had already begun to lose, or lost it within its chunk. The policy itself did not drop the prism while it was in charge. One seed; the shield's own
-    limits are in its row below.
+    On every seed, every one of these drops came with the MPC in charge (each run's drops.md); the policy never
+    dropped the prism while it acted. Most of them came after the schedule had stopped running the MPC, so in chunks
+    the shield handed over when the twin predicted a drop, and most of those near the end of the rotation, early in
+    the episode, while the object turned fast: the MPC could not save a grasp the plant had already begun to lose, or
+    lost it within its chunk. What the shield hands over, and when, is what limits this row; the shield's own limits
+    in the long test are in its row below.
   speed_ratio: >-
     Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
   consecutive: >-
