@@ -198,27 +198,17 @@ extended:                     # the extended evaluation after 20 online minutes 
     - label: exploration=low_noise, trained behind the MPC safety shield, seed 1, 45 online minutes
       experiment: low_noise_variants
       run: shield_low_noise_seed1
-      file: consecutive_shield.json
+      file: consecutive_45min.json
       command: >-
         python examples/rotation/evaluate.py run_dir=runs/safety run_name=shield_low_noise_seed1 seed=1
-        evaluate.episodes=5 evaluate.consecutive_rotations=1000 shield.enabled=true evaluate.output=consecutive_shield.json
-    - label: exploration=low_noise, trained behind the MPC safety shield, seed 1, 45 online minutes, behind the shield
-      experiment: low_noise_variants
-      run: shield_low_noise_seed1
-      file: consecutive_shield.json
-      key: consecutive_shield
+        evaluate.episodes=5 evaluate.consecutive_rotations=1000 evaluate.output=consecutive_45min.json
     - label: exploration=low_noise, trained behind the MPC safety shield, seed 2, 45 online minutes
       experiment: low_noise_variants
       run: shield_low_noise_seed2
-      file: consecutive_shield.json
+      file: consecutive_45min.json
       command: >-
         python examples/rotation/evaluate.py run_dir=runs/safety run_name=shield_low_noise_seed2 seed=2
-        evaluate.episodes=5 evaluate.consecutive_rotations=1000 shield.enabled=true evaluate.output=consecutive_shield.json
-    - label: exploration=low_noise, trained behind the MPC safety shield, seed 2, 45 online minutes, behind the shield
-      experiment: low_noise_variants
-      run: shield_low_noise_seed2
-      file: consecutive_shield.json
-      key: consecutive_shield
+        evaluate.episodes=5 evaluate.consecutive_rotations=1000 evaluate.output=consecutive_45min.json
     - label: exploration=low_noise, speed reward capped at 60 deg/s, 45 online minutes
       experiment: low_noise_variants
       run: speedcap_low_noise_seed0
@@ -297,14 +287,19 @@ target_notes:                 # what we think limits a missed target (shown only
     episodes cut these drops most (with the paper's exploration and with low noise, 1 seed each), at a lower speed,
     while they raise the training drops (the low-noise variants section).
   consecutive_5: >-
-    The learners that drop least in the long test are the slow ones (continuous training episodes); the fast ones
-    drop most. The low-noise learner with continuous episodes comes closest: above the speed, not near the drops.
+    The learners that drop least in the long test are the ones trained on continuous episodes, and they are slower;
+    slowness itself does not buy it: the learner slowed by the capped speed reward dropped more than any other low-noise learner. The
+    low-noise learner with continuous episodes comes closest: above the speed, not near the drops. The learners
+    trained behind the MPC safety shield drop far more without it than the same seeds trained without it, on two of
+    the three seeds.
   shield: >-
     The shield predicts with the nominal twin: most of the remaining drops come a few steps after a late intervention
     (the twin did not see the drop coming from a state the plant had already lost) or in the MPC's chunk that follows
     one; a second look-ahead on a twin at the gap's edges did not help (docs/experiments/shield_calibration). It
     helps most behind a learner that is already steady (the continuous low-noise learner: fewest drops, and it
-    intervened least).
+    intervened least). The tests in the shield table ran before evaluate.py logged who was in charge at each drop
+    (its policy / MPC column and the tests' drops.csv files, from the next test on). Not yet tried: a fallback other
+    than the MPC's chunk (holding the grasp, or the safer of the two by the twin).
   cylinder: >-
     Both learners rotate the cylinder before adapting (the adaptation table's transfer column; the low-noise one at
     20/20 without a drop). The drops come while guidance-only adaptation learns on the new object, with no replay of
