@@ -7,7 +7,8 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from conftest import PALM, REST_POS, ScriptedHand, rolled, yawed
-from torchrl_mpc.collectors import evaluate_consecutive, evaluate_continuous, evaluate_reorientation, evaluate_rotation
+from torchrl_mpc.collectors import MPC, evaluate_consecutive, evaluate_continuous, evaluate_reorientation, evaluate_rotation
+from torchrl_mpc.data import DropLog
 from torchrl_mpc.envs import make_env
 
 HOLD = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])
@@ -79,9 +80,6 @@ def test_consecutive_rotations_go_on_after_a_drop_and_count_it():
 
 
 def test_consecutive_drops_are_logged_with_who_was_in_charge(tmp_path):
-    from torchrl_mpc.collectors import MPC
-    from torchrl_mpc.data import DropLog
-
     env = scripted_env(2 * math.pi / 10 + 1e-4, drop_at=25, continuous=True)
     log = DropLog(tmp_path / "drops.csv")
     metrics = evaluate_consecutive(env, HOLD, rotations=5, max_steps=1000, drop_log=log)
