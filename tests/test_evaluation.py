@@ -84,7 +84,7 @@ def test_consecutive_drops_are_logged_with_who_was_in_charge(tmp_path):
     log = DropLog(tmp_path / "drops.csv")
     metrics = evaluate_consecutive(env, HOLD, rotations=5, max_steps=1000, drop_log=log)
     rows = log.rows()
-    assert metrics["drops_by_controller"] == {"policy": 2, "mpc": 0} and len(rows) == metrics["drops"]
+    assert metrics["drops_by_controller"] == {"policy": 2, "mpc": 0, "hold": 0} and len(rows) == metrics["drops"]
     # numbered by the test's steps: each run drops at its 25th step, and the second run starts after the first's 25
     assert [int(r["online_step"]) for r in rows] == [24, 49] and {r["controller"] for r in rows} == {"policy"}
     assert [r["rotations"] for r in rows] == ["2", "2"]  # each run dropped after its 2 rotations
@@ -94,8 +94,16 @@ def test_consecutive_drops_are_logged_with_who_was_in_charge(tmp_path):
     env = scripted_env(2 * math.pi / 10 + 1e-4, drop_at=25, continuous=True)
     log = DropLog(tmp_path / "shielded.csv")
     metrics = evaluate_consecutive(env, shielded, rotations=5, max_steps=1000, drop_log=log)
-    assert metrics["drops_by_controller"] == {"policy": 0, "mpc": 2}
+    assert metrics["drops_by_controller"] == {"policy": 0, "mpc": 2, "hold": 0}
     assert [r["controller"] for r in log.rows()] == ["mpc", "mpc"] and log.rows()[0]["steps_since_mpc"] == "0"
+    # ... and where it says it held the last command instead (the shield's hold), they are the hold's.
+    held = TensorDictModule(lambda obs: (torch.zeros(*obs.shape[:-1], 16), torch.tensor(MPC), torch.tensor(True)),
+                            ["observation"], ["action", "controller", "shield_hold"])
+    env = scripted_env(2 * math.pi / 10 + 1e-4, drop_at=25, continuous=True)
+    log = DropLog(tmp_path / "held.csv")
+    metrics = evaluate_consecutive(env, held, rotations=5, max_steps=1000, drop_log=log)
+    assert metrics["drops_by_controller"] == {"policy": 0, "mpc": 0, "hold": 2}
+    assert [r["controller"] for r in log.rows()] == ["hold", "hold"]
 
 
 def test_a_stalled_run_is_reset_and_counted():

@@ -1,10 +1,13 @@
 """The MPC safety shield: intervenes when the twin predicts a drop, not otherwise; tags, counts, resets."""
+import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
 from torchrl_mpc.collectors import MPC, POLICY
 from torchrl_mpc.envs import DigitalTwin, make_env
+from torchrl_mpc.envs.measured_state import MEASURED_STATE_LAYOUT
+from torchrl_mpc.envs.scene import targets_to_action
 from torchrl_mpc.envs.task import obs_slices
 from torchrl_mpc.modules import SafetyShield, make_allegro_mpc
 
@@ -31,6 +34,11 @@ HOLD = _policy(lambda obs: torch.zeros(*obs.shape[:-1], 16))
 @pytest.fixture(scope="module")
 def mpc():
     return make_allegro_mpc("hex45", horizon=2, num_samples=4, num_elites=2, seed=0)
+
+
+def _action(targets):
+    """The env action that commands joint ``targets`` (clipped to the action box)."""
+    return torch.as_tensor(np.clip(targets_to_action(targets), -1.0, 1.0), dtype=torch.float32)
 
 
 def _env():
@@ -64,7 +72,7 @@ def test_shield_leaves_a_safe_policy_alone(mpc):
     rollout = _env().rollout(10, shield)
     assert rollout["controller"].tolist() == [POLICY] * 10
     assert not bool(rollout["shield_intervened"].any())
-    assert shield.stats == dict(checks=10, interventions=0, policy_steps=10, mpc_steps=0)
+    assert shield.stats == dict(checks=10, interventions=0, policy_steps=10, mpc_steps=0, hold_steps=0)
     # the policy's own action is what the plant got
     assert torch.equal(rollout["action"], torch.zeros(10, 16))
 
@@ -95,6 +103,7 @@ def test_shield_runs_on_a_batch_of_envs(mpc):
     (dict(lookahead=-2), ValueError, "lookahead must be a positive"),
     (dict(chunk_length=0), ValueError, "chunk_length must be a positive"),
     (dict(drop_radius=0.5), ValueError, "drop_radius must be in"),
+    (dict(fallback="freeze"), ValueError, r"fallback must be one of \('mpc', 'hold', 'safer'\)"),
     (dict(twins="hex45"), TypeError, "needs a DigitalTwin"),
     (dict(twins=[]), ValueError, "needs at least one twin"),
     (dict(twins=DigitalTwin("cylinder55")), ValueError, "holds 'cylinder55' but the MPC plans for 'hex45'"),
@@ -126,11 +135,11 @@ def test_a_drop_predicted_on_any_twin_counts(mpc, monkeypatch):
     shield = SafetyShield(HOLD, mpc, twins=[mpc.twin, edge], lookahead=2)
     asked = []
 
-    def only_the_edge_twin_drops(twin, *args):
-        asked.append(twin)
-        return twin is edge
+    def only_the_edge_twin_drops(k, *args, **kwargs):
+        asked.append(shield.twins[k])
+        return (0, -0.01) if shield.twins[k] is edge else (shield.lookahead, 0.05)
 
-    monkeypatch.setattr(shield, "_predicts_drop_on", only_the_edge_twin_drops)
+    monkeypatch.setattr(shield, "_lookahead", only_the_edge_twin_drops)
     td = shield(_env().reset())
     assert asked == [mpc.twin, edge] and int(td["controller"]) == MPC and bool(td["shield_intervened"])
 
@@ -150,3 +159,51 @@ def test_the_shield_builds_its_edge_twin_from_the_mpcs(mpc):
     edge = shield.twins[1]
     assert edge.object.name == "hex45" and edge.timestep == mpc.twin.timestep
     assert edge.params["object_mass"] == 0.2 and edge.params["gain_scale"] == 0.6
+
+
+def test_the_hold_fallback_holds_the_last_command_for_its_chunk(mpc):
+    shield = SafetyShield(SHAKE, mpc, lookahead=10, chunk_length=5, fallback="hold")
+    rollout = _env().rollout(8, shield, break_when_any_done=True)
+    assert bool(rollout["shield_intervened"][0]) and rollout["controller"][:5].tolist() == [MPC] * 5
+    held = rollout["shield_hold"]
+    assert held[:5].all() and int(held.sum()) == shield.stats["hold_steps"] <= shield.stats["mpc_steps"]
+    # the plant got the previous step's command again (the observation's prev_action), and the MPC never planned
+    assert torch.allclose(rollout["action"][held], rollout["observation"][held][:, _PREV], atol=1e-5)
+    assert (rollout["mpc_plan_ms"][held] == 0).all()
+
+
+@pytest.mark.parametrize("mpc_keeps, hold_keeps, holds", [
+    (True, False, False),   # the MPC's plan keeps the object: its action goes out
+    (True, True, False),
+    (False, True, True),    # its plan drops it and the hold does not: hold
+    (False, False, False),  # both drop: whichever keeps it longer (here the MPC's, by 3 steps against 1)
+])
+def test_the_safer_fallback_picks_what_the_twin_says_keeps_the_object(mpc, monkeypatch, mpc_keeps, hold_keeps, holds):
+    shield = SafetyShield(SHAKE, mpc, lookahead=10, chunk_length=1, fallback="safer")
+    td = _env().reset()
+    hold_action = None
+
+    def outlook(measured, actions):
+        nonlocal hold_action
+        if np.allclose(actions, _action(measured[MEASURED_STATE_LAYOUT["last_command"]]).numpy()):
+            hold_action = torch.as_tensor(actions, dtype=torch.float32)
+            return (10, 0.05) if hold_keeps else (1, -0.01)
+        assert actions.shape == (mpc.primitives.horizon, 16)  # the MPC's whole plan
+        return (10, 0.05) if mpc_keeps else (3, -0.01)
+
+    monkeypatch.setattr(shield, "_open_loop_outlook", outlook)
+    out = shield(td)
+    assert int(out["controller"]) == MPC and bool(out["shield_hold"]) == holds
+    if holds:
+        assert torch.allclose(out["action"], hold_action, atol=1e-6)
+    else:
+        assert out["mpc_plan_ms"] > 0
+        assert torch.allclose(out["action"], _action(mpc.planned_targets(0)[0]), atol=1e-5)
+
+
+def test_the_mpc_keeps_the_plan_it_sent(mpc):
+    td = mpc(_env().reset())
+    plan = mpc.planned_targets(0)
+    assert plan.shape == (mpc.primitives.horizon, 16)
+    assert torch.allclose(td["action"], _action(plan[0]), atol=1e-6)
+    assert mpc.planned_targets(99) is None

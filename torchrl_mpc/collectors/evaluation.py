@@ -16,8 +16,8 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC
-from torchrl_mpc.data.drop_log import DropLog
+from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, POLICY
+from torchrl_mpc.data.drop_log import DropLog, controller_label
 
 __all__ = ["evaluate_rotation", "evaluate_continuous", "evaluate_consecutive", "evaluate_reorientation"]
 
@@ -70,10 +70,11 @@ def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
     Runs until ``rotations`` full rotations, a drop, ``max_steps``, or (with ``stall_steps``) that many
     steps without completing a rotation: the object is held but no longer turned, where an operator
     would step in. Returns the rotations done, whether it dropped or stalled, who was in charge at the drop
-    (``dropped_by``: ``"policy"``, or ``"mpc"`` where ``policy`` writes ``controller`` as the safety shield
-    does; ``None`` without a drop), the mean speed and the duration of each rotation (s, for speed-over-time
-    plots). With a :class:`~torchrl_mpc.data.DropLog` every step is passed to it, numbered from
-    ``first_step``, so that a drop leaves its row (who was in charge, the speed before it, the grasp).
+    (``dropped_by``: ``"policy"``, or ``"mpc"`` / ``"hold"`` where ``policy`` writes ``controller`` and
+    ``shield_hold`` as the safety shield does; ``None`` without a drop), the mean speed and the duration
+    of each rotation (s, for speed-over-time plots). With a :class:`~torchrl_mpc.data.DropLog` every
+    step is passed to it, numbered from ``first_step``, so that a drop leaves its row (who was in charge,
+    the speed before it, the grasp).
     """
     if rotations < 1 or max_steps < 1 or (stall_steps is not None and stall_steps < 1):
         raise ValueError(f"need rotations, max_steps and stall_steps >= 1, got {rotations}, {max_steps}, {stall_steps}")
@@ -97,7 +98,8 @@ def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
                 dropped = bool(nxt["dropped"])
                 if dropped:
                     controller = td.get(CONTROLLER_KEY, None)
-                    dropped_by = "mpc" if controller is not None and int(controller) == MPC else "policy"
+                    dropped_by = controller_label(POLICY if controller is None else int(controller),
+                                                  bool(td.get("shield_hold", False)))
                 break
             if stall_steps is not None and steps - (completed_at[-1] if completed_at else 0) >= stall_steps:
                 stalled = True
@@ -144,7 +146,7 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
     if rotations < 1 or max_steps < 1:
         raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
     durations, drops, stalls, steps, per_run = [], 0, 0, 0, []
-    by_controller = {"policy": 0, "mpc": 0}
+    by_controller = {"policy": 0, "mpc": 0, "hold": 0}
     while len(durations) < rotations and steps < max_steps:
         run = evaluate_continuous(env, policy, rotations=rotations - len(durations), max_steps=max_steps - steps,
                                   stall_steps=stall_steps, drop_log=drop_log, first_step=steps)

@@ -2,7 +2,7 @@
 
 Every online runner passes its collected batches to :class:`DropLog`, which appends a row to
 ``drops.csv`` for each dropped step: when (online step, episode step), who was in charge (policy or
-MPC, and how many steps since the MPC last acted on that plant), how fast the object was turning over
+MPC, or the safety shield's hold; how many steps since the MPC last acted on that plant), how fast the object was turning over
 the last second before the dropping step, the grasp (object offset from the palm centre, hand geoms touching it on the step
 before the drop) and the episode's reality-gap draw (the plant's hidden parameters; simulation ground
 truth, read by no controller). ``examples/rotation/drop_report.py`` summarises the rows.
@@ -21,13 +21,19 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["DropLog", "DROP_FIELDS"]
+__all__ = ["DropLog", "DROP_FIELDS", "controller_label"]
 
 _GAP = ("size_scale", "object_mass", "object_friction", "fingertip_friction", "hand_friction", "gain_scale",
         "damping_scale", "latency_steps", "init_y_offset", "object_pos_noise", "object_rot_noise", "joint_pos_noise")
 DROP_FIELDS = ("online_step", "plant", "episode_id", "episode_step", "controller", "steps_since_mpc",
                "speed_deg_s_1s", "psi_deg", "rotations", "object_dx", "object_dy", "object_dz",
                "tip_contacts", "hand_contacts", *(f"gap_{k}" for k in _GAP))
+
+
+def controller_label(controller: int, held: bool = False) -> str:
+    """Who was in charge of a step: ``"policy"`` (``controller`` 0), ``"mpc"`` (1), or ``"hold"`` where the
+    safety shield held the last command on the MPC's behalf (``shield_hold``)."""
+    return "policy" if controller != 1 else "hold" if held else "mpc"
 
 
 class DropLog:
@@ -98,6 +104,7 @@ class DropLog:
         get = lambda key, default=None: flat.get(key) if key in keys else default  # noqa: E731
         dropped = flat.get(("next", "dropped")).reshape(-1)
         controller = get("controller", torch.zeros(len(flat), dtype=torch.int64)).reshape(-1).tolist()
+        held = get("shield_hold", torch.zeros(len(flat), dtype=torch.bool)).reshape(-1).tolist()
         is_init = get("is_init", torch.zeros(len(flat), 1, dtype=torch.bool)).reshape(len(flat), -1).any(-1).tolist()
         psi = get(("next", "psi"), torch.zeros(len(flat))).reshape(-1).tolist()
         plant_ids = get("plant_id", torch.zeros(len(flat), dtype=torch.int64)).reshape(-1).tolist()
@@ -117,7 +124,7 @@ class DropLog:
             row = dict(online_step=first_online_step + t, plant=plant,
                        episode_id=int(get("episode_id")[t]) if "episode_id" in keys else "",
                        episode_step=_item(get(("next", "episode_step")), t),
-                       controller="mpc" if controller[t] == 1 else "policy",
+                       controller=controller_label(controller[t], held[t]),
                        steps_since_mpc="" if self._since_mpc[plant] >= 10**9 else self._since_mpc[plant],
                        speed_deg_s_1s=round(math.degrees(hist[-1] - hist[0]) / seconds, 1) if seconds else "",
                        psi_deg=round(math.degrees(hist[-1]), 1),

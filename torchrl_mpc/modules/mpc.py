@@ -52,6 +52,7 @@ class _PlanState:
     mean: np.ndarray
     std: np.ndarray | None
     phase: float
+    targets: np.ndarray | None = None  # (horizon, 16) joint targets of the last plan chosen (None: none, or held)
 
 
 class MPCPolicy(TensorDictModuleBase):
@@ -155,6 +156,12 @@ class MPCPolicy(TensorDictModuleBase):
         """Forget every env's plan (the next call starts from the default gait)."""
         self._states = {}
 
+    def planned_targets(self, env_id: int = 0) -> np.ndarray | None:
+        """The joint targets (``(horizon, 16)``, rad) of the plan chosen at ``env_id``'s last step, whose first
+        row it sent; ``None`` before any plan, or where every rollout diverged and it held the last command."""
+        state = self._states.get(env_id)
+        return None if state is None or state.targets is None else state.targets.copy()
+
     # The CEM's sampling generator is part of a checkpoint (``state_dict``), so a resumed run draws the
     # candidates an uninterrupted one would. Per-env plans are not: every chunk starts from ``is_init``.
     def get_extra_state(self) -> dict:
@@ -199,9 +206,10 @@ class MPCPolicy(TensorDictModuleBase):
         if safe:
             # Every rollout diverged: hold the current targets and restart the search next time.
             targets = measured[MEASURED_STATE_LAYOUT["last_command"]]
-            state.std = None
+            state.std, state.targets = None, None
         else:
-            targets = self.primitives.targets(best[None], state.phase)[0, 0]
+            state.targets = self.primitives.targets(best[None], state.phase)[0]
+            targets = state.targets[0]
             state.phase = self.primitives.advance_phase(state.phase, best)
             state.mean, state.std = self.primitives.shift(best), std
         action = np.clip(targets_to_action(targets), -1.0, 1.0)

@@ -8,9 +8,16 @@ the hand anywhere on that look-ahead (the MPC's drop predictor, :func:`predicted
 radius, 0.10 m, unless ``drop_radius`` is set tighter), the shield does not send the policy's action: the MPC
 takes over for ``chunk_length`` steps, from its prior (``is_init``), then hands back.
 
+What takes over is the ``fallback``: ``"mpc"`` (the MPC's chunk, as above), ``"hold"`` (the last joint
+command is held for the chunk: the fingers stop, keeping their grip), or ``"safer"`` (each step of the chunk
+the MPC plans, and its plan and the hold are both played forward on the twin; the MPC's action is sent unless
+its plan is predicted to drop and the hold is not, else whichever keeps the object longest and nearest).
+
 Every step carries ``controller`` (0 policy, 1 MPC: the same tag as MPC guidance, so in training the
 shield's MPC chunks go to the replay like any MPC chunk), ``shield_intervened`` (a drop was predicted:
-this step started an MPC chunk) and ``shield_ms`` (the wall time of the step's decision: the
+this step started an MPC chunk), ``shield_hold`` (the step held the last command: the ``hold`` and
+``safer`` fallbacks; still tagged ``controller`` = MPC, the scaffolding's step and not the policy's)
+and ``shield_ms`` (the wall time of the step's decision: the
 policy, the look-ahead and, when it acts, the MPC's plan). :attr:`SafetyShield.stats` counts checks,
 interventions and steps per controller; :meth:`SafetyShield.decision_ms` gives the timings.
 
@@ -34,16 +41,17 @@ from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC, POLICY
 from torchrl_mpc.envs.hardware import CONTROL_DT
 from torchrl_mpc.envs.measured_state import MEASURED_STATE_DIM, MEASURED_STATE_KEY, MEASURED_STATE_LAYOUT
 from torchrl_mpc.envs.rotations import twist_angle
-from torchrl_mpc.envs.scene import action_to_targets
+from torchrl_mpc.envs.scene import action_to_targets, targets_to_action
 from torchrl_mpc.envs.task import DROP_RADIUS, ROTATION_OBS_DIM, obs_slices
 from torchrl_mpc.envs.twin import DigitalTwin
 from torchrl_mpc.modules.costs import predicted_drop
 from torchrl_mpc.modules.mpc import MPCPolicy
 
-__all__ = ["SafetyShield"]
+__all__ = ["SafetyShield", "FALLBACKS"]
 
 _OBS = obs_slices()
-_SHIELD_KEYS = ("shield_intervened", "shield_ms")
+_SHIELD_KEYS = ("shield_intervened", "shield_hold", "shield_ms")
+FALLBACKS = ("mpc", "hold", "safer")
 
 
 class SafetyShield(TensorDictModuleBase):
@@ -61,7 +69,9 @@ class SafetyShield(TensorDictModuleBase):
             object and timestep, e.g. ``dict(object_friction=0.3, object_mass=0.2, gain_scale=0.6)``, the gap's
             worst edges); ``None``: none.
         lookahead: control steps played forward per check (>= 1; 5 = 0.5 s).
-        chunk_length: steps the MPC keeps control once it takes over (>= 1).
+        chunk_length: steps the fallback keeps control once it takes over (>= 1).
+        fallback: what takes over: ``"mpc"`` (the MPC's chunk), ``"hold"`` (the last joint command held) or
+            ``"safer"`` (per step, the MPC's action or the hold, whichever the twin predicts keeps the object).
         drop_radius: the look-ahead counts a drop when the object gets further than this from the palm
             centre, or below the palm (default: the task's rule, 0.10 m).
         observation_key, action_key, is_init_key, measured_state_key: tensordict keys.
@@ -88,6 +98,7 @@ class SafetyShield(TensorDictModuleBase):
         edge_twin: Mapping[str, float] | None = None,
         lookahead: int = 5,
         chunk_length: int = 10,
+        fallback: str = "mpc",
         drop_radius: float | None = None,
         observation_key="observation",
         action_key="action",
@@ -115,10 +126,12 @@ class SafetyShield(TensorDictModuleBase):
             raise ValueError(f"lookahead must be a positive number of control steps, got {lookahead!r}")
         if isinstance(chunk_length, bool) or not isinstance(chunk_length, int) or chunk_length < 1:
             raise ValueError(f"chunk_length must be a positive number of control steps, got {chunk_length!r}")
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
         if drop_radius is not None and not 0.0 < drop_radius <= DROP_RADIUS:
             raise ValueError(f"drop_radius must be in (0, {DROP_RADIUS}] m (the task's drop rule), got {drop_radius!r}")
         self.policy, self.mpc, self.twins = policy, mpc, twins
-        self.lookahead, self.chunk_length = lookahead, chunk_length
+        self.lookahead, self.chunk_length, self.fallback = lookahead, chunk_length, fallback
         self.drop_radius = DROP_RADIUS if drop_radius is None else float(drop_radius)
         self.observation_key, self.action_key, self.is_init_key = observation_key, action_key, is_init_key
         self.measured_state_key = measured_state_key
@@ -130,7 +143,7 @@ class SafetyShield(TensorDictModuleBase):
         self._substeps = [int(round(CONTROL_DT / twin.model.opt.timestep)) for twin in twins]
         self._palm = self._datas[0].site_xpos[twins[0].index.palm_site].copy()
         self._remaining: dict[int, int] = {}  # per env row: MPC steps left in the current intervention
-        self.stats = dict(checks=0, interventions=0, policy_steps=0, mpc_steps=0)
+        self.stats = dict(checks=0, interventions=0, policy_steps=0, mpc_steps=0, hold_steps=0)
         self._decision_ms: list[float] = []
 
     @property
@@ -138,6 +151,7 @@ class SafetyShield(TensorDictModuleBase):
         spec = self.mpc.spec.clone()
         spec[CONTROLLER_KEY] = Bounded(POLICY, MPC, shape=(), dtype=torch.int64)
         spec["shield_intervened"] = Binary(shape=(), dtype=torch.bool)
+        spec["shield_hold"] = Binary(shape=(), dtype=torch.bool)
         spec["shield_ms"] = Unbounded((), dtype=torch.float32)
         return spec
 
@@ -178,27 +192,60 @@ class SafetyShield(TensorDictModuleBase):
 
     def _predicts_drop(self, obs: np.ndarray, measured: np.ndarray, action: np.ndarray, device) -> bool:
         """Play the policy forward on every twin from ``measured``, starting with ``action``."""
-        return any(self._predicts_drop_on(twin, data, n_substeps, obs, measured, action, device)
-                   for twin, data, n_substeps in zip(self.twins, self._datas, self._substeps))
+        return any(self._lookahead(k, measured, action, obs=obs, device=device)[0] < self.lookahead
+                   for k in range(len(self.twins)))
 
-    def _predicts_drop_on(self, twin: DigitalTwin, data: mujoco.MjData, n_substeps: int, obs: np.ndarray,
-                          measured: np.ndarray, action: np.ndarray, device) -> bool:
+    def _open_loop_outlook(self, measured: np.ndarray, actions: np.ndarray) -> tuple[int, float]:
+        """The worst over the twins of :meth:`_lookahead` for an open-loop action sequence (the last held)."""
+        return min(self._lookahead(k, measured, actions) for k in range(len(self.twins)))
+
+    def _lookahead(self, k: int, measured: np.ndarray, actions: np.ndarray, *, obs: np.ndarray | None = None,
+                   device=None) -> tuple[int, float]:
+        """Play ``self.lookahead`` control steps on twin ``k`` from ``measured``; returns (steps before the
+        predicted drop, ``lookahead`` when none; the least margin to the drop rule, m).
+
+        With ``obs`` the policy acts in closed loop after ``actions`` (one action), on the observations the
+        twin's states would give; else ``actions`` (``(16,)`` or ``(T, 16)``) are played open loop, the last held.
+        """
+        twin, data, n_substeps = self.twins[k], self._datas[k], self._substeps[k]
         model, a = twin.model, twin.index.object_qpos
+        actions = np.atleast_2d(actions)
+        action = actions[0]
         twin.set_state(data, measured)
         quat = measured[MEASURED_STATE_LAYOUT["object_quat"]]
+        margin = math.inf
         for step in range(self.lookahead):
             data.ctrl[:] = action_to_targets(action)
             mujoco.mj_step(model, data, n_substeps)
             pos = data.qpos[a : a + 3]
-            if not np.all(np.isfinite(data.qpos)) or predicted_drop(pos[None, None], self._palm, self.drop_radius)[0]:
-                return True
+            if not np.all(np.isfinite(data.qpos)):
+                return step, -math.inf
+            margin = min(margin, self.drop_radius - float(np.linalg.norm(pos - self._palm)), float(pos[2] - self._palm[2]))
+            if predicted_drop(pos[None, None], self._palm, self.drop_radius)[0]:
+                return step, margin
             if step + 1 < self.lookahead:
+                if obs is None:
+                    action = actions[min(step + 1, len(actions) - 1)]
+                    continue
                 obs = self._twin_observation(twin, data, obs, quat, action)
                 quat = data.qpos[a + 3 : a + 7].copy()
                 td = TensorDict({self.observation_key: torch.as_tensor(obs, dtype=torch.float32, device=device)[None]},
                                 [1], device=device)
                 action = self.policy(td).get(self.action_key)[0].detach().cpu().double().numpy()
-        return False
+        return self.lookahead, margin
+
+    def _hold_is_safer(self, row: int, measured: np.ndarray) -> bool:
+        """The ``safer`` fallback's choice for ``row``: whether holding the last command keeps the object on
+        the twin where the MPC's plan (planned for this step, then its last target held) would not, or keeps it
+        longer or further from the drop rule when both are predicted to drop."""
+        targets = self.mpc.planned_targets(row)
+        if targets is None:  # the MPC itself held the last command (every rollout diverged)
+            return False
+        mpc_outlook = self._open_loop_outlook(measured, np.clip(targets_to_action(targets), -1.0, 1.0))
+        if mpc_outlook[0] == self.lookahead:
+            return False
+        last_command = measured[MEASURED_STATE_LAYOUT["last_command"]]
+        return self._open_loop_outlook(measured, np.clip(targets_to_action(last_command), -1.0, 1.0)) > mpc_outlook
 
     # -- acting -------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -249,25 +296,38 @@ class SafetyShield(TensorDictModuleBase):
                 out.set(key, torch.zeros((n, *leaf.shape), dtype=leaf.dtype, device=obs_all.device))
         out.set(self.action_key, out.get(self.action_key).clone())
         mpc_rows = (controller == MPC).nonzero().squeeze(-1)
+        hold = torch.zeros(n, dtype=torch.bool)
         mpc_ms = torch.zeros(n)
         if mpc_rows.numel():
             t0 = time.perf_counter()
-            sub = flat[mpc_rows].clone(False)
-            sub.set(self.mpc.env_id_key, mpc_rows)
-            sub.set(self.is_init_key, intervened[mpc_rows].reshape(-1, 1))  # a new chunk starts from the prior
-            sub = self.mpc(sub)
+            if self.fallback == "hold":
+                hold[mpc_rows] = True
+            else:
+                sub = flat[mpc_rows].clone(False)
+                sub.set(self.mpc.env_id_key, mpc_rows)
+                sub.set(self.is_init_key, intervened[mpc_rows].reshape(-1, 1))  # a new chunk starts from the prior
+                sub = self.mpc(sub)
+                for key in self.mpc.out_keys:
+                    out.get(key)[mpc_rows] = sub.get(key).to(out.get(key).dtype)
+                if self.fallback == "safer":
+                    for i in mpc_rows.tolist():
+                        hold[i] = self._hold_is_safer(i, measured_np[i])
+            if hold.any():
+                last_command = measured_np[hold.numpy()][:, MEASURED_STATE_LAYOUT["last_command"]]
+                held = torch.as_tensor(np.clip(targets_to_action(last_command), -1.0, 1.0))
+                out.get(self.action_key)[hold] = held.to(out.get(self.action_key))
             mpc_ms[mpc_rows] = 1e3 * (time.perf_counter() - t0) / mpc_rows.numel()
-            for key in self.mpc.out_keys:
-                out.get(key)[mpc_rows] = sub.get(key).to(out.get(key).dtype)
             for i in mpc_rows.tolist():
                 self._remaining[i] -= 1
         decision = torch.where(controller == MPC, check_ms + mpc_ms, check_ms) + policy_ms
         self._decision_ms.extend(decision.tolist())
         self.stats["mpc_steps"] += int((controller == MPC).sum())
         self.stats["policy_steps"] += int((controller == POLICY).sum())
+        self.stats["hold_steps"] += int(hold.sum())
         device = obs_all.device
         out.set(CONTROLLER_KEY, controller.to(device))
         out.set("shield_intervened", intervened.to(device))
+        out.set("shield_hold", hold.to(device))
         out.set("shield_ms", decision.to(device=device, dtype=torch.float32))
         tensordict.update(out.reshape(batch_shape))
         return tensordict

@@ -1,9 +1,11 @@
 # The MPC safety shield (torchrl_mpc.modules.SafetyShield): each step the policy is played forward on the twin;
-# when the object would leave the hand, the MPC takes over for a chunk.
+# when the object would leave the hand, the fallback (by default the MPC) takes over for a chunk.
 enabled: false                # train_online.py: collect behind the shield (its MPC steps are stored as the MPC's);
                               # evaluate.py: run the consecutive-rotation test a second time behind it
 lookahead: 10                 # control steps the policy is played forward on the twin each step (1 s)
-chunk_length: 10              # steps the MPC keeps control once a drop is predicted (1 s)
+chunk_length: 10              # steps the fallback keeps control once a drop is predicted (1 s)
+fallback: mpc                 # what takes over: mpc (the MPC's chunk), hold (the last joint command held), or
+                              # safer (per step, the MPC's action or the hold, whichever the twin predicts keeps it)
 drop_radius: null             # m from the palm centre that counts as a drop in the look-ahead (null: the task's 0.10)
 edge_twin: null               # null: the look-ahead runs on the MPC's nominal twin only; a dict of twin parameters
                               # (e.g. {object_friction: 0.3, object_mass: 0.2, gain_scale: 0.6}, the gap's worst
