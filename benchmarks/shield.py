@@ -6,8 +6,9 @@ consecutive-rotation test on the hardware-like plant, and reports the per-step d
 the look-ahead and, on the MPC's steps, its plan) at p50 / p95 / max, split by who acted. Run it on an idle
 machine: on 2 shared cores every other process adds to these times.
 
-    python benchmarks/shield.py --checkpoint runs/paper/online/async_full_seed0/checkpoint
-Writes benchmarks/results/shield.json; the last line is ``decision_ms_p50: A decision_ms_p95: B tick_ms: 100``.
+    python benchmarks/shield.py --checkpoint runs/paper/online/async_full_seed0/checkpoint [--fallback safer]
+Writes benchmarks/results/shield.json (with ``--fallback hold|safer``: shield_<fallback>.json); the last line
+is ``decision_ms_p50: A decision_ms_p95: B tick_ms: 100``.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl_mpc.data import load_learner_state
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.modules import SafetyShield, make_actor
+from torchrl_mpc.modules.safety_shield import FALLBACKS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,14 +37,22 @@ def main() -> None:
     parser.add_argument("--checkpoint", type=Path, default=ROOT / "runs/paper/online/async_full_seed0/checkpoint")
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--seed", type=int, default=20001)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "shield.json")
+    parser.add_argument("--fallback", choices=FALLBACKS, default=None,
+                        help="what takes over at a predicted drop (default: the evaluation config's)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default: benchmarks/results/shield.json, or shield_<fallback>.json with --fallback")
     args = parser.parse_args()
+    if args.out is None:
+        name = "shield.json" if args.fallback in (None, "mpc") else f"shield_{args.fallback}.json"
+        args.out = ROOT / "benchmarks" / "results" / name
     with initialize_config_dir(config_dir=str(ROOT / "examples" / "rotation" / "config"), version_base="1.3"):
         cfg = compose("evaluate")  # the evaluation's shield, MPC and network settings
     actor = make_actor(60, 16, num_cells=tuple(cfg.network.num_cells))
     load_learner_state(args.checkpoint, actor=actor)
     mpc = instantiate(cfg.mpc, twin=cfg.env.obj, task=cfg.env.task, seed=cfg.seed)
     settings = {k: v for k, v in OmegaConf.to_container(cfg.shield).items() if k != "enabled"}
+    if args.fallback is not None:
+        settings["fallback"] = args.fallback
     shield = SafetyShield(actor, mpc, **settings)
     env = make_env("rotation", gap="hardware-like", seed=args.seed, continuous=True, max_episode_steps=args.steps)
     by_controller = {0: [], 1: []}
@@ -59,6 +69,7 @@ def main() -> None:
     result = dict(steps=args.steps, checkpoint=str(shown), shield=settings,
                   decision_ms=pct(every), policy_steps_ms=pct(by_controller[0]), mpc_steps_ms=pct(by_controller[1]),
                   mpc_share=round(len(by_controller[1]) / len(every), 4), interventions=shield.stats["interventions"],
+                  hold_steps=shield.stats["hold_steps"],
                   over_tick=int(sum(t > 100.0 for t in every)), tick_ms=100.0, torch_threads=torch.get_num_threads(),
                   cpu_count=os.cpu_count())
     args.out.parent.mkdir(parents=True, exist_ok=True)
