@@ -106,6 +106,18 @@ def test_consecutive_drops_are_logged_with_who_was_in_charge(tmp_path):
     assert [r["controller"] for r in log.rows()] == ["hold", "hold"]
 
 
+def test_evaluation_drops_are_logged_at_the_online_step_of_the_evaluation(tmp_path):
+    log = DropLog(tmp_path / "eval_drops.csv")
+    metrics = evaluate_rotation(scripted_env(0.01, drop_at=5), HOLD, episodes=2, drop_log=log, online_step=600)
+    rows = log.rows()
+    assert metrics["eval_drops"] == 2 == len(rows)
+    # every row at the evaluation's online step; where in the episode it fell is its episode_step
+    assert [r["online_step"] for r in rows] == ["600", "600"] and [r["episode_step"] for r in rows] == ["5", "5"]
+    # an evaluation without a drop logs nothing
+    evaluate_rotation(scripted_env(2 * math.pi / 20 + 1e-4), HOLD, episodes=1, drop_log=log, online_step=1200)
+    assert len(log.rows()) == 2
+
+
 def test_a_stalled_run_is_reset_and_counted():
     # Rotations at steps 10 and 20, then the object is held still: after 15 steps without a rotation
     # the run stops as a stall and a fresh one starts.

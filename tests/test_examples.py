@@ -87,6 +87,8 @@ def test_training_resumes_from_its_checkpoint(tiny_run):
     assert summary["online_steps"] == 60 and summary["updates"] == 60 and summary["actor_updates"] == 60
     steps = [int(line.split(",")[0]) for line in (online / "evaluations.csv").read_text().splitlines()[1:]]
     assert steps == [0, 20, 40, 60]  # one continuous curve across the stop
+    header = (online / "eval_drops.csv").read_text().splitlines()[0]
+    assert header.startswith("online_step,plant,episode_id,episode_step,controller")  # the evaluations' drop rows
 
 
 def test_incompatible_checkpoint_is_refused(tiny_run):

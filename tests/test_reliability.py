@@ -105,6 +105,9 @@ def assert_same_run(run_dir, name, reference="reference"):
     curve = lambda n: [(r["online_steps"], r["success_rate"], r["updates"], r["eval_return"])  # noqa: E731
                        for r in csv.DictReader((Path(run_dir) / "online" / n / "evaluations.csv").open())]
     assert curve(name) == curve(reference)  # one row per evaluation: none lost, none duplicated
+    drop_rows = lambda n, log: (Path(run_dir) / "online" / n / log).read_text().splitlines()  # noqa: E731
+    for log in ("drops.csv", "eval_drops.csv"):  # the same drop rows, training's and the evaluations'
+        assert drop_rows(name, log) == drop_rows(reference, log), log
     assert not list((Path(run_dir) / "online" / name / "checkpoint").glob(".tmp-*"))
 
 

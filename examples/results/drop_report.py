@@ -80,7 +80,9 @@ def report(run_dirs: list[Path]) -> str:
         lines.append(
             f"Per 1000 steps: policy {1000 * by_controller['policy'] / max(policy_steps, 1):.2f} "
             f"({by_controller['policy']} in {policy_steps} steps), MPC {1000 * by_controller['mpc'] / max(mpc_steps, 1):.2f} "
-            f"({by_controller['mpc']} in {mpc_steps} steps).")
+            f"({by_controller['mpc']} in {mpc_steps} steps)"
+            # the safety shield's held commands count among the MPC's steps (they are the scaffolding's)
+            + (f", the shield's hold {by_controller['hold']} (among the MPC's steps)." if by_controller["hold"] else "."))
     lines.append("")
     lines += _table("Who was in charge", by_controller, total)
     lines += _table("Rotation speed over the second before the drop (deg/s)",

@@ -33,7 +33,8 @@ HERE = Path(__file__).parent
 ROOT = HERE.parents[1]
 
 RUN_FILES = ("evaluations.csv", "summary.json", "final.json", "extended.json", "consecutive*.json", "transfer.json",
-             "realtime.json", "plants.csv", "drops.csv", "*.drops.csv")  # *.drops.csv: the consecutive tests' drops
+             "realtime.json", "plants.csv", "drops.csv", "eval_drops.csv",
+             "*.drops.csv")  # *.drops.csv: the consecutive tests' drops; eval_drops.csv: the periodic evaluations'
 PPO_FILES = ("training.csv", "final.json")
 # What a results.yaml section may hold: a misspelt or misplaced key (a target note indented under hypotheses:)
 # would otherwise be dropped without a word.

@@ -20,7 +20,7 @@ the next action for Soft-SARSA rows, drops and deadline misses per controller an
 learner must own the replay to commit it, with the learner, as one checkpoint generation.
 
 Same config as the lockstep runner (``config/train.yaml``), same checkpoints (``checkpoint/``, a
-``CheckpointStore``), same curves (``evaluations.csv``) and drop rows (``drops.csv``); plus ``plants.csv``
+``CheckpointStore``), same curves (``evaluations.csv``) and drop rows (``drops.csv``, ``eval_drops.csv``); plus ``plants.csv``
 (per-plant steps, drops,
 controller shares and misses at every evaluation) and ``realtime.json`` (achieved UTD, weight
 staleness, MPC plan times, CPU share per process). Evaluations run policy-only episodes on a separate
@@ -241,6 +241,9 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
     table = MetricsTable(out / "evaluations.csv", resume=resuming, keep_rows=counters["eval_rows"])
     plant_table = MetricsTable(out / "plants.csv", resume=resuming)
     drop_log = DropLog(out / "drops.csv", resume=resuming, keep_until=counters["online_steps"])
+    # The periodic evaluations' drops, each at the online step its evaluation ran at; a resume reruns the
+    # evaluations from next_eval on, so their rows go.
+    eval_drop_log = DropLog(out / "eval_drops.csv", resume=resuming, keep_until=counters["next_eval"] - 1)
     eval_env = make_train_env(cfg, seed_offset=10_000)
 
     # -- actors: one TorchRL worker process per plant ---------------------------------------------
@@ -291,7 +294,8 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
         eval_env.set_seed(cfg.seed + 10_000 + step)
         if plant_actor is not actor:
             plant_actor.load_state_dict(actor.state_dict())
-        metrics = evaluate_task(cfg, eval_env, plant_actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)
+        metrics = evaluate_task(cfg, eval_env, plant_actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps,
+                                drop_log=eval_drop_log, online_step=counters["online_steps"])
         metrics.pop("speeds_deg_s", None)
         with lock:
             row = dict(online_steps=step, online_minutes=step / 600.0, wall_s=time.perf_counter() - start,

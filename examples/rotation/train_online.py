@@ -8,7 +8,8 @@ actor and critics), G (MPC chunks during collection, decaying to none after K st
 Every ``eval.every_steps`` online steps, ``eval.episodes`` policy-only episodes run on a separate
 plant instance (they count neither as training steps nor as training drops). Metrics go to a TorchRL
 logger and to ``evaluations.csv`` against online_minutes (env steps / 10 Hz) and wall time; every
-training drop is a row of ``drops.csv`` (``torchrl_mpc.data.DropLog``; ``examples/results/drop_report.py`` summarises).
+training drop is a row of ``drops.csv`` (``torchrl_mpc.data.DropLog``; ``examples/results/drop_report.py`` summarises),
+and every evaluation drop a row of ``eval_drops.csv`` at the online step its evaluation ran at.
 
 Every ``checkpoint_every_steps`` the run commits one checkpoint generation to ``checkpoint/``
 (learner, optimisers, schedule, MPC sampler, counters, RNG states and the online replay's filled rows,
@@ -419,6 +420,9 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
                     components=components, counters=counters, replay=replay)
     table = MetricsTable(out / "evaluations.csv", resume=resuming, keep_rows=counters["eval_rows"])
     drop_log = DropLog(out / "drops.csv", resume=resuming, keep_until=counters["online_steps"])
+    # The periodic evaluations' drops, each at the online step its evaluation ran at; a resume reruns the
+    # evaluations from next_eval on, so their rows go.
+    eval_drop_log = DropLog(out / "eval_drops.csv", resume=resuming, keep_until=counters["next_eval"] - 1)
 
     def checkpoint() -> None:
         files, replay_meta = buffer_payload(replay.online_buffer, REPLAY_PREFIX)
@@ -434,7 +438,8 @@ def _train(cfg: DictConfig, run_dir: Path, out: Path) -> dict:
 
     def evaluate() -> None:
         eval_env.set_seed(cfg.seed + 10_000 + counters["online_steps"])  # the same episodes after a resume
-        metrics = evaluate_task(cfg, eval_env, plant_actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps)
+        metrics = evaluate_task(cfg, eval_env, plant_actor, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps,
+                                drop_log=eval_drop_log, online_step=counters["online_steps"])
         metrics.pop("speeds_deg_s", None)  # per-episode list: the table keeps scalars
         row = dict(online_steps=counters["online_steps"], online_minutes=counters["online_steps"] / 600.0,
                    wall_s=counters["wall_s"], updates=counters["updates"], drops=counters["drops"],

@@ -103,12 +103,15 @@ def make_learner(cfg, action_dim: int = 16):
     return actor, loss
 
 
-def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_successes: int | None = None) -> dict:
-    """The task's evaluation protocol: full rotations (rotation) or goal reaching (reorientation)."""
+def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_successes: int | None = None,
+                  drop_log=None, online_step: int = 0) -> dict:
+    """The task's evaluation protocol: full rotations (rotation) or goal reaching (reorientation); each drop
+    a row of ``drop_log`` (a ``DropLog``), if given, at ``online_step``."""
     from torchrl_mpc.collectors import evaluate_reorientation, evaluate_rotation
 
     evaluate = evaluate_rotation if cfg.env.task == "rotation" else evaluate_reorientation
-    return evaluate(env, policy, episodes=episodes, max_steps=max_steps, until_successes=until_successes)
+    return evaluate(env, policy, episodes=episodes, max_steps=max_steps, until_successes=until_successes,
+                    drop_log=drop_log, online_step=online_step)
 
 
 def linear_warmup(optimizer, steps: int):

@@ -22,10 +22,11 @@ from torchrl_mpc.data.drop_log import DropLog, controller_label
 __all__ = ["evaluate_rotation", "evaluate_continuous", "evaluate_consecutive", "evaluate_reorientation"]
 
 
-def _run_episodes(env: EnvBase, policy, episodes: int, max_steps: int, until_successes: int | None):
+def _run_episodes(env: EnvBase, policy, episodes: int, max_steps: int, until_successes: int | None,
+                  drop_log: DropLog | None = None, online_step: int = 0):
     """Deterministic policy-only episodes (until ``until_successes`` succeed, if given); returns the
     rollouts and the metrics every task shares: success_rate, eval_drops, eval_return, eval_steps,
-    trials, successes."""
+    trials, successes. Each episode's drop goes to ``drop_log``, if given, as a row at ``online_step``."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if until_successes is not None and not 1 <= until_successes <= episodes:
@@ -36,6 +37,8 @@ def _run_episodes(env: EnvBase, policy, episodes: int, max_steps: int, until_suc
             if until_successes is not None and successes >= until_successes:
                 break
             rollouts.append(env.rollout(max_steps, policy, break_when_any_done=True))
+            if drop_log is not None:
+                drop_log.add(rollouts[-1], first_online_step=online_step, step_stride=0)
             successes += bool(rollouts[-1]["next", "success"][-1])
     shared = dict(
         success_rate=successes / len(rollouts),
@@ -49,14 +52,16 @@ def _run_episodes(env: EnvBase, policy, episodes: int, max_steps: int, until_suc
 
 
 def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 900,
-                      until_successes: int | None = None) -> dict:
+                      until_successes: int | None = None, drop_log: DropLog | None = None, online_step: int = 0) -> dict:
     """Policy-only rotation episodes; returns success_rate, rotation_speed_deg_s, eval_drops, eval_return.
 
     Also ``eval_steps``, ``trials`` (episodes run), ``successes``, ``speeds_deg_s`` (one per
     successful episode) and ``max_rotation_deg``: the largest rotation reached per episode, averaged
-    over episodes (the paper's pretrained policy reached 140 deg on average over 10 trials).
+    over episodes (the paper's pretrained policy reached 140 deg on average over 10 trials). With a
+    :class:`~torchrl_mpc.data.DropLog`, each drop is a row numbered ``online_step`` (the training step an
+    evaluation runs at; its ``episode_step`` says where in the episode it fell).
     """
-    rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes)
+    rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes, drop_log, online_step)
     speeds = [360.0 / (td.shape[-1] / 10.0) for td in rollouts if bool(td["next", "success"][-1])]
     reached = [float(np.degrees(td["next", "psi"].max())) for td in rollouts]
     return dict(shared, rotation_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0, speeds_deg_s=speeds,
@@ -177,16 +182,17 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
 
 
 def evaluate_reorientation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int = 100,
-                           until_successes: int | None = None) -> dict:
+                           until_successes: int | None = None, drop_log: DropLog | None = None,
+                           online_step: int = 0) -> dict:
     """Policy-only goal-reaching episodes of the reorientation task (a fresh goal heading each episode).
 
     Per episode: success (within tolerance for the hold time, no drop), the final |heading error| and
     the reaching speed, |initial heading error| over the time to success. Returns success_rate,
     heading_error_deg (mean final |error| over all episodes), reaching_speed_deg_s and its std (over
     successes), eval_drops, eval_return, eval_steps, trials, successes. ``until_successes`` as in
-    :func:`evaluate_rotation`.
+    :func:`evaluate_rotation`, as are ``drop_log`` and ``online_step``.
     """
-    rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes)
+    rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes, drop_log, online_step)
     errors = [float(np.degrees(abs(float(td["next", "heading_error"][-1])))) for td in rollouts]
     speeds = [float(np.degrees(abs(float(td["heading_error"][0])))) / (td.shape[-1] / 10.0)
               for td in rollouts if bool(td["next", "success"][-1])]

@@ -96,9 +96,10 @@ class DropLog:
         with self.path.open(newline="") as f:
             return list(csv.DictReader(f))
 
-    def add(self, batch: TensorDictBase, first_online_step: int) -> int:
+    def add(self, batch: TensorDictBase, first_online_step: int, *, step_stride: int = 1) -> int:
         """Log the drops of a ``[T]`` batch (one plant's consecutive steps) whose first step is the run's
-        ``first_online_step``-th; returns how many rows were written."""
+        ``first_online_step``-th; returns how many rows were written. With ``step_stride=0`` every row gets
+        ``first_online_step`` (an evaluation run at that online step; ``episode_step`` says where it fell)."""
         flat = batch.reshape(-1)
         keys = set(flat.keys(True, True))
         get = lambda key, default=None: flat.get(key) if key in keys else default  # noqa: E731
@@ -121,7 +122,7 @@ class DropLog:
             if not bool(dropped[t]):
                 continue
             seconds = (len(hist) - 1) / 10.0
-            row = dict(online_step=first_online_step + t, plant=plant,
+            row = dict(online_step=first_online_step + step_stride * t, plant=plant,
                        episode_id=int(get("episode_id")[t]) if "episode_id" in keys else "",
                        episode_step=_item(get(("next", "episode_step")), t),
                        controller=controller_label(controller[t], held[t]),
