@@ -18,8 +18,9 @@ shield's MPC chunks go to the replay like any MPC chunk), ``shield_intervened`` 
 this step started an MPC chunk), ``shield_hold`` (the step held the last command: the ``hold`` and
 ``safer`` fallbacks; still tagged ``controller`` = MPC, the scaffolding's step and not the policy's)
 and ``shield_ms`` (the wall time of the step's decision: the
-policy, the look-ahead and, when it acts, the MPC's plan). :attr:`SafetyShield.stats` counts checks,
-interventions and steps per controller; :meth:`SafetyShield.decision_ms` gives the timings.
+policy, the look-ahead and, when it acts, the fallback's plan and look-aheads). :attr:`SafetyShield.stats`
+counts checks, interventions, steps per controller (``mpc_steps``: every fallback step) and held steps
+(``hold_steps``); :meth:`SafetyShield.decision_ms` gives the timings.
 
 The twin's prediction is nominal (no latency, nominal friction and masses): it misses drops the
 reality gap causes, and it flags some that would not happen. ``drop_radius`` trades the two.

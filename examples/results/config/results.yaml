@@ -318,7 +318,7 @@ hypotheses:                   # the drop-gap hypothesis runs: the same start and
   note: >-
     Each run starts from the paper-scale MPC data and pretrained learner of runs/paper (the demo's shipped learner) with
     the grid's UTD 2, seed 0, and changes one setting. One seed each, so a difference of a few drops is within what seeds
-    differ by (the grid's three full-method seeds had 55, 34 and 36 drops in 45 minutes).
+    differ by (the grid's three full-method seeds: the targets table).
   runs:
     baseline: the defaults (the paper's reward and actor warm-up)
     speedcap: rotation beyond 60 deg/s earns no reward (env.reward_speed_cap_deg_s=60; the paper's policy turns at 55)
