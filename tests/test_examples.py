@@ -460,18 +460,19 @@ def test_the_shield_table_says_which_fallback_took_over_and_who_dropped(monkeypa
     monkeypatch.syspath_prepend(str(EXAMPLES.parent / "results"))
     from result_tables import shield_lines
 
-    def test(fallback=None, by=None):
-        shield = dict(lookahead=10, chunk_length=10, **({"fallback": fallback} if fallback else {}))
+    def test(fallback=None, by=None, drop_radius=None):
+        shield = dict(lookahead=10, chunk_length=10, drop_radius=drop_radius,
+                      **({"fallback": fallback} if fallback else {}))
         return dict(shield=shield, rotations=1000, target_rotations=1000, drops=3, steps=60000,
                     rotation_durations_s=[6.0] * 1000, interventions=50, intervention_rate=0.01, mpc_share=0.1,
                     decision_ms_p50=10.0, decision_ms_p95=50.0, decision_ms_max=90.0,
                     **({"drops_by_controller": by} if by else {}))
 
     doc = "\n".join(shield_lines({"old": test(), "mpc": test("mpc", {"policy": 1, "mpc": 2}),
-                                  "hold": test("hold", {"policy": 0, "mpc": 1, "hold": 2})}))
-    assert "| old | 10 | mpc | 10 | 1000 of 1000 | 3 | - |" in doc  # before fallbacks and drop logging
-    assert "| mpc | 10 | mpc | 10 | 1000 of 1000 | 3 | 1 / 2 / 0 |" in doc
-    assert "| hold | 10 | hold | 10 | 1000 of 1000 | 3 | 0 / 1 / 2 |" in doc
+                                  "hold": test("hold", {"policy": 0, "mpc": 1, "hold": 2}, 0.08)}))
+    assert "| old | 10; 0.10 | mpc | 10 | 1000 of 1000 | 3 | - |" in doc  # before fallbacks and drop logging
+    assert "| mpc | 10; 0.10 | mpc | 10 | 1000 of 1000 | 3 | 1 / 2 / 0 |" in doc
+    assert "| hold | 10; 0.08 | hold | 10 | 1000 of 1000 | 3 | 0 / 1 / 2 |" in doc
 
 
 def test_the_demo_writes_its_plot_report_and_video(tiny_run):

@@ -236,23 +236,24 @@ def shield_lines(shielded: dict[str, dict], bench: dict | None = None) -> list[s
              "for a chunk: the MPC (mpc), the last joint command held (hold), or per step whichever of the two the twin "
              "predicts keeps the object (safer). Same learner and plant seed as the test without it (the consecutive "
              "table).", "",
-             "| learner | look-ahead (steps) | fallback | chunk (steps) | rotations | drops | drops with the policy / the "
-             "MPC / the hold in charge | speed over the test (deg/s) | interventions (share of checks) | fallback share "
-             "of steps | decision p50 / p95 / max (ms) |",
+             "| learner | look-ahead (steps; drop radius, m) | fallback | chunk (steps) | rotations | drops "
+             "| drops with the policy / the MPC / the hold in charge | speed over the test (deg/s) "
+             "| interventions (share of checks) | fallback share of steps | decision p50 / p95 / max (ms) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, c in shielded.items():
         s = c["shield"]
         by = c.get("drops_by_controller")  # absent from tests run before evaluate.py logged who was in charge
         who = f"{by['policy']} / {by['mpc']} / {by.get('hold', 0)}" if by else "-"
-        lines.append(f"| {label} | {s['lookahead']} | {s.get('fallback', 'mpc')} | {s['chunk_length']} | "
-                     f"{c['rotations']} of {c['target_rotations']} | "
+        radius = s.get("drop_radius") or 0.10  # null: the task's rule
+        lines.append(f"| {label} | {s['lookahead']}; {radius:.2f} | {s.get('fallback', 'mpc')} | "
+                     f"{s['chunk_length']} | {c['rotations']} of {c['target_rotations']} | "
                      f"{c['drops']} | {who} | {_test_speed(c):.1f} | "
                      f"{c['interventions']} ({100 * c['intervention_rate']:.1f} %) | "
                      f"{100 * c['mpc_share']:.1f} % | {c['decision_ms_p50']:.1f} / {c['decision_ms_p95']:.1f} / "
                      f"{c['decision_ms_max']:.1f} |")
     lines += ["", "Decision time: the policy, the look-ahead and, on the fallback's steps, the MPC's plan and its "
-              "look-aheads; the budget is the 100 ms control tick. The test above ran with up to eight processes sharing "
-              "the 2 cores, which inflates its times."]
+              "look-aheads; the budget is the 100 ms control tick. The tests above ran with up to eight processes sharing "
+              "the 2 cores (three to four for the fallback tests), which inflates their times."]
     if bench:
         d, p, m = bench["decision_ms"], bench["policy_steps_ms"], bench["mpc_steps_ms"]
         lines.append(f"On an idle machine (`python benchmarks/shield.py`, {bench['steps']} steps of the same test): "

@@ -181,7 +181,21 @@ extended:                     # the extended evaluation after 20 online minutes 
     - label: exploration=low_noise, continuous training episodes, 45 online minutes, behind the MPC safety shield
       experiment: low_noise_variants
       run: continuous_low_noise_seed0
-      file: consecutive_shield.json
+      file: consecutive_shield_mpc.json   # the rerun with drop logging: the same test, figure for figure
+      key: consecutive_shield
+      command: >-
+        for f in mpc hold safer; do python examples/rotation/evaluate.py run_dir=runs/safety
+        run_name=continuous_low_noise_seed0 evaluate.episodes=5 evaluate.consecutive_rotations=1000 shield.enabled=true
+        shield.fallback=$f evaluate.output=consecutive_shield_$f.json; done
+    - label: exploration=low_noise, continuous training episodes, 45 online minutes, behind the shield, fallback hold
+      experiment: low_noise_variants
+      run: continuous_low_noise_seed0
+      file: consecutive_shield_hold.json
+      key: consecutive_shield
+    - label: exploration=low_noise, continuous training episodes, 45 online minutes, behind the shield, fallback safer
+      experiment: low_noise_variants
+      run: continuous_low_noise_seed0
+      file: consecutive_shield_safer.json
       key: consecutive_shield
     - label: exploration=low_noise, trained behind the MPC safety shield, seed 0, 45 online minutes
       experiment: low_noise_variants
