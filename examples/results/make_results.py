@@ -208,8 +208,10 @@ def main() -> None:
     if consecutive:
         plot_consecutive(consecutive, docs / "consecutive.png")
         lines += consecutive_lines(consecutive)
+        benches = ROOT / "benchmarks" / "results"
         lines += shield_lines({label: c for label, c in consecutive.items() if "shield" in c},
-                              read_json(ROOT / "benchmarks" / "results" / "shield.json"))
+                              read_json(benches / "shield.json"),
+                              {p.stem.removeprefix("shield_"): read_json(p) for p in sorted(benches.glob("shield_*.json"))})
         commands += long_commands
     if ext_cfg:  # the project's targets, up front
         # The experiments whose full-method runs (or <experiment>/<ablation>: other runs) the window targets use.

@@ -226,7 +226,8 @@ def hypothesis_lines(hyp: dict, runs: list[Path]) -> list[str]:
     return lines + [""]
 
 
-def shield_lines(shielded: dict[str, dict], bench: dict | None = None) -> list[str]:
+def shield_lines(shielded: dict[str, dict], bench: dict | None = None,
+                 fallback_benches: dict[str, dict] | None = None) -> list[str]:
     """The consecutive test behind the MPC safety shield: drops, how often it intervened, what it costs."""
     if not shielded:
         return []
@@ -261,6 +262,12 @@ def shield_lines(shielded: dict[str, dict], bench: dict | None = None) -> list[s
                      f"steps (policy + look-ahead) p50 {p['p50']:.1f} / p95 {p['p95']:.1f} ms, on the MPC's p50 "
                      f"{m.get('p50', float('nan')):.1f} / p95 {m.get('p95', float('nan')):.1f} ms; {bench['over_tick']} "
                      "steps over the tick.")
+    for fallback, b in (fallback_benches or {}).items():  # benchmarks/shield.py --fallback <fallback>
+        m = b["mpc_steps_ms"]
+        lines.append(f"With `--fallback {fallback}` (the same test): p50 {b['decision_ms']['p50']:.1f} / p95 "
+                     f"{b['decision_ms']['p95']:.1f} / max {b['decision_ms']['p100']:.1f} ms over every step; on the "
+                     f"fallback's steps p50 {m.get('p50', float('nan')):.1f} / p95 {m.get('p95', float('nan')):.1f} ms; "
+                     f"{b['over_tick']} steps over the tick.")
     return lines + [""]
 
 

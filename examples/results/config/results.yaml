@@ -52,14 +52,17 @@ experiments:
   low_noise_variants:
     run_dir: runs/safety
     runs: [continuous_low_noise_seed0, shield_low_noise_seed0, shield_low_noise_seed1, shield_low_noise_seed2,
-           speedcap_low_noise_seed0]
+           shield_safer_low_noise_seed0, speedcap_low_noise_seed0]
     title: "Low-noise exploration, one change each: continuous episodes, collection behind the shield, the speed cap (45 minutes, UTD 2)"
     note: >-
       As the low-noise full runs above (the same MPC data and pretrained learner, exploration=low_noise, UTD 2, one
       torch thread; seed k as their full_seed<k>), with one change each. continuous_low_noise: training episodes go on
       after each full rotation (env.continuous=true) until a drop or the 90 s cap, so the episode's end and its bonus no
       longer sit at the end of the rotation. shield_low_noise: the policy collects behind the MPC safety shield
-      (shield.enabled=true); the shield's MPC chunks are stored and counted as the MPC's. speedcap_low_noise: rotation
+      (shield.enabled=true); the shield's MPC chunks are stored and counted as the MPC's. shield_safer_low_noise: the
+      same with the shield's safer fallback (shield.fallback=safer: per step, the MPC's action or the last command held,
+      whichever the twin predicts keeps the prism), run beside the fallback tests of the shield section (three to four
+      processes on the 2 cores). speedcap_low_noise: rotation
       beyond 60 deg/s earns no reward (env.reward_speed_cap_deg_s=60; the paper's policy turns at 55). All start from
       the pretrained learner that the evaluation at minute 0 finds at 5/5 on seed 0. Three runs side by side on the 2
       cores each time (seed 0's two with the low-noise reorientation run, the shielded one at the lowest CPU priority
@@ -73,6 +76,10 @@ experiments:
         for s in 0 1 2; do OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full
         seed=$s run_name=shield_low_noise_seed$s online.utd=2 online.actor_every=2 exploration=low_noise
         shield.enabled=true; done
+      - >-
+        OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full seed=0
+        run_name=shield_safer_low_noise_seed0 online.utd=2 online.actor_every=2 exploration=low_noise
+        shield.enabled=true shield.fallback=safer
       - >-
         OMP_NUM_THREADS=1 python examples/rotation/train_online.py run_dir=runs/safety ablation=full seed=0
         run_name=speedcap_low_noise_seed0 online.utd=2 online.actor_every=2 exploration=low_noise
@@ -197,6 +204,17 @@ extended:                     # the extended evaluation after 20 online minutes 
       run: continuous_low_noise_seed0
       file: consecutive_shield_safer.json
       key: consecutive_shield
+    - label: >-
+        exploration=low_noise, continuous training episodes, 45 online minutes, behind the shield, fallback safer,
+        look-ahead drop radius 0.08 m
+      experiment: low_noise_variants
+      run: continuous_low_noise_seed0
+      file: consecutive_shield_safer_r08.json
+      key: consecutive_shield
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/safety run_name=continuous_low_noise_seed0 evaluate.episodes=5
+        evaluate.consecutive_rotations=1000 shield.enabled=true shield.fallback=safer shield.drop_radius=0.08
+        evaluate.output=consecutive_shield_safer_r08.json
     - label: exploration=low_noise, trained behind the MPC safety shield, seed 0, 45 online minutes
       experiment: low_noise_variants
       run: shield_low_noise_seed0
@@ -291,8 +309,10 @@ target_notes:                 # what we think limits a missed target (shown only
     dropped the prism while it acted. Most of them came after the schedule had stopped running the MPC, so in chunks
     the shield handed over when the twin predicted a drop, and most of those near the end of the rotation, early in
     the episode, while the object turned fast: the MPC could not save a grasp the plant had already begun to lose, or
-    lost it within its chunk. What the shield hands over, and when, is what limits this row; the shield's own limits
-    in the long test are in its row below.
+    lost it within its chunk. Handing over to the safer of the MPC and a held command instead (shield.fallback=safer,
+    seed 0: shield_safer_low_noise) repeated these drops step for step: the states the shield hands over are already
+    lost on the plant. When the shield is warned, not what it hands over, is what limits this row; the shield's own
+    limits in the long test are in its row below.
   speed_ratio: >-
     Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
   consecutive: >-
@@ -307,13 +327,17 @@ target_notes:                 # what we think limits a missed target (shown only
     trained behind the MPC safety shield drop far more without it than the same seeds trained without it, on two of
     the three seeds.
   shield: >-
-    The shield predicts with the nominal twin: most of the remaining drops come a few steps after a late intervention
-    (the twin did not see the drop coming from a state the plant had already lost) or in the MPC's chunk that follows
-    one; a second look-ahead on a twin at the gap's edges did not help (docs/experiments/shield_calibration). It
-    helps most behind a learner that is already steady (the continuous low-noise learner: fewest drops, and it
-    intervened least). The tests in the shield table ran before evaluate.py logged who was in charge at each drop
-    (its policy / MPC column and the tests' drops.csv files, from the next test on). Not yet tried: a fallback other
-    than the MPC's chunk (holding the grasp, or the safer of the two by the twin).
+    In every test that logged who was in charge, each drop came with the fallback in charge, never the policy (the
+    shield table's policy / MPC / hold column). The shield predicts with the nominal twin, and by the time its
+    look-ahead sees the object leave the hand the plant has often already lost it: most drops come within the chunk
+    that follows, with the prism sliding out along the knuckle line (the tests' drops.csv: object_dy). Neither
+    fallback saves those states. Holding the last command dropped more than the MPC's chunk and stalled more; the
+    safer of the two by the twin dropped less on the same learner and plant seed (one learner); training behind
+    the shield with the safer fallback repeated the MPC fallback's drops step for step (the low-noise variants
+    section). Intervening earlier, with a tighter drop radius in the look-ahead, handed over more often and dropped
+    more. A second look-ahead on a twin at the gap's edges did not help either (docs/experiments/shield_calibration).
+    What it lacks is an earlier warning of a plant drop than the nominal twin gives. It helps most behind a learner
+    that is already steady (the continuous low-noise learner: fewest drops, and it intervened least).
   cylinder: >-
     Both learners rotate the cylinder before adapting (the adaptation table's transfer column; the low-noise one at
     20/20 without a drop). The drops come while guidance-only adaptation learns on the new object, with no replay of
