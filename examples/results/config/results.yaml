@@ -227,6 +227,17 @@ extended:                     # the extended evaluation after 20 online minutes 
       run: shield_low_noise_seed0
       file: consecutive_shield.json
       key: consecutive_shield
+    - label: >-
+        exploration=low_noise, trained behind the MPC safety shield, seed 0, 45 online minutes, behind the shield,
+        fallback safer
+      experiment: low_noise_variants
+      run: shield_low_noise_seed0
+      file: consecutive_shield_safer.json
+      key: consecutive_shield
+      command: >-
+        python examples/rotation/evaluate.py run_dir=runs/safety run_name=shield_low_noise_seed0 evaluate.episodes=5
+        evaluate.consecutive_rotations=1000 shield.enabled=true shield.fallback=safer
+        evaluate.output=consecutive_shield_safer.json
     - label: exploration=low_noise, trained behind the MPC safety shield, seed 1, 45 online minutes
       experiment: low_noise_variants
       run: shield_low_noise_seed1
@@ -332,7 +343,8 @@ target_notes:                 # what we think limits a missed target (shown only
     look-ahead sees the object leave the hand the plant has often already lost it: most drops come within the chunk
     that follows, with the prism sliding out along the knuckle line (the tests' drops.csv: object_dy). Neither
     fallback saves those states. Holding the last command dropped more than the MPC's chunk and stalled more; the
-    safer of the two by the twin dropped less on the same learner and plant seed (one learner); training behind
+    safer of the two by the twin dropped less on the same learner and plant seed (two learners), and it intervened
+    no more often; training behind
     the shield with the safer fallback repeated the MPC fallback's drops step for step (the low-noise variants
     section). Intervening earlier, with a tighter drop radius in the look-ahead, handed over more often and dropped
     more. A second look-ahead on a twin at the gap's edges did not help either (docs/experiments/shield_calibration).
