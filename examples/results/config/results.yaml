@@ -341,8 +341,8 @@ target_notes:                 # what we think limits a missed target (shown only
     In every test that logged who was in charge, each drop came with the fallback in charge, never the policy (the
     shield table's policy / MPC / hold column). The shield predicts with the nominal twin, and by the time its
     look-ahead sees the object leave the hand the plant has often already lost it: most drops come within the chunk
-    that follows, with the prism sliding out along the knuckle line (the tests' drops.csv: object_dy). Neither
-    fallback saves those states. Holding the last command dropped more than the MPC's chunk and stalled more; the
+    that follows, with the prism sliding out along the knuckle line (the tests' drops.csv: object_dy). No
+    fallback saves most of those states. Holding the last command dropped more than the MPC's chunk and stalled more; the
     safer of the two by the twin dropped less on the same learner and plant seed (two learners), and it intervened
     no more often; training behind
     the shield with the safer fallback repeated the MPC fallback's drops step for step (the low-noise variants
