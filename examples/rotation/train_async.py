@@ -20,11 +20,10 @@ the next action for Soft-SARSA rows, drops and deadline misses per controller an
 learner must own the replay to commit it, with the learner, as one checkpoint generation.
 
 Same config as the lockstep runner (``config/train.yaml``), same checkpoints (``checkpoint/``, a
-``CheckpointStore``), same curves (``evaluations.csv``) and drop rows (``drops.csv``, ``eval_drops.csv``); plus ``plants.csv``
-(per-plant steps, drops,
-controller shares and misses at every evaluation) and ``realtime.json`` (achieved UTD, weight
-staleness, MPC plan times, CPU share per process). Evaluations run policy-only episodes on a separate
-lockstep plant in this process (they pause the learner, never the plants).
+``CheckpointStore``), same curves (``evaluations.csv``) and drop rows (``drops.csv``, ``eval_drops.csv``);
+plus ``plants.csv`` (per-plant steps, drops, controller shares and misses at every evaluation) and
+``realtime.json`` (achieved UTD, weight staleness, MPC plan times, CPU share per process). Evaluations run
+policy-only episodes on a separate lockstep plant in this process (they pause the learner, never the plants).
 
     python examples/rotation/train_async.py env.clock=wall env.time_scale=1 seed=0 online.total_steps=27000
 

@@ -17,7 +17,8 @@ from typing import ClassVar
 
 import numpy as np
 
-__all__ = ["GraspCost", "HeadingCost", "Prediction", "RotationCost", "rotation_progress", "heading", "predicted_drop"]
+__all__ = ["GraspCost", "HeadingCost", "Prediction", "RotationCost", "rotation_progress", "heading", "predicted_drop",
+           "drop_margin"]
 
 
 def _wrap(x: np.ndarray) -> np.ndarray:
@@ -44,11 +45,15 @@ def heading(quat: np.ndarray) -> np.ndarray:
     return np.arctan2(ax, -ay)
 
 
+def drop_margin(pos: np.ndarray, palm_center: np.ndarray, drop_radius: float) -> np.ndarray:
+    """How far (m) each position ``(..., 3)`` is from the task's drop rule: negative once the object is
+    further than ``drop_radius`` from the palm centre or below the palm."""
+    return np.minimum(drop_radius - np.linalg.norm(pos - palm_center, axis=-1), pos[..., 2] - palm_center[2])
+
+
 def predicted_drop(pos: np.ndarray, palm_center: np.ndarray, drop_radius: float) -> np.ndarray:
     """(N,) True where the task's drop rule triggers at any predicted step."""
-    below = pos[..., 2] < palm_center[2]
-    away = np.linalg.norm(pos - palm_center, axis=-1) > drop_radius
-    return (below | away).any(axis=-1)
+    return (drop_margin(pos, palm_center, drop_radius) < 0).any(axis=-1)
 
 
 @dataclasses.dataclass

@@ -4,7 +4,7 @@ Each step, per env, :class:`SafetyShield` asks the learned policy for its action
 policy forward on the digital twin for ``lookahead`` control steps: the twin starts from the measured
 state (as the MPC's does), takes the proposed action, and at every later step the policy acts on the
 observation the twin's predicted state would give (closed loop, as on the rig). If the object leaves
-the hand anywhere on that look-ahead (the MPC's drop predictor, :func:`predicted_drop`, with the task's
+the hand anywhere on that look-ahead (the MPC's drop rule, :func:`predicted_drop`, with the task's
 radius, 0.10 m, unless ``drop_radius`` is set tighter), the shield does not send the policy's action: the MPC
 takes over for ``chunk_length`` steps, from its prior (``is_init``), then hands back.
 
@@ -45,7 +45,7 @@ from torchrl_mpc.envs.rotations import twist_angle
 from torchrl_mpc.envs.scene import action_to_targets, targets_to_action
 from torchrl_mpc.envs.task import DROP_RADIUS, ROTATION_OBS_DIM, obs_slices
 from torchrl_mpc.envs.twin import DigitalTwin
-from torchrl_mpc.modules.costs import predicted_drop
+from torchrl_mpc.modules.costs import drop_margin
 from torchrl_mpc.modules.mpc import MPCPolicy
 
 __all__ = ["SafetyShield", "FALLBACKS"]
@@ -53,6 +53,16 @@ __all__ = ["SafetyShield", "FALLBACKS"]
 _OBS = obs_slices()
 _SHIELD_KEYS = ("shield_intervened", "shield_hold", "shield_ms")
 FALLBACKS = ("mpc", "hold", "safer")
+
+
+def _commanding(targets: np.ndarray) -> np.ndarray:
+    """The env actions (clipped to the action box) that command joint ``targets`` (``(..., 16)``, rad)."""
+    return np.clip(targets_to_action(targets), -1.0, 1.0)
+
+
+def _holding(measured: np.ndarray) -> np.ndarray:
+    """The actions that hold the last joint command of measured states ``(..., MEASURED_STATE_DIM)``."""
+    return _commanding(measured[..., MEASURED_STATE_LAYOUT["last_command"]])
 
 
 class SafetyShield(TensorDictModuleBase):
@@ -221,8 +231,8 @@ class SafetyShield(TensorDictModuleBase):
             pos = data.qpos[a : a + 3]
             if not np.all(np.isfinite(data.qpos)):
                 return step, -math.inf
-            margin = min(margin, self.drop_radius - float(np.linalg.norm(pos - self._palm)), float(pos[2] - self._palm[2]))
-            if predicted_drop(pos[None, None], self._palm, self.drop_radius)[0]:
+            margin = min(margin, float(drop_margin(pos, self._palm, self.drop_radius)))
+            if margin < 0:  # the drop rule (predicted_drop) triggers
                 return step, margin
             if step + 1 < self.lookahead:
                 if obs is None:
@@ -242,11 +252,10 @@ class SafetyShield(TensorDictModuleBase):
         targets = self.mpc.planned_targets(row)
         if targets is None:  # the MPC itself held the last command (every rollout diverged)
             return False
-        mpc_outlook = self._open_loop_outlook(measured, np.clip(targets_to_action(targets), -1.0, 1.0))
+        mpc_outlook = self._open_loop_outlook(measured, _commanding(targets))
         if mpc_outlook[0] == self.lookahead:
             return False
-        last_command = measured[MEASURED_STATE_LAYOUT["last_command"]]
-        return self._open_loop_outlook(measured, np.clip(targets_to_action(last_command), -1.0, 1.0)) > mpc_outlook
+        return self._open_loop_outlook(measured, _holding(measured)) > mpc_outlook
 
     # -- acting -------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -314,8 +323,7 @@ class SafetyShield(TensorDictModuleBase):
                     for i in mpc_rows.tolist():
                         hold[i] = self._hold_is_safer(i, measured_np[i])
             if hold.any():
-                last_command = measured_np[hold.numpy()][:, MEASURED_STATE_LAYOUT["last_command"]]
-                held = torch.as_tensor(np.clip(targets_to_action(last_command), -1.0, 1.0))
+                held = torch.as_tensor(_holding(measured_np[hold.numpy()]))
                 out.get(self.action_key)[hold] = held.to(out.get(self.action_key))
             mpc_ms[mpc_rows] = 1e3 * (time.perf_counter() - t0) / mpc_rows.numel()
             for i in mpc_rows.tolist():
