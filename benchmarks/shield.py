@@ -7,8 +7,10 @@ the look-ahead and, on the MPC's steps, its plan) at p50 / p95 / max, split by w
 machine: on 2 shared cores every other process adds to these times.
 
     python benchmarks/shield.py --checkpoint runs/paper/online/async_full_seed0/checkpoint [--fallback safer]
-Writes benchmarks/results/shield.json (with ``--fallback hold|safer``: shield_<fallback>.json); the last line
-is ``decision_ms_p50: A decision_ms_p95: B tick_ms: 100``.
+        [--drop-predictor runs/safety/online/continuous_low_noise_seed0/drop_predictor.pt]
+Writes benchmarks/results/shield.json (with ``--fallback hold|safer``: shield_<fallback>.json; with
+``--drop-predictor``, ``_predictor`` added to the name); the last line is
+``decision_ms_p50: A decision_ms_p95: B tick_ms: 100``.
 """
 from __future__ import annotations
 
@@ -39,11 +41,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=20001)
     parser.add_argument("--fallback", choices=FALLBACKS, default=None,
                         help="what takes over at a predicted drop (default: the evaluation config's)")
+    parser.add_argument("--drop-predictor", type=Path, default=None,
+                        help="a DropPredictor file (fit_drop_predictor.py): its warnings hand over too")
     parser.add_argument("--out", type=Path, default=None,
                         help="default: benchmarks/results/shield.json, or shield_<fallback>.json with --fallback")
     args = parser.parse_args()
     if args.out is None:
-        name = "shield.json" if args.fallback in (None, "mpc") else f"shield_{args.fallback}.json"
+        name = "shield" if args.fallback in (None, "mpc") else f"shield_{args.fallback}"
+        name = f"{name}_predictor.json" if args.drop_predictor else f"{name}.json"
         args.out = ROOT / "benchmarks" / "results" / name
     with initialize_config_dir(config_dir=str(ROOT / "examples" / "rotation" / "config"), version_base="1.3"):
         cfg = compose("evaluate")  # the evaluation's shield, MPC and network settings
@@ -53,6 +58,8 @@ def main() -> None:
     settings = {k: v for k, v in OmegaConf.to_container(cfg.shield).items() if k != "enabled"}
     if args.fallback is not None:
         settings["fallback"] = args.fallback
+    if args.drop_predictor is not None:
+        settings["drop_predictor"] = str(args.drop_predictor)
     shield = SafetyShield(actor, mpc, **settings)
     env = make_env("rotation", gap="hardware-like", seed=args.seed, continuous=True, max_episode_steps=args.steps)
     by_controller = {0: [], 1: []}
@@ -69,7 +76,7 @@ def main() -> None:
     result = dict(steps=args.steps, checkpoint=str(shown), shield=settings,
                   decision_ms=pct(every), policy_steps_ms=pct(by_controller[0]), mpc_steps_ms=pct(by_controller[1]),
                   mpc_share=round(len(by_controller[1]) / len(every), 4), interventions=shield.stats["interventions"],
-                  hold_steps=shield.stats["hold_steps"],
+                  hold_steps=shield.stats["hold_steps"], predictor_interventions=shield.stats["predictor_interventions"],
                   over_tick=int(sum(t > 100.0 for t in every)), tick_ms=100.0, torch_threads=torch.get_num_threads(),
                   cpu_count=os.cpu_count())
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -73,11 +73,24 @@ def test_training_and_the_consecutive_test_behind_the_safety_shield(tiny_run, tm
 @pytest.mark.parametrize("overrides, message", [
     (["shield.lookahead=0"], "lookahead must be a positive number"),
     (["shield.enabled=true"], "set evaluate.consecutive_rotations"),
+    (["shield.drop_predictor=missing.pt"], "no drop predictor at"),
 ])
 def test_bad_shield_settings_fail_before_any_test(tiny_run, overrides, message):
     extra = [] if "shield.enabled=true" in overrides else ["shield.enabled=true", "evaluate.consecutive_rotations=1"]
     proc = run("evaluate.py", f"run_dir={tiny_run}", "network.num_cells=[32,32]", *extra, *overrides, check=False)
     assert proc.returncode != 0 and message in proc.stderr + proc.stdout
+
+
+def test_fitting_a_drop_predictor_checks_its_settings_and_its_data(tiny_run, tmp_path):
+    tiny = ["network.num_cells=[32,32]", "fit.steps_per_mode=200", "fit.episode_steps=100", "fit.iterations=5"]
+    proc = run("fit_drop_predictor.py", f"run_dir={tmp_path}", *tiny, check=False)
+    assert proc.returncode != 0 and "no checkpoint at" in proc.stderr + proc.stdout
+    proc = run("fit_drop_predictor.py", f"run_dir={tiny_run}", *tiny, "fit.false_alarm_rate=1.5", check=False)
+    assert proc.returncode != 0 and "fit.false_alarm_rate must lie in (0, 1)" in proc.stderr + proc.stdout
+    # the tiny learner holds the prism through its rollouts: too few drops to learn from, said after collecting
+    proc = run("fit_drop_predictor.py", f"run_dir={tiny_run}", *tiny, check=False)
+    assert proc.returncode != 0 and "needs at least 4 episodes that drop" in proc.stderr + proc.stdout
+    assert not (tiny_run / "online" / "full_seed0" / "drop_predictor.pt").exists()
 
 
 def test_training_resumes_from_its_checkpoint(tiny_run):
@@ -460,19 +473,27 @@ def test_the_shield_table_says_which_fallback_took_over_and_who_dropped(monkeypa
     monkeypatch.syspath_prepend(str(EXAMPLES.parent / "results"))
     from result_tables import shield_lines
 
-    def test(fallback=None, by=None, drop_radius=None):
-        shield = dict(lookahead=10, chunk_length=10, drop_radius=drop_radius,
+    def test(fallback=None, by=None, drop_radius=None, predictor=None):
+        shield = dict(lookahead=10, chunk_length=10, drop_radius=drop_radius, drop_predictor=predictor,
                       **({"fallback": fallback} if fallback else {}))
         return dict(shield=shield, rotations=1000, target_rotations=1000, drops=3, steps=60000,
                     rotation_durations_s=[6.0] * 1000, interventions=50, intervention_rate=0.01, mpc_share=0.1,
                     decision_ms_p50=10.0, decision_ms_p95=50.0, decision_ms_max=90.0,
                     **({"drops_by_controller": by} if by else {}))
 
+    learned = test("safer", {"policy": 0, "mpc": 1, "hold": 0}, predictor="drop_predictor.pt")
+    learned.update(predictor_interventions=20, drop_predictor_report=dict(
+        rollouts={"deterministic": dict(steps=100, drops=3), "sampled": dict(steps=100, drops=5)}, seed_offset=50000,
+        roc_auc=0.97, horizon=10, false_alarm_rate=0.005, held_out_drops=4, warned_ahead={"5": 0.75, "10": 0.5}))
     doc = "\n".join(shield_lines({"old": test(), "mpc": test("mpc", {"policy": 1, "mpc": 2}),
-                                  "hold": test("hold", {"policy": 0, "mpc": 1, "hold": 2}, 0.08)}))
-    assert "| old | 10; 0.10 | mpc | 10 | 1000 of 1000 | 3 | - |" in doc  # before fallbacks and drop logging
-    assert "| mpc | 10; 0.10 | mpc | 10 | 1000 of 1000 | 3 | 1 / 2 / 0 |" in doc
-    assert "| hold | 10; 0.08 | hold | 10 | 1000 of 1000 | 3 | 0 / 1 / 2 |" in doc
+                                  "hold": test("hold", {"policy": 0, "mpc": 1, "hold": 2}, 0.08), "learned": learned}))
+    assert "| old | 10; 0.10 | twin | mpc | 10 | 1000 of 1000 | 3 | - |" in doc  # before fallbacks and drop logging
+    assert "| mpc | 10; 0.10 | twin | mpc | 10 | 1000 of 1000 | 3 | 1 / 2 / 0 |" in doc
+    assert "| hold | 10; 0.08 | twin | hold | 10 | 1000 of 1000 | 3 | 0 / 1 / 2 |" in doc
+    assert "| learned | 10; 0.10 | twin + drop predictor | safer | 10 | 1000 of 1000 | 3 | 0 / 1 / 0 |" in doc
+    assert "| 50 (1.0 %; 20) |" in doc and "| 50 (1.0 %) |" in doc
+    assert ("The drop predictor of learned: fitted by `examples/rotation/fit_drop_predictor.py` on 200 plant steps"
+            in doc and "8 drops" in doc and "ROC AUC 0.970" in doc and "of 4 held-out drops 75 % warned" in doc)
 
 
 def test_the_demo_writes_its_plot_report_and_video(tiny_run):

@@ -72,7 +72,8 @@ def test_shield_leaves_a_safe_policy_alone(mpc):
     rollout = _env().rollout(10, shield)
     assert rollout["controller"].tolist() == [POLICY] * 10
     assert not bool(rollout["shield_intervened"].any())
-    assert shield.stats == dict(checks=10, interventions=0, policy_steps=10, mpc_steps=0, hold_steps=0)
+    assert shield.stats == dict(checks=10, interventions=0, policy_steps=10, mpc_steps=0, hold_steps=0,
+                                predictor_interventions=0)
     # the policy's own action is what the plant got
     assert torch.equal(rollout["action"], torch.zeros(10, 16))
 

@@ -237,21 +237,37 @@ def shield_lines(shielded: dict[str, dict], bench: dict | None = None,
              "for a chunk: the MPC (mpc), the last joint command held (hold), or per step whichever of the two the twin "
              "predicts keeps the object (safer). Same learner and plant seed as the test without it (the consecutive "
              "table).", "",
-             "| learner | look-ahead (steps; drop radius, m) | fallback | chunk (steps) | rotations | drops "
+             "| learner | look-ahead (steps; drop radius, m) | warned by | fallback | chunk (steps) | rotations | drops "
              "| drops with the policy / the MPC / the hold in charge | speed over the test (deg/s) "
-             "| interventions (share of checks) | fallback share of steps | decision p50 / p95 / max (ms) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| interventions (share of checks; by the predictor) | fallback share of steps "
+             "| decision p50 / p95 / max (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    predictors = []
     for label, c in shielded.items():
         s = c["shield"]
         by = c.get("drops_by_controller")  # absent from tests run before evaluate.py logged who was in charge
         who = f"{by['policy']} / {by['mpc']} / {by.get('hold', 0)}" if by else "-"
         radius = s.get("drop_radius") or 0.10  # null: the task's rule
-        lines.append(f"| {label} | {s['lookahead']}; {radius:.2f} | {s.get('fallback', 'mpc')} | "
+        warned_by = "twin + drop predictor" if s.get("drop_predictor") else "twin"
+        by_predictor = f"; {c.get('predictor_interventions', 0)}" if s.get("drop_predictor") else ""
+        lines.append(f"| {label} | {s['lookahead']}; {radius:.2f} | {warned_by} | {s.get('fallback', 'mpc')} | "
                      f"{s['chunk_length']} | {c['rotations']} of {c['target_rotations']} | "
                      f"{c['drops']} | {who} | {_test_speed(c):.1f} | "
-                     f"{c['interventions']} ({100 * c['intervention_rate']:.1f} %) | "
+                     f"{c['interventions']} ({100 * c['intervention_rate']:.1f} %{by_predictor}) | "
                      f"{100 * c['mpc_share']:.1f} % | {c['decision_ms_p50']:.1f} / {c['decision_ms_p95']:.1f} / "
                      f"{c['decision_ms_max']:.1f} |")
+        if c.get("drop_predictor_report"):
+            predictors.append((label, c["drop_predictor_report"]))
+    for label, r in predictors:  # fit_drop_predictor.py's report on its held-out calibration episodes
+        rollouts = r["rollouts"]
+        lines += ["", f"The drop predictor of {label}: fitted by `examples/rotation/fit_drop_predictor.py` on "
+                  f"{sum(p['steps'] for p in rollouts.values())} plant steps of the learner on calibration plants "
+                  f"(seed offset {r['seed_offset']}; {sum(p['drops'] for p in rollouts.values())} drops, deterministic "
+                  f"and sampled actions); on its held-out episodes ROC AUC {r['roc_auc']:.3f} for a drop within "
+                  f"{r['horizon']} steps, false alarms on {100 * r['false_alarm_rate']:.2f} % of the steps more than "
+                  f"30 from a drop, and of {r['held_out_drops']} held-out drops "
+                  f"{100 * r['warned_ahead']['5']:.0f} % warned of at least 5 steps ahead, "
+                  f"{100 * r['warned_ahead']['10']:.0f} % at least 10."]
     lines += ["", "Decision time: the policy, the look-ahead and, on the fallback's steps, the MPC's plan and its "
               "look-aheads; the budget is the 100 ms control tick. The tests above ran with up to eight processes sharing "
               "the 2 cores (three to four for the fallback tests), which inflates their times."]
@@ -262,9 +278,11 @@ def shield_lines(shielded: dict[str, dict], bench: dict | None = None,
                      f"steps (policy + look-ahead) p50 {p['p50']:.1f} / p95 {p['p95']:.1f} ms, on the MPC's p50 "
                      f"{m.get('p50', float('nan')):.1f} / p95 {m.get('p95', float('nan')):.1f} ms; {bench['over_tick']} "
                      "steps over the tick.")
-    for fallback, b in (fallback_benches or {}).items():  # benchmarks/shield.py --fallback <fallback>
+    for b in (fallback_benches or {}).values():  # benchmarks/shield.py --fallback <fallback> [--drop-predictor]
         m = b["mpc_steps_ms"]
-        lines.append(f"With `--fallback {fallback}` (the same test): p50 {b['decision_ms']['p50']:.1f} / p95 "
+        flags = f"--fallback {b['shield'].get('fallback', 'mpc')}"
+        flags += " --drop-predictor" if b["shield"].get("drop_predictor") else ""
+        lines.append(f"With `{flags}` (the same test): p50 {b['decision_ms']['p50']:.1f} / p95 "
                      f"{b['decision_ms']['p95']:.1f} / max {b['decision_ms']['p100']:.1f} ms over every step; on the "
                      f"fallback's steps p50 {m.get('p50', float('nan')):.1f} / p95 {m.get('p95', float('nan')):.1f} ms; "
                      f"{b['over_tick']} steps over the tick.")

@@ -23,6 +23,7 @@ test's steps). The training curves are drawn by
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -34,7 +35,8 @@ from tensordict import TensorDict
 from torchrl_mpc.collectors import evaluate_consecutive
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.data import DropLog, load_learner_state
-from utils import evaluate_task, make_learner, make_mpc, make_shield, make_train_env, shield_settings, write_json
+from utils import (evaluate_task, make_learner, make_mpc, make_shield, make_train_env, shield_predictor_path,
+                   shield_settings, write_json)
 
 
 def decision_ms(module, env, n: int = 50) -> float:
@@ -86,6 +88,9 @@ def evaluate(cfg: DictConfig) -> dict:
                 mpc_share=shield.stats["mpc_steps"] / max(result["consecutive_shield"]["steps"], 1),
                 decision_ms_p50=shield.decision_ms(50), decision_ms_p95=shield.decision_ms(95),
                 decision_ms_max=shield.decision_ms(100), **shield.stats)
+            report = Path(str(shield_predictor_path(cfg))).with_suffix(".json") if cfg.shield.drop_predictor else None
+            if report is not None and report.exists():  # what the predictor's fit measured on its held-out episodes
+                result["consecutive_shield"]["drop_predictor_report"] = json.loads(report.read_text())
     if e.mpc_episodes:
         mpc = make_mpc(cfg)
         mpc_env = make_train_env(cfg, seed_offset=e.seed_offset)

@@ -53,7 +53,16 @@ def make_mpc(cfg, obj=None) -> MPCPolicy:
 
 def make_shield(cfg, actor, mpc: MPCPolicy | None = None) -> SafetyShield:
     """The MPC safety shield of ``config/shield`` around ``actor`` (with ``mpc``, or the run's MPC)."""
-    return SafetyShield(actor, mpc if mpc is not None else make_mpc(cfg), **shield_settings(cfg))
+    settings = dict(shield_settings(cfg), drop_predictor=shield_predictor_path(cfg))
+    return SafetyShield(actor, mpc if mpc is not None else make_mpc(cfg), **settings)
+
+
+def shield_predictor_path(cfg) -> Path | None:
+    """``shield.drop_predictor`` as a path; a relative one names a file of the run (fit_drop_predictor.py's output)."""
+    if not cfg.shield.get("drop_predictor"):
+        return None
+    path = Path(cfg.shield.drop_predictor)
+    return path if path.is_absolute() else Path(cfg.run_dir) / "online" / cfg.run_name / path
 
 
 def shield_settings(cfg) -> dict:

@@ -1,5 +1,6 @@
 """Policy-side modules: the MPC (CEM over gait primitives on the digital twin) and the learner's networks."""
 from torchrl_mpc.modules.cem import CEM
+from torchrl_mpc.modules.drop_predictor import DropPredictor
 from torchrl_mpc.modules.costs import GraspCost, HeadingCost, Prediction, RotationCost, heading, predicted_drop, rotation_progress
 from torchrl_mpc.modules.mpc import MPC_TASKS, MPCPolicy, make_allegro_mpc
 from torchrl_mpc.modules.primitives import GAIT_NAMES, GaitPrimitives
@@ -12,6 +13,7 @@ from torchrl_mpc.modules.critic import EnsembleMLP, make_critic
 
 __all__ = [
     "CEM",
+    "DropPredictor",
     "GAIT_NAMES",
     "GaitPrimitives",
     "GraspCost",

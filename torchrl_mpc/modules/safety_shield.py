@@ -23,7 +23,10 @@ counts checks, interventions, steps per controller (``mpc_steps``: every fallbac
 (``hold_steps``); :meth:`SafetyShield.decision_ms` gives the timings.
 
 The twin's prediction is nominal (no latency, nominal friction and masses): it misses drops the
-reality gap causes, and it flags some that would not happen. ``drop_radius`` trades the two.
+reality gap causes, and it flags some that would not happen. ``drop_radius`` trades the two. A
+``drop_predictor`` (:class:`~torchrl_mpc.modules.DropPredictor`, fitted on the plant's own rollouts) is a
+second, earlier warning: when it warns on the measured state and the proposed action, the fallback takes
+over without the look-ahead (counted in ``stats["predictor_interventions"]``).
 """
 from __future__ import annotations
 
@@ -46,6 +49,7 @@ from torchrl_mpc.envs.scene import action_to_targets, targets_to_action
 from torchrl_mpc.envs.task import DROP_RADIUS, ROTATION_OBS_DIM, obs_slices
 from torchrl_mpc.envs.twin import DigitalTwin
 from torchrl_mpc.modules.costs import drop_margin
+from torchrl_mpc.modules.drop_predictor import DropPredictor
 from torchrl_mpc.modules.mpc import MPCPolicy
 
 __all__ = ["SafetyShield", "FALLBACKS"]
@@ -85,6 +89,8 @@ class SafetyShield(TensorDictModuleBase):
             ``"safer"`` (per step, the MPC's action or the hold, whichever the twin predicts keeps the object).
         drop_radius: the look-ahead counts a drop when the object gets further than this from the palm
             centre, or below the palm (default: the task's rule, 0.10 m).
+        drop_predictor: a :class:`~torchrl_mpc.modules.DropPredictor` (or the path of one it saved): where it
+            warns, the fallback takes over without asking the twin; ``None``: the twin's look-ahead alone.
         observation_key, action_key, is_init_key, measured_state_key: tensordict keys.
 
     Examples:
@@ -111,6 +117,7 @@ class SafetyShield(TensorDictModuleBase):
         chunk_length: int = 10,
         fallback: str = "mpc",
         drop_radius: float | None = None,
+        drop_predictor: DropPredictor | str | None = None,
         observation_key="observation",
         action_key="action",
         is_init_key="is_init",
@@ -141,7 +148,13 @@ class SafetyShield(TensorDictModuleBase):
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
         if drop_radius is not None and not 0.0 < drop_radius <= DROP_RADIUS:
             raise ValueError(f"drop_radius must be in (0, {DROP_RADIUS}] m (the task's drop rule), got {drop_radius!r}")
+        if isinstance(drop_predictor, (str, bytes)) or hasattr(drop_predictor, "__fspath__"):
+            drop_predictor = DropPredictor.load(drop_predictor)
+        if drop_predictor is not None and not isinstance(drop_predictor, DropPredictor):
+            raise TypeError(f"drop_predictor must be a DropPredictor or the path of one, "
+                            f"got {type(drop_predictor).__name__}")
         self.policy, self.mpc, self.twins = policy, mpc, twins
+        self.drop_predictor = drop_predictor
         self.lookahead, self.chunk_length, self.fallback = lookahead, chunk_length, fallback
         self.drop_radius = DROP_RADIUS if drop_radius is None else float(drop_radius)
         self.observation_key, self.action_key, self.is_init_key = observation_key, action_key, is_init_key
@@ -154,7 +167,8 @@ class SafetyShield(TensorDictModuleBase):
         self._substeps = [int(round(CONTROL_DT / twin.model.opt.timestep)) for twin in twins]
         self._palm = self._datas[0].site_xpos[twins[0].index.palm_site].copy()
         self._remaining: dict[int, int] = {}  # per env row: MPC steps left in the current intervention
-        self.stats = dict(checks=0, interventions=0, policy_steps=0, mpc_steps=0, hold_steps=0)
+        self.stats = dict(checks=0, interventions=0, predictor_interventions=0, policy_steps=0, mpc_steps=0,
+                          hold_steps=0)
         self._decision_ms: list[float] = []
 
     @property
@@ -278,6 +292,8 @@ class SafetyShield(TensorDictModuleBase):
         obs_np = obs_all.detach().cpu().double().numpy()
         measured_np = flat.get(self.measured_state_key).detach().cpu().double().numpy()
         actions_np = proposed.get(self.action_key).detach().cpu().double().numpy()
+        warns = (self.drop_predictor.warns(torch.as_tensor(measured_np), torch.as_tensor(actions_np)).cpu()
+                 if self.drop_predictor is not None else torch.zeros(n, dtype=torch.bool))
         policy_ms = 1e3 * (time.perf_counter() - start) / n
 
         controller = torch.full((n,), POLICY, dtype=torch.int64)
@@ -291,7 +307,8 @@ class SafetyShield(TensorDictModuleBase):
                 continue
             t0 = time.perf_counter()
             self.stats["checks"] += 1
-            if self._predicts_drop(obs_np[i], measured_np[i], actions_np[i], obs_all.device):
+            if bool(warns[i]) or self._predicts_drop(obs_np[i], measured_np[i], actions_np[i], obs_all.device):
+                self.stats["predictor_interventions"] += int(warns[i])
                 intervened[i] = True  # a predicted drop: the MPC takes over
                 controller[i] = MPC
                 self._remaining[i] = self.chunk_length

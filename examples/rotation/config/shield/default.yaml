@@ -10,3 +10,5 @@ drop_radius: null             # m from the palm centre that counts as a drop in 
 edge_twin: null               # null: the look-ahead runs on the MPC's nominal twin only; a dict of twin parameters
                               # (e.g. {object_friction: 0.3, object_mass: 0.2, gain_scale: 0.6}, the gap's worst
                               # edges): a second look-ahead on that twin, a drop on either counts
+drop_predictor: null          # null: the twin's look-ahead alone; a DropPredictor file (fit_drop_predictor.py; a
+                              # relative path is under online/<run_name>/): where it warns, the fallback takes over
