@@ -212,3 +212,21 @@ def test_render_rgb_array_and_video(tmp_path):
     metrics = record_episode(env, lambda obs, info: home, tmp_path / "ep.mp4", seed=0)
     assert metrics["steps"] == 4 and (tmp_path / "ep.mp4").stat().st_size > 0
     env.close()
+
+
+def test_a_copy_of_the_plant_replays_it_exactly():
+    # scripts/fallback_oracle.py replays drops from copies of the plant: its state, latency queue and noise
+    # generators must all travel with the copy
+    import copy
+
+    env = RotationEnv(obj="hex45", gap="hardware-like", continuous=True, max_episode_steps=100)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        env.step(rng.uniform(-1, 1, 16).astype(np.float32))
+    twin = copy.deepcopy(env)
+    for _ in range(20):
+        action = rng.uniform(-1, 1, 16).astype(np.float32)
+        (a, *_), (b, *_) = env.step(action), twin.step(action)
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(env.step(np.ones(16, np.float32))[0], twin.step(-np.ones(16, np.float32))[0])
