@@ -483,17 +483,19 @@ def test_the_shield_table_says_which_fallback_took_over_and_who_dropped(monkeypa
 
     learned = test("safer", {"policy": 0, "mpc": 1, "hold": 0}, predictor="drop_predictor.pt")
     learned.update(predictor_interventions=20, drop_predictor_report=dict(
-        rollouts={"deterministic": dict(steps=100, drops=3), "sampled": dict(steps=100, drops=5)}, seed_offset=50000,
+        run="learned_seed0", rollouts={"deterministic": dict(steps=100, drops=3), "sampled": dict(steps=100, drops=5)}, seed_offset=50000,
         roc_auc=0.97, horizon=10, false_alarm_rate=0.005, held_out_drops=4, warned_ahead={"5": 0.75, "10": 0.5}))
     doc = "\n".join(shield_lines({"old": test(), "mpc": test("mpc", {"policy": 1, "mpc": 2}),
-                                  "hold": test("hold", {"policy": 0, "mpc": 1, "hold": 2}, 0.08), "learned": learned}))
+                                  "hold": test("hold", {"policy": 0, "mpc": 1, "hold": 2}, 0.08), "learned": learned,
+                                  "learned again": dict(learned)}))
     assert "| old | 10; 0.10 | twin | mpc | 10 | 1000 of 1000 | 3 | - |" in doc  # before fallbacks and drop logging
     assert "| mpc | 10; 0.10 | twin | mpc | 10 | 1000 of 1000 | 3 | 1 / 2 / 0 |" in doc
     assert "| hold | 10; 0.08 | twin | hold | 10 | 1000 of 1000 | 3 | 0 / 1 / 2 |" in doc
     assert "| learned | 10; 0.10 | twin + drop predictor | safer | 10 | 1000 of 1000 | 3 | 0 / 1 / 0 |" in doc
     assert "| 50 (1.0 %; 20) |" in doc and "| 50 (1.0 %) |" in doc
-    assert ("The drop predictor of learned: fitted by `examples/rotation/fit_drop_predictor.py` on 200 plant steps"
+    assert ("The drop predictor of learned_seed0: fitted by `examples/rotation/fit_drop_predictor.py` on 200 plant steps"
             in doc and "8 drops" in doc and "ROC AUC 0.970" in doc and "of 4 held-out drops 75 % warned" in doc)
+    assert doc.count("The drop predictor of") == 1  # the tests that share a predictor report it once
 
 
 def test_the_demo_writes_its_plot_report_and_video(tiny_run):

@@ -235,8 +235,9 @@ def shield_lines(shielded: dict[str, dict], bench: dict | None = None,
              "The policy behind `torchrl_mpc.modules.SafetyShield`: every step its next actions are played forward on "
              "the nominal twin from the measured state; when the object would leave the hand, the fallback takes over "
              "for a chunk: the MPC (mpc), the last joint command held (hold), or per step whichever of the two the twin "
-             "predicts keeps the object (safer). Same learner and plant seed as the test without it (the consecutive "
-             "table).", "",
+             "predicts keeps the object (safer). Warned by twin + drop predictor: the fallback also takes over where a "
+             "drop predictor fitted on the plant's own rollouts warns (`torchrl_mpc.modules.DropPredictor`). Same "
+             "learner and plant seed as the test without it (the consecutive table).", "",
              "| learner | look-ahead (steps; drop radius, m) | warned by | fallback | chunk (steps) | rotations | drops "
              "| drops with the policy / the MPC / the hold in charge | speed over the test (deg/s) "
              "| interventions (share of checks; by the predictor) | fallback share of steps "
@@ -256,11 +257,12 @@ def shield_lines(shielded: dict[str, dict], bench: dict | None = None,
                      f"{c['interventions']} ({100 * c['intervention_rate']:.1f} %{by_predictor}) | "
                      f"{100 * c['mpc_share']:.1f} % | {c['decision_ms_p50']:.1f} / {c['decision_ms_p95']:.1f} / "
                      f"{c['decision_ms_max']:.1f} |")
-        if c.get("drop_predictor_report"):
-            predictors.append((label, c["drop_predictor_report"]))
-    for label, r in predictors:  # fit_drop_predictor.py's report on its held-out calibration episodes
+        report = c.get("drop_predictor_report")
+        if report and all(report != seen for seen in predictors):  # the tests that share a predictor: once
+            predictors.append(report)
+    for r in predictors:  # fit_drop_predictor.py's report on its held-out calibration episodes
         rollouts = r["rollouts"]
-        lines += ["", f"The drop predictor of {label}: fitted by `examples/rotation/fit_drop_predictor.py` on "
+        lines += ["", f"The drop predictor of {r['run']}: fitted by `examples/rotation/fit_drop_predictor.py` on "
                   f"{sum(p['steps'] for p in rollouts.values())} plant steps of the learner on calibration plants "
                   f"(seed offset {r['seed_offset']}; {sum(p['drops'] for p in rollouts.values())} drops, deterministic "
                   f"and sampled actions); on its held-out episodes ROC AUC {r['roc_auc']:.3f} for a drop within "
