@@ -96,17 +96,17 @@ def main() -> None:
             plant = make_plant(args.seed + episode, args.episode_steps)
             td = plant.reset()
             history = deque(maxlen=lead_max)  # (gym env copy, tensordict) before each of the last steps
-            dropped = False
+            dropped, drop_step = False, None
             for t in range(args.episode_steps):
                 history.append((copy.deepcopy(plant.base_env._env), td.clone()))
                 td = plant.step(actor(td))
                 steps += 1
                 if bool(td["next", "done"]):
-                    dropped = bool(td["next", "dropped"])
+                    dropped, drop_step = bool(td["next", "dropped"]), t
                     break
                 td = step_mdp(td)
             if dropped:
-                row = dict(episode=episode, seed=args.seed + episode, step=t, outcome={})
+                row = dict(episode=episode, seed=args.seed + episode, step=drop_step, outcome={})
                 for k in args.leads:
                     if k > len(history):
                         continue
@@ -115,7 +115,7 @@ def main() -> None:
                     row["outcome"][k] = {f: replay(spare, snapshot, before, f, k + args.after, actor, mpc)
                                          for f in FALLBACKS}
                 drops.append(row)
-                print(f"drop {len(drops)} (episode {episode}, step {t}):",
+                print(f"drop {len(drops)} (episode {episode}, step {drop_step}):",
                       {k: {f: v for f, v in o.items()} for k, o in row["outcome"].items()},
                       f"{time.perf_counter() - start:.0f} s", flush=True)
             episode += 1

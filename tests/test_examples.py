@@ -483,7 +483,8 @@ def test_the_shield_table_says_which_fallback_took_over_and_who_dropped(monkeypa
 
     learned = test("safer", {"policy": 0, "mpc": 1, "hold": 0}, predictor="drop_predictor.pt")
     learned.update(predictor_interventions=20, drop_predictor_report=dict(
-        run="learned_seed0", rollouts={"deterministic": dict(steps=100, drops=3), "sampled": dict(steps=100, drops=5)}, seed_offset=50000,
+        run="learned_seed0", rollouts={"deterministic": dict(steps=100, drops=3), "sampled": dict(steps=100, drops=5)},
+        seed_offset=50000,
         roc_auc=0.97, horizon=10, false_alarm_rate=0.005, held_out_drops=4, warned_ahead={"5": 0.75, "10": 0.5}))
     doc = "\n".join(shield_lines({"old": test(), "mpc": test("mpc", {"policy": 1, "mpc": 2}),
                                   "hold": test("hold", {"policy": 0, "mpc": 1, "hold": 2}, 0.08), "learned": learned,

@@ -284,7 +284,9 @@ def shield_lines(shielded: dict[str, dict], bench: dict | None = None,
         m = b["mpc_steps_ms"]
         flags = f"--fallback {b['shield'].get('fallback', 'mpc')}"
         flags += " --drop-predictor" if b["shield"].get("drop_predictor") else ""
-        lines.append(f"With `{flags}` (the same test): p50 {b['decision_ms']['p50']:.1f} / p95 "
+        same = not bench or b.get("checkpoint") == bench.get("checkpoint")
+        test = "the same test" if same else f"the same test, learner `{b.get('checkpoint')}`"
+        lines.append(f"With `{flags}` ({test}): p50 {b['decision_ms']['p50']:.1f} / p95 "
                      f"{b['decision_ms']['p95']:.1f} / max {b['decision_ms']['p100']:.1f} ms over every step; on the "
                      f"fallback's steps p50 {m.get('p50', float('nan')):.1f} / p95 {m.get('p95', float('nan')):.1f} ms; "
                      f"{b['over_tick']} steps over the tick.")

@@ -260,17 +260,6 @@ extended:                     # the extended evaluation after 20 online minutes 
         python examples/rotation/evaluate.py run_dir=runs/safety run_name=continuous_low_noise_seed0 evaluate.episodes=5
         evaluate.consecutive_rotations=1000 shield.enabled=true shield.fallback=safer shield.chunk_length=30
         shield.drop_predictor=drop_predictor.pt evaluate.output=consecutive_shield_safer_chunk30_predictor.json
-    - label: >-
-        exploration=low_noise, continuous training episodes, 45 online minutes, behind the shield, the MPC's chunk of
-        30 steps, the twin's warning alone
-      experiment: low_noise_variants
-      run: continuous_low_noise_seed0
-      file: consecutive_shield_mpc_chunk30.json
-      key: consecutive_shield
-      command: >-
-        python examples/rotation/evaluate.py run_dir=runs/safety run_name=continuous_low_noise_seed0 evaluate.episodes=5
-        evaluate.consecutive_rotations=1000 shield.enabled=true shield.chunk_length=30
-        evaluate.output=consecutive_shield_mpc_chunk30.json
     - label: exploration=low_noise, trained behind the MPC safety shield, seed 0, 45 online minutes
       experiment: low_noise_variants
       run: shield_low_noise_seed0
@@ -404,15 +393,17 @@ target_notes:                 # what we think limits a missed target (shown only
     the shield with the safer fallback repeated the MPC fallback's drops step for step (the low-noise variants
     section). Intervening earlier, with a tighter drop radius in the look-ahead, handed over more often and dropped
     more. A second look-ahead on a twin at the gap's edges did not help either (docs/experiments/shield_calibration).
-    An earlier warning learned from the plant's own rollouts (the drop predictor, warned by column) did fire well
-    ahead of most held-out drops, and behind it the safer fallback dropped least of all these tests, but the drops
-    still came with the fallback in charge. Replaying plant drops from copies of the plant
-    (docs/experiments/fallback_oracle) bounds what any warning can buy with these fallbacks: even warned ten steps
-    ahead, the MPC's chunk saves well under half of the drops, because the policy loses the object again once
-    handed back, while the MPC kept in charge saves most. Two steps ahead, where the twin's look-ahead tends to warn,
-    almost nothing saves them. What limits this row is the hand-back: a policy that steers itself back into the
-    states it dropped from, and an MPC too slow to keep in charge. It helps most behind a learner that is already
-    steady (the continuous low-noise learner: fewest drops, and it intervened least).
+    An earlier warning learned from the plant's own rollouts (the drop predictor, warned by column) fires well ahead
+    of most held-out drops. With it the MPC's chunk kept control longer, and those tests dropped least of all and ran
+    faster than the others; the safer fallback gained less from the warning and lost it with a longer chunk. The
+    drops still came with the fallback in charge. Replaying plant drops from copies of the plant
+    (docs/experiments/fallback_oracle) bounds what a warning can buy with these fallbacks: warned ten steps ahead,
+    a ten-step MPC chunk saves well under half of the drops, because the policy loses the object again once handed
+    back, while the MPC kept in charge saves most. Two steps ahead, where the twin's look-ahead tends to warn, almost
+    nothing saves them. What limits this row: the warning's lead, a policy that steers back into the states it
+    dropped from once handed back, and the MPC's own drops from the states it is handed. The chunk lengths were
+    compared on the evaluation plant seed, not chosen on calibration seeds, so the best of them is an optimistic
+    figure. It helps most behind a learner that is already steady (the continuous low-noise learner).
   cylinder: >-
     Both learners rotate the cylinder before adapting (the adaptation table's transfer column; the low-noise one at
     20/20 without a drop). The drops come while guidance-only adaptation learns on the new object, with no replay of
