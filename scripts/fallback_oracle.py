@@ -34,9 +34,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from torchrl_mpc.data import load_learner_state, write_json
 from torchrl_mpc.envs import make_env
-from torchrl_mpc.envs.measured_state import MEASURED_STATE_KEY, MEASURED_STATE_LAYOUT
-from torchrl_mpc.envs.scene import targets_to_action
+from torchrl_mpc.envs.measured_state import MEASURED_STATE_KEY
 from torchrl_mpc.modules import make_actor
+from torchrl_mpc.modules.safety_shield import _holding
 
 ROOT = Path(__file__).resolve().parents[1]
 FALLBACKS = ("policy", "mpc", "hold", "mpc_throughout")
@@ -57,9 +57,8 @@ def replay(spare, snapshot, td, fallback: str, steps: int, actor, mpc) -> int | 
         if in_charge in ("mpc", "mpc_throughout"):
             td["is_init"] = torch.tensor([step == 0])  # a new chunk starts from the MPC's prior, as in the shield
             td = mpc(td)
-        elif in_charge == "hold":
-            last = td[MEASURED_STATE_KEY][..., MEASURED_STATE_LAYOUT["last_command"]].numpy()
-            td["action"] = torch.as_tensor(np.clip(targets_to_action(last), -1, 1), dtype=torch.float32)
+        elif in_charge == "hold":  # the shield's hold fallback
+            td["action"] = torch.as_tensor(_holding(td[MEASURED_STATE_KEY].numpy()), dtype=torch.float32)
         else:
             td = actor(td)
         td = spare.step(td)

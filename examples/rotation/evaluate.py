@@ -88,7 +88,8 @@ def evaluate(cfg: DictConfig) -> dict:
                 mpc_share=shield.stats["mpc_steps"] / max(result["consecutive_shield"]["steps"], 1),
                 decision_ms_p50=shield.decision_ms(50), decision_ms_p95=shield.decision_ms(95),
                 decision_ms_max=shield.decision_ms(100), **shield.stats)
-            report = Path(str(shield_predictor_path(cfg))).with_suffix(".json") if cfg.shield.drop_predictor else None
+            predictor = shield_predictor_path(cfg)
+            report = predictor.with_suffix(".json") if predictor is not None else None
             if report is not None and report.exists():  # what the predictor's fit measured on its held-out episodes
                 result["consecutive_shield"]["drop_predictor_report"] = json.loads(report.read_text())
     if e.mpc_episodes:

@@ -30,6 +30,8 @@ _ACTION_DIM = 16
 FEATURE_DIM = MEASURED_STATE_DIM - 1 + _ACTION_DIM
 #: Steps further than this from a drop count as safe when the false-alarm rate is set.
 _SAFE_STEPS = 30
+#: Steps to a drop in an episode that does not drop.
+_NEVER = int(np.iinfo(np.int32).max)
 
 
 def steps_to_drop(episode: np.ndarray, dropped_at: dict[int, int], step: np.ndarray) -> np.ndarray:
@@ -40,8 +42,7 @@ def steps_to_drop(episode: np.ndarray, dropped_at: dict[int, int], step: np.ndar
         >>> steps_to_drop(np.array([0, 0, 1]), {0: 1}, np.array([0, 1, 0])).tolist()
         [1, 0, 2147483647]
     """
-    never = np.iinfo(np.int32).max
-    return np.array([dropped_at[e] - s if e in dropped_at else never for e, s in zip(episode.tolist(), step.tolist())],
+    return np.array([dropped_at[e] - s if e in dropped_at else _NEVER for e, s in zip(episode.tolist(), step.tolist())],
                     dtype=np.int64)
 
 
@@ -90,8 +91,10 @@ class DropPredictor(nn.Module):
 
     def forward(self, measured: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The drop logit, ``(...)``."""
-        x = (self.features(measured, action) - self.mean) / self.scale
-        return self.net(x).squeeze(-1)
+        return self._logits(self.features(measured, action))
+
+    def _logits(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net((features - self.mean) / self.scale).squeeze(-1)
 
     @torch.no_grad()
     def warns(self, measured: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -120,7 +123,7 @@ class DropPredictor(nn.Module):
             raise ValueError(f"false_alarm_rate and held_out must lie in (0, 1), got {false_alarm_rate}, {held_out}")
         label = to_drop <= horizon
         episodes = np.unique(episode)
-        dropped = np.unique(episode[to_drop < np.iinfo(np.int32).max])
+        dropped = np.unique(episode[to_drop < _NEVER])
         if len(dropped) < 4 or label.all():
             raise ValueError(f"fitting a drop predictor needs at least 4 episodes that drop and steps that do not; "
                              f"got {len(dropped)} dropping episodes of {len(episodes)}: collect more rollouts")
@@ -141,18 +144,16 @@ class DropPredictor(nn.Module):
         y = torch.as_tensor(label, dtype=torch.float32)
         pos_weight = torch.tensor(float((~label[train]).sum()) / float(label[train].sum()))
         optim = torch.optim.Adam(predictor.net.parameters(), lr=lr, weight_decay=1e-4)
-        measured_t, actions_t = torch.as_tensor(measured), torch.as_tensor(actions)
         for _ in range(iterations):
             rows = torch.as_tensor(rng.choice(train, batch_size))
-            loss = nn.functional.binary_cross_entropy_with_logits(
-                predictor(measured_t[rows], actions_t[rows]), y[rows], pos_weight=pos_weight)
+            loss = nn.functional.binary_cross_entropy_with_logits(predictor._logits(x[rows]), y[rows],
+                                                                  pos_weight=pos_weight)
             optim.zero_grad()
             loss.backward()
             optim.step()
 
         with torch.no_grad():
-            score = torch.cat([predictor(measured_t[i : i + 8192], actions_t[i : i + 8192])
-                               for i in range(0, n, 8192)]).numpy()
+            score = predictor._logits(x).numpy()
         safe = is_test & (to_drop > _SAFE_STEPS)
         predictor.threshold.fill_(float(np.quantile(score[safe], 1.0 - false_alarm_rate)))
         return predictor, predictor._report(score, label, to_drop, episode, is_test, safe)
@@ -160,11 +161,11 @@ class DropPredictor(nn.Module):
     def _report(self, score, label, to_drop, episode, is_test, safe) -> dict:
         thr = float(self.threshold)
         warned = score > thr
-        lead = {}  # per held-out drop: how many steps ahead its first warning in the horizon's window came
-        for e in np.unique(episode[is_test & (to_drop < np.iinfo(np.int32).max)]):
+        leads = []  # per held-out drop: how many steps ahead its first warning within twice the horizon came
+        for e in np.unique(episode[is_test & (to_drop < _NEVER)]):
             rows = (episode == e) & (to_drop <= 2 * self.horizon) & warned
-            lead[int(e)] = int(to_drop[rows].max()) if rows.any() else -1
-        leads = np.array(list(lead.values()))
+            leads.append(int(to_drop[rows].max()) if rows.any() else -1)
+        leads = np.array(leads)
         return dict(
             horizon=self.horizon,
             threshold=thr,
