@@ -1,6 +1,6 @@
 """Size and write time of one online-training checkpoint at 10k and 100k online rows.
 
-A checkpoint is one :class:`torchrl_mpc.data.CheckpointStore` generation: the learner (actor, 10 critics,
+A checkpoint is one :class:`torchrl_mpc.persistence.CheckpointStore` generation: the learner (actor, 10 critics,
 targets, temperature, three Adam states; paper sizes) and the online replay's filled rows in 8192-row
 chunks. The first checkpoint at a given size writes every chunk; every later one (measured after one
 checkpoint interval of new rows, ``--interval``, 600 by default as in ``config/train.yaml``) writes the
@@ -35,7 +35,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from torchrl_mpc.data import CheckpointStore, buffer_payload, learner_state
+from torchrl_mpc.persistence import CheckpointStore, buffer_payload, learner_state
 from torchrl_mpc.modules import make_actor, make_critic
 from torchrl_mpc.objectives import EnsembleSACLoss
 

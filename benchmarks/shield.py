@@ -26,7 +26,7 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from torchrl_mpc.data import load_learner_state
+from torchrl_mpc.persistence import load_learner_state
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.modules import SafetyShield, make_actor
 from torchrl_mpc.modules.safety_shield import FALLBACKS

@@ -22,7 +22,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_mpc.data import CheckpointError, load_learner_state, load_mpc_buffer, mpc_dataset_path, write_json
+from torchrl_mpc.persistence import CheckpointError, load_learner_state, load_mpc_buffer, mpc_dataset_path, write_json
 from torchrl_mpc.modules import make_actor, make_critic
 from torchrl_mpc.objectives import EnsembleSACLoss
 

@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_mpc.data import CheckpointError, load_learner_state, load_mpc_buffer, write_json
+from torchrl_mpc.persistence import CheckpointError, load_learner_state, load_mpc_buffer, write_json
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.modules import make_actor, set_constant_std
 

@@ -32,7 +32,7 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from torchrl_mpc.data import load_learner_state, write_json
+from torchrl_mpc.persistence import load_learner_state, write_json
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.envs.measured_state import MEASURED_STATE_KEY
 from torchrl_mpc.modules import make_actor

@@ -12,7 +12,7 @@ import signal
 import sys
 from pathlib import Path
 
-import torchrl_mpc.data.generations as generations
+import torchrl_mpc.persistence.generations as generations
 
 
 def main() -> None:

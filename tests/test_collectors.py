@@ -5,7 +5,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.data import Bounded, Composite, Unbounded
 
-from torchrl_mpc.collectors import CONTROLLER_KEY, MPC, POLICY, ChunkedMixturePolicy, ChunkSchedule
+from torchrl_mpc.collectors import CONTROLLER_KEY, ChunkSchedule, ChunkedMixturePolicy, MPC, POLICY
 
 ACT = 3
 

@@ -7,8 +7,9 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from conftest import PALM, REST_POS, ScriptedHand, rolled, yawed
-from torchrl_mpc.collectors import MPC, evaluate_consecutive, evaluate_continuous, evaluate_reorientation, evaluate_rotation
-from torchrl_mpc.data import DropLog
+from torchrl_mpc.collectors import MPC
+from torchrl_mpc.evaluation import evaluate_consecutive, evaluate_continuous, evaluate_reorientation, evaluate_rotation
+from torchrl_mpc.persistence import DropLog
 from torchrl_mpc.envs import make_env
 
 HOLD = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])

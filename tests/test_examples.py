@@ -299,7 +299,7 @@ def test_resuming_with_other_env_settings_is_refused(tiny_run):
 
 
 def test_a_resumed_table_drops_the_rows_logged_after_its_checkpoint(tmp_path):
-    from torchrl_mpc.data import MetricsTable
+    from torchrl_mpc.persistence import MetricsTable
 
     table = MetricsTable(tmp_path / "t.csv")
     for frames in (10, 20, 30):
@@ -351,7 +351,7 @@ def test_the_online_stage_starts_from_the_pretrained_std_or_from_start_std(monke
     from train_online import start_learner
     from utils import fingerprint, make_learner
 
-    from torchrl_mpc.data import save_learner_state
+    from torchrl_mpc.persistence import save_learner_state
     from torchrl_mpc.modules import set_constant_std
 
     cfg = OmegaConf.create(dict(seed=0, env=dict(task="rotation"), network=dict(num_cells=[32, 32], ensemble_size=2),
@@ -577,7 +577,7 @@ def _with_tiny_inputs(tiny_run, run_dir):
 
 
 def test_two_plants_on_the_clock_feed_the_async_learner_the_same_replay_rows_as_lockstep(tiny_run, tmp_path):
-    from torchrl_mpc.data import CheckpointStore
+    from torchrl_mpc.persistence import CheckpointStore
 
     run_dir = _with_tiny_inputs(tiny_run, tmp_path)
     run("train_async.py", f"run_dir={run_dir}", "online.total_steps=80", "async_learning.plants=2", *TINY_ASYNC)
@@ -633,7 +633,7 @@ def test_the_exploration_presets_set_the_online_std_and_entropy_target(tmp_path,
 def test_a_failing_learner_stops_the_plants_and_commits_its_checkpoint(tiny_run, tmp_path, monkeypatch):
     import multiprocessing
 
-    from torchrl_mpc.data import CheckpointStore
+    from torchrl_mpc.persistence import CheckpointStore
 
     monkeypatch.syspath_prepend(str(EXAMPLES))
     import train_async
@@ -668,7 +668,7 @@ def test_a_plant_that_dies_stops_the_run_with_the_learner_checkpoint_consistent(
     import os
     import signal
 
-    from torchrl_mpc.data import CheckpointStore
+    from torchrl_mpc.persistence import CheckpointStore
 
     monkeypatch.syspath_prepend(str(EXAMPLES))
     import train_async
@@ -736,7 +736,7 @@ def test_the_drop_report_groups_scripted_drops(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(RESULTS))
     from drop_report import report
 
-    from torchrl_mpc.data.drop_log import DROP_FIELDS
+    from torchrl_mpc.persistence.drop_log import DROP_FIELDS
 
     fields = ("online_step", "controller", "steps_since_mpc", "speed_deg_s_1s", "psi_deg", "episode_step",
               "rotations", "tip_contacts")

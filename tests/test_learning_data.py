@@ -4,7 +4,14 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer
 
-from torchrl_mpc.data import OFFLINE, ONLINE, AddNextAction, MixedReplayBuffer, ReturnWeightedEpisodeSampler, add_next_action
+from torchrl_mpc.data import (
+    AddNextAction,
+    MixedReplayBuffer,
+    OFFLINE,
+    ONLINE,
+    ReturnWeightedEpisodeSampler,
+    add_next_action,
+)
 
 
 # -- next action ---------------------------------------------------------------------------------

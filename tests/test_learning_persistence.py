@@ -6,9 +6,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer
 
-from torchrl_mpc.data import (
+from torchrl_mpc.data import MixedReplayBuffer
+from torchrl_mpc.persistence import (
     CheckpointStore,
-    MixedReplayBuffer,
     atomic_torch_save,
     load_buffer,
     load_learner_state,

@@ -9,7 +9,7 @@ from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayB
 from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
-from torchrl_mpc.data import OFFLINE, ONLINE, MixedReplayBuffer, add_next_action
+from torchrl_mpc.data import MixedReplayBuffer, OFFLINE, ONLINE, add_next_action
 from torchrl_mpc.modules import make_actor, make_critic
 from torchrl_mpc.objectives import BCPretrainLoss, EnsembleSACLoss, SoftSARSALoss
 

@@ -23,7 +23,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from torchrl_mpc.data import (
+from torchrl_mpc.persistence import (
     CheckpointError,
     CheckpointStore,
     InsufficientDiskSpace,
@@ -35,7 +35,7 @@ from torchrl_mpc.data import (
     restore_buffer,
     save_buffer,
 )
-from torchrl_mpc.data.generations import _sha256
+from torchrl_mpc.persistence.generations import _sha256
 
 ROOT = Path(__file__).parents[1]
 EXAMPLES = ROOT / "examples" / "rotation"

@@ -120,7 +120,7 @@ def test_shield_needs_an_mpc_with_a_twin():
 
 
 def test_guidance_keeps_the_shields_tags_and_counts_its_steps_as_the_mpcs(mpc):
-    from torchrl_mpc.collectors import ChunkedMixturePolicy, ChunkSchedule
+    from torchrl_mpc.collectors import ChunkSchedule, ChunkedMixturePolicy
 
     shield = SafetyShield(SHAKE, mpc, lookahead=10, chunk_length=5)
     mix = ChunkedMixturePolicy(shield, mpc, ChunkSchedule(p0=1.0, ramp_steps=1, chunk_length=40), spec=shield.spec,

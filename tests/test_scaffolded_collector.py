@@ -9,7 +9,7 @@ from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
 from tensordict import TensorDict
 
-from torchrl_mpc.collectors import CONTROLLER_KEY, MPC, WEIGHTS_VERSION_KEY, ChunkSchedule, ScaffoldedCollector
+from torchrl_mpc.collectors import CONTROLLER_KEY, ChunkSchedule, MPC, ScaffoldedCollector, WEIGHTS_VERSION_KEY
 from torchrl_mpc.envs import PLANT_ID_KEY, PlantTag, make_env
 from torchrl_mpc.modules import make_actor, make_allegro_mpc
 

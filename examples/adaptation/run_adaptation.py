@@ -27,7 +27,7 @@ from pathlib import Path
 
 import yaml
 
-from torchrl_mpc.data import atomic_torch_save, load_learner_file
+from torchrl_mpc.persistence import atomic_torch_save, load_learner_file
 from torchrl_mpc.envs import OBJECTS
 
 HERE = Path(__file__).parent

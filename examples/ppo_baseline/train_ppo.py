@@ -32,8 +32,8 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
-from torchrl_mpc.collectors import evaluate_rotation
-from torchrl_mpc.data import MetricsTable, RunLock, load_learner_state, save_learner_state, write_json
+from torchrl_mpc.evaluation import evaluate_rotation
+from torchrl_mpc.persistence import MetricsTable, RunLock, load_learner_state, save_learner_state, write_json
 from torchrl_mpc.envs import ActionEMA, ActionNoise, ObservationNoise, make_env
 
 

@@ -1,7 +1,7 @@
 """Where do the drops come from? A summary of the ``drops.csv`` rows of one or more online runs.
 
 Each online run (``train_online.py``, ``train_async.py``) logs a row per training drop
-(``torchrl_mpc.data.DropLog``). This script groups them by who was in charge, by how fast the object
+(``torchrl_mpc.persistence.DropLog``). This script groups them by who was in charge, by how fast the object
 turned over the last second, by how long since the MPC last acted, by the episode step, the rotation
 reached and the rotations done, and by the grasp on the step before the drop, and normalises by the steps each controller ran
 (``summary.json``) where it can.

@@ -9,7 +9,7 @@ and carries observation, action, reward, next observation, done flags, ``control
 (drop, timeout) are counted in the summary but not kept.
 
 Writes ``<run_dir>/mpc_data/dataset`` (a checkpoint store of tensors and JSON that loads without
-unpickling; see ``torchrl_mpc.data.save_buffer``) and ``summary.json``. After every attempt the buffer
+unpickling; see ``torchrl_mpc.persistence.save_buffer``) and ``summary.json``. After every attempt the buffer
 and the progress (attempts so far) are committed together as one generation, so a stopped collection
 resumes exactly where it was (``resume=true``, default) and never holds half an episode. One process at
 a time holds the collection (``mpc_data/run.lock``).
@@ -27,7 +27,8 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from torchrl_mpc.collectors import MPC
-from torchrl_mpc.data import CheckpointStore, RunLock, add_next_action, load_buffer, save_buffer
+from torchrl_mpc.data import add_next_action
+from torchrl_mpc.persistence import CheckpointStore, RunLock, load_buffer, save_buffer
 from utils import label_episode, make_buffer, make_mpc, make_train_env, prepare_run_dir, require, select_transitions, write_json
 
 

@@ -32,9 +32,9 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
-from torchrl_mpc.collectors import evaluate_consecutive
+from torchrl_mpc.evaluation import evaluate_consecutive
 from torchrl_mpc.envs import make_env
-from torchrl_mpc.data import DropLog, load_learner_state
+from torchrl_mpc.persistence import DropLog, load_learner_state
 from utils import (evaluate_task, make_learner, make_mpc, make_shield, make_train_env, shield_predictor_path,
                    shield_settings, write_json)
 

@@ -27,7 +27,7 @@ from omegaconf import DictConfig
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from tqdm import tqdm
 
-from torchrl_mpc.data import load_learner_state
+from torchrl_mpc.persistence import load_learner_state
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.envs.measured_state import MEASURED_STATE_KEY
 from torchrl_mpc.modules import DropPredictor

@@ -22,7 +22,8 @@ from omegaconf import DictConfig
 from torchrl.data import ReplayBuffer
 from tqdm import tqdm
 
-from torchrl_mpc.data import ReturnWeightedEpisodeSampler, RunLock, load_learner_file, read_json, save_learner_state
+from torchrl_mpc.data import ReturnWeightedEpisodeSampler
+from torchrl_mpc.persistence import RunLock, load_learner_file, read_json, save_learner_state
 from torchrl_mpc.objectives import BCPretrainLoss, SoftSARSALoss
 from utils import fingerprint, load_mpc_buffer, make_learner, make_logger, require, write_json
 

@@ -55,7 +55,7 @@ def build_parser(scales: dict) -> argparse.ArgumentParser:
 def install_pretrained(name: str, pretrain_dir: Path) -> dict:
     """Put the shipped learner ``pretrained/<name>.pt`` in ``pretrain_dir`` after checking its sha256 and
     loading it with ``weights_only``; pretrain.py then skips (its learner exists)."""
-    from torchrl_mpc.data import atomic_torch_save, load_learner_file
+    from torchrl_mpc.persistence import atomic_torch_save, load_learner_file
 
     meta = json.loads((PRETRAINED / f"{name}.json").read_text())
     path = PRETRAINED / meta["file"]

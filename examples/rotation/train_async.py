@@ -50,12 +50,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tqdm import tqdm
 
-from torchrl_mpc.collectors import CONTROLLER_KEY, MPC, WEIGHTS_VERSION_KEY, ChunkSchedule, ScaffoldedCollector
-from torchrl_mpc.data import (
-    LEARNER_FILE,
+from torchrl_mpc.collectors import CONTROLLER_KEY, ChunkSchedule, MPC, ScaffoldedCollector, WEIGHTS_VERSION_KEY
+from torchrl_mpc.persistence import (
     CheckpointError,
     CheckpointStore,
     DropLog,
+    LEARNER_FILE,
     NonFiniteError,
     RunLock,
     buffer_payload,

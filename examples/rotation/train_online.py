@@ -8,12 +8,12 @@ actor and critics), G (MPC chunks during collection, decaying to none after K st
 Every ``eval.every_steps`` online steps, ``eval.episodes`` policy-only episodes run on a separate
 plant instance (they count neither as training steps nor as training drops). Metrics go to a TorchRL
 logger and to ``evaluations.csv`` against online_minutes (env steps / 10 Hz) and wall time; every
-training drop is a row of ``drops.csv`` (``torchrl_mpc.data.DropLog``; ``examples/results/drop_report.py`` summarises),
+training drop is a row of ``drops.csv`` (``torchrl_mpc.persistence.DropLog``; ``examples/results/drop_report.py`` summarises),
 and every evaluation drop a row of ``eval_drops.csv`` at the online step its evaluation ran at.
 
 Every ``checkpoint_every_steps`` the run commits one checkpoint generation to ``checkpoint/``
 (learner, optimisers, schedule, MPC sampler, counters, RNG states and the online replay's filled rows,
-with a sha256 manifest; see ``torchrl_mpc.data.CheckpointStore``). A checkpoint is a stop point, as on a
+with a sha256 manifest; see ``torchrl_mpc.persistence.CheckpointStore``). A checkpoint is a stop point, as on a
 rig: the training episode in progress ends there (the next starts fresh from a plant seeded by the
 step count), in an uninterrupted run exactly as in one resumed from it, so a resumed run ends with
 the same parameters bit for bit. A rerun resumes (``resume=true``); a run directory with outputs but
@@ -41,16 +41,14 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
 from tqdm import tqdm
 
-from torchrl_mpc.collectors import CONTROLLER_KEY, POLICY, ChunkedMixturePolicy, ChunkSchedule, mixture_spec
-from torchrl_mpc.data import (
-    LEARNER_FILE,
+from torchrl_mpc.collectors import CONTROLLER_KEY, ChunkSchedule, ChunkedMixturePolicy, POLICY, mixture_spec
+from torchrl_mpc.data import MixedReplayBuffer, OFFLINE, add_next_action
+from torchrl_mpc.persistence import (
     CheckpointError,
     CheckpointStore,
     DropLog,
-    OFFLINE,
-    MixedReplayBuffer,
+    LEARNER_FILE,
     RunLock,
-    add_next_action,
     apply_learner_state,
     buffer_payload,
     learner_state,

@@ -12,7 +12,6 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_mpc.collectors import CONTROLLER_KEY
-from torchrl_mpc.data import MetricsTable, load_mpc_buffer, mpc_dataset_path, write_json  # noqa: F401  (the stage scripts import them from here)
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.modules import MPCPolicy, SafetyShield
 
@@ -116,7 +115,7 @@ def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_succ
                   drop_log=None, online_step: int = 0) -> dict:
     """The task's evaluation protocol: full rotations (rotation) or goal reaching (reorientation); each drop
     a row of ``drop_log`` (a ``DropLog``), if given, at ``online_step``."""
-    from torchrl_mpc.collectors import evaluate_reorientation, evaluate_rotation
+    from torchrl_mpc.evaluation import evaluate_reorientation, evaluate_rotation
 
     evaluate = evaluate_rotation if cfg.env.task == "rotation" else evaluate_reorientation
     return evaluate(env, policy, episodes=episodes, max_steps=max_steps, until_successes=until_successes,

@@ -22,11 +22,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Composite, Unbounded
 
-from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC, POLICY, ChunkSchedule, mpc_share
+from torchrl_mpc.collectors.schedule import ChunkSchedule, mpc_share
+from torchrl_mpc.keys import CONTROLLER_KEY, MPC, POLICY, WEIGHTS_VERSION_KEY
 
-__all__ = ["ChunkedMixturePolicy", "WEIGHTS_VERSION_KEY"]
-
-WEIGHTS_VERSION_KEY = "weights_version"  # per step: the version of the learned weights the step acted with
+__all__ = ["ChunkedMixturePolicy"]
 
 
 class ChunkedMixturePolicy(TensorDictModuleBase):

@@ -30,7 +30,8 @@ from torchrl.envs import EnvBase
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from torchrl_mpc.collectors.chunked_policy import ChunkedMixturePolicy
-from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, POLICY, ChunkSchedule, mpc_share
+from torchrl_mpc.collectors.schedule import ChunkSchedule, mpc_share
+from torchrl_mpc.keys import CONTROLLER_KEY, POLICY
 
 __all__ = ["ScaffoldedCollector", "mixture_spec"]
 

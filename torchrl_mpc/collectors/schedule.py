@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 
-__all__ = ["ChunkSchedule", "CONTROLLER_KEY", "POLICY", "MPC", "mpc_share"]
+from torchrl_mpc.keys import MPC
 
-CONTROLLER_KEY = "controller"  # on every transition: who acted
-POLICY = 0
-MPC = 1
+__all__ = ["ChunkSchedule", "mpc_share"]
 
 
 def mpc_share(controller_steps) -> float:

@@ -261,12 +261,12 @@ class MixedReplayBuffer:
     def dumps(self, path) -> None:
         """Save both buffers' filled rows and the settings as the next generation of a store at ``path``.
 
-        The format is tensors plus JSON (:func:`~torchrl_mpc.data.buffer_payload`): loading it never
+        The format is tensors plus JSON (:func:`~torchrl_mpc.persistence.buffer_payload`): loading it never
         unpickles. A training run checkpoints only the online side (the offline buffer is a fixed
         dataset it references); this saves both, for a buffer passed around on its own.
         """
-        from torchrl_mpc.data.buffer_io import buffer_payload
-        from torchrl_mpc.data.generations import CheckpointStore
+        from torchrl_mpc.persistence.buffer_io import buffer_payload
+        from torchrl_mpc.persistence.generations import CheckpointStore
 
         files, meta = buffer_payload(self._online, "online")
         meta = dict(config=self._config(), online=meta)
@@ -277,8 +277,8 @@ class MixedReplayBuffer:
 
     def loads(self, path) -> None:
         """Load a :meth:`dumps` store into this buffer's (compatible, freshly built, empty) buffers."""
-        from torchrl_mpc.data.buffer_io import restore_buffer
-        from torchrl_mpc.data.generations import CheckpointStore
+        from torchrl_mpc.persistence.buffer_io import restore_buffer
+        from torchrl_mpc.persistence.generations import CheckpointStore
 
         generation = CheckpointStore(path).load()
         meta = generation.meta

@@ -180,7 +180,7 @@ class DropPredictor(nn.Module):
     # -- files --------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
         """Write the predictor (settings and weights) crash-safely."""
-        from torchrl_mpc.data.persistence import atomic_torch_save
+        from torchrl_mpc.persistence.learner_io import atomic_torch_save
 
         atomic_torch_save(dict(horizon=self.horizon, num_cells=self.num_cells, state_dict=self.state_dict()), path)
 

@@ -41,13 +41,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 
-from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, MPC, POLICY
 from torchrl_mpc.envs.hardware import CONTROL_DT
 from torchrl_mpc.envs.measured_state import MEASURED_STATE_DIM, MEASURED_STATE_KEY, MEASURED_STATE_LAYOUT
 from torchrl_mpc.envs.rotations import twist_angle
 from torchrl_mpc.envs.scene import action_to_targets, targets_to_action
 from torchrl_mpc.envs.task import DROP_RADIUS, ROTATION_OBS_DIM, obs_slices
 from torchrl_mpc.envs.twin import DigitalTwin
+from torchrl_mpc.keys import CONTROLLER_KEY, MPC, POLICY
 from torchrl_mpc.modules.costs import drop_margin
 from torchrl_mpc.modules.drop_predictor import DropPredictor
 from torchrl_mpc.modules.mpc import MPCPolicy

@@ -40,7 +40,7 @@ from typing import Any
 
 import torch
 
-from torchrl_mpc.data.safe_io import CheckpointError, check_finite, load_tensors
+from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, load_tensors
 
 __all__ = ["CheckpointStore", "Generation", "InsufficientDiskSpace"]
 
@@ -255,7 +255,7 @@ class CheckpointStore:
     def clean(self) -> list[str]:
         """Remove what killed writes left behind: ``.tmp-*`` and generations newer than ``CURRENT``.
 
-        Call it only while holding the run's lock (:class:`~torchrl_mpc.data.RunLock`): another live
+        Call it only while holding the run's lock (:class:`~torchrl_mpc.persistence.RunLock`): another live
         writer's temp directory looks the same. Returns the names removed.
         """
         if not self.root.is_dir():
@@ -304,7 +304,7 @@ class CheckpointStore:
         first kept episode).
 
         Every floating tensor is checked for NaN/inf first (``check``): a diverged learner raises
-        :class:`~torchrl_mpc.data.NonFiniteError` and the previous checkpoint stays current. Free disk
+        :class:`~torchrl_mpc.persistence.NonFiniteError` and the previous checkpoint stays current. Free disk
         space is checked before anything is written. ``meta`` (JSON-serialisable) goes into the manifest.
         """
         meta = dict(meta or {})

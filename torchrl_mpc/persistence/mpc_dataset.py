@@ -1,7 +1,7 @@
 """Where a run keeps its fixed MPC dataset, and loading it: ``<run_dir>/mpc_data/dataset``.
 
 ``examples/rotation/collect_mpc_data.py`` writes the MPC demonstrations there with
-:func:`~torchrl_mpc.data.save_buffer`; pretraining, the online stage and the analysis scripts read them
+:func:`~torchrl_mpc.persistence.save_buffer`; pretraining, the online stage and the analysis scripts read them
 back with :func:`load_mpc_buffer`, which also gives the dataset's identity (its manifest's sha256) so a
 checkpoint can tell which dataset it was trained on.
 """
@@ -12,9 +12,9 @@ from pathlib import Path
 
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from torchrl_mpc.data.buffer_io import load_buffer
-from torchrl_mpc.data.generations import CheckpointStore
-from torchrl_mpc.data.safe_io import CheckpointError
+from torchrl_mpc.persistence.buffer_io import load_buffer
+from torchrl_mpc.persistence.generations import CheckpointStore
+from torchrl_mpc.persistence.safe_io import CheckpointError
 
 __all__ = ["load_mpc_buffer", "mpc_dataset_path"]
 
@@ -45,7 +45,7 @@ def load_mpc_buffer(run_dir: str | os.PathLike, capacity: int = 100_000) -> tupl
     Examples:
         >>> import tempfile, torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_mpc.data import save_buffer
+        >>> from torchrl_mpc.persistence import save_buffer
         >>> rb = ReplayBuffer(storage=LazyTensorStorage(100))
         >>> _ = rb.extend(TensorDict({"observation": torch.zeros(4, 60)}, [4]))
         >>> with tempfile.TemporaryDirectory() as run_dir:

@@ -16,8 +16,8 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from torchrl_mpc.collectors.schedule import CONTROLLER_KEY, POLICY
-from torchrl_mpc.data.drop_log import DropLog, controller_label
+from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, controller_label
+from torchrl_mpc.persistence.drop_log import DropLog
 
 __all__ = ["evaluate_rotation", "evaluate_continuous", "evaluate_consecutive", "evaluate_reorientation"]
 
@@ -58,7 +58,7 @@ def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int
     Also ``eval_steps``, ``trials`` (episodes run), ``successes``, ``speeds_deg_s`` (one per
     successful episode) and ``max_rotation_deg``: the largest rotation reached per episode, averaged
     over episodes (the paper's pretrained policy reached 140 deg on average over 10 trials). With a
-    :class:`~torchrl_mpc.data.DropLog`, each drop is a row numbered ``online_step`` (the training step an
+    :class:`~torchrl_mpc.persistence.DropLog`, each drop is a row numbered ``online_step`` (the training step an
     evaluation runs at; its ``episode_step`` says where in the episode it fell).
     """
     rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes, drop_log, online_step)
@@ -77,7 +77,7 @@ def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
     would step in. Returns the rotations done, whether it dropped or stalled, who was in charge at the drop
     (``dropped_by``: ``"policy"``, or ``"mpc"`` / ``"hold"`` where ``policy`` writes ``controller`` and
     ``shield_hold`` as the safety shield does; ``None`` without a drop), the mean speed and the duration
-    of each rotation (s, for speed-over-time plots). With a :class:`~torchrl_mpc.data.DropLog` every
+    of each rotation (s, for speed-over-time plots). With a :class:`~torchrl_mpc.persistence.DropLog` every
     step is passed to it, numbered from ``first_step``, so that a drop leaves its row (who was in charge,
     the speed before it, the grasp).
     """

@@ -3,7 +3,7 @@
 A file that is half written when the process dies must never replace a good one: :func:`atomic_torch_save`
 writes a temporary sibling (same directory, so same filesystem), fsyncs it and ``os.replace``s it over the
 destination. A whole run's checkpoint (learner and replay together) is a generation of a
-:class:`~torchrl_mpc.data.CheckpointStore` instead; :func:`load_learner_state` reads either.
+:class:`~torchrl_mpc.persistence.CheckpointStore` instead; :func:`load_learner_state` reads either.
 
 State is loaded with ``torch.load(weights_only=True)``: state dicts of modules, optimisers and target
 updaters, plus plain Python values, load without unpickling arbitrary objects. Every floating tensor is
@@ -19,8 +19,8 @@ from typing import Any
 
 import torch
 
-from torchrl_mpc.data.generations import CheckpointStore, _fsync_dir
-from torchrl_mpc.data.safe_io import CheckpointError, check_finite, load_tensors
+from torchrl_mpc.persistence.generations import CheckpointStore, _fsync_dir
+from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, load_tensors
 
 __all__ = [
     "apply_learner_state",
@@ -87,7 +87,7 @@ def save_learner_state(path: str | os.PathLike, **components: Any) -> Path:
 def load_learner_file(path: str | os.PathLike) -> dict[str, Any]:
     """The saved learner dict of ``path``: a :func:`save_learner_state` file or a checkpoint store directory.
 
-    A directory is read as a :class:`~torchrl_mpc.data.CheckpointStore` (a training run's ``checkpoint/``):
+    A directory is read as a :class:`~torchrl_mpc.persistence.CheckpointStore` (a training run's ``checkpoint/``):
     its current generation's learner, verified against the manifest. Errors name the file.
     """
     path = Path(path)

@@ -21,7 +21,9 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["DropLog", "DROP_FIELDS", "controller_label"]
+from torchrl_mpc.keys import CONTROLLER_KEY, MPC, controller_label
+
+__all__ = ["DropLog", "DROP_FIELDS"]
 
 _GAP = ("size_scale", "object_mass", "object_friction", "fingertip_friction", "hand_friction", "gain_scale",
         "damping_scale", "latency_steps", "init_y_offset", "object_pos_noise", "object_rot_noise", "joint_pos_noise")
@@ -29,11 +31,6 @@ DROP_FIELDS = ("online_step", "plant", "episode_id", "episode_step", "controller
                "speed_deg_s_1s", "psi_deg", "rotations", "object_dx", "object_dy", "object_dz",
                "tip_contacts", "hand_contacts", *(f"gap_{k}" for k in _GAP))
 
-
-def controller_label(controller: int, held: bool = False) -> str:
-    """Who was in charge of a step: ``"policy"`` (``controller`` 0), ``"mpc"`` (1), or ``"hold"`` where the
-    safety shield held the last command on the MPC's behalf (``shield_hold``)."""
-    return "policy" if controller != 1 else "hold" if held else "mpc"
 
 
 class DropLog:
@@ -104,7 +101,7 @@ class DropLog:
         keys = set(flat.keys(True, True))
         get = lambda key, default=None: flat.get(key) if key in keys else default  # noqa: E731
         dropped = flat.get(("next", "dropped")).reshape(-1)
-        controller = get("controller", torch.zeros(len(flat), dtype=torch.int64)).reshape(-1).tolist()
+        controller = get(CONTROLLER_KEY, torch.zeros(len(flat), dtype=torch.int64)).reshape(-1).tolist()
         held = get("shield_hold", torch.zeros(len(flat), dtype=torch.bool)).reshape(-1).tolist()
         is_init = get("is_init", torch.zeros(len(flat), 1, dtype=torch.bool)).reshape(len(flat), -1).any(-1).tolist()
         psi = get(("next", "psi"), torch.zeros(len(flat))).reshape(-1).tolist()
@@ -115,7 +112,7 @@ class DropLog:
             if is_init[t] or plant not in self._psi:
                 self._psi[plant] = deque([0.0], maxlen=self.history + 1)  # psi is 0 at every episode's start
                 self._since_mpc.setdefault(plant, 10**9)
-            self._since_mpc[plant] = 0 if controller[t] == 1 else self._since_mpc[plant] + 1
+            self._since_mpc[plant] = 0 if controller[t] == MPC else self._since_mpc[plant] + 1
             # The speed and psi before the dropping step (the fall itself twists the object).
             hist = list(self._psi[plant])
             self._psi[plant].append(psi[t])

@@ -5,7 +5,7 @@ and save a storage at its full capacity; a lab's shared MPC dataset is exactly t
 payload would ride in. Here a buffer's filled rows go into ``chunk_rows``-row files of flat
 ``{"observation": tensor, "next.reward": tensor, ...}`` dicts written with ``torch.save`` and read back
 with ``weights_only=True``, and the ring state (length, cursor, write count, capacity) goes into the
-generation's JSON metadata. Fixed-size chunks let :class:`~torchrl_mpc.data.CheckpointStore`
+generation's JSON metadata. Fixed-size chunks let :class:`~torchrl_mpc.persistence.CheckpointStore`
 hard-link every full chunk that did not change since the previous checkpoint, so a checkpoint
 writes the learner and the newest chunk, not the whole history.
 """
@@ -19,8 +19,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import ReplayBuffer
 
-from torchrl_mpc.data.generations import CheckpointStore, Generation
-from torchrl_mpc.data.safe_io import CheckpointError
+from torchrl_mpc.persistence.generations import CheckpointStore, Generation
+from torchrl_mpc.persistence.safe_io import CheckpointError
 
 __all__ = ["buffer_payload", "load_buffer", "restore_buffer", "save_buffer"]
 
@@ -69,7 +69,7 @@ def restore_buffer(buffer: ReplayBuffer, generation: Generation, prefix: str, me
     """Replace ``buffer``'s contents with a generation's rows written by :func:`buffer_payload` (same ``prefix``).
 
     Checks that the rows add up to ``meta["length"]`` with the recorded keys, and that the buffer has room;
-    a mismatch raises :class:`~torchrl_mpc.data.CheckpointError` naming the generation.
+    a mismatch raises :class:`~torchrl_mpc.persistence.CheckpointError` naming the generation.
     """
     if len(buffer) != 0:
         buffer.empty()  # replace, as TorchRL's ``loads`` does

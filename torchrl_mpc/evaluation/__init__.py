@@ -1,0 +1,9 @@
+"""Evaluation protocols: policy-only episodes on a plant that training never touches.
+
+:func:`evaluate_rotation` (the paper's 5-episode protocol, optionally until N successes),
+:func:`evaluate_continuous` and :func:`evaluate_consecutive` (N rotations in a row; drops reset and are
+counted), :func:`evaluate_reorientation` (goal reaching).
+"""
+from torchrl_mpc.evaluation.protocols import evaluate_consecutive, evaluate_continuous, evaluate_reorientation, evaluate_rotation
+
+__all__ = ["evaluate_consecutive", "evaluate_continuous", "evaluate_reorientation", "evaluate_rotation"]
