@@ -2,7 +2,7 @@
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer, TensorDictReplayBuffer
 
 from torchrl_mpc.data import (
     AddNextAction,
@@ -171,6 +171,10 @@ class TestReturnWeightedSampler:
 
 
 # -- mixed replay ------------------------------------------------------------------------------
+def _leaf_keys(td):
+    return {k if isinstance(k, tuple) else (k,) for k in td.keys(True, True)}
+
+
 def _rows(n, offset=0.0, extra=None):
     td = TensorDict({"observation": torch.randn(n, 3) + offset, "action": torch.rand(n, 2),
                      "next": {"reward": torch.full((n, 1), offset)}}, [n])
@@ -231,19 +235,89 @@ class TestMixedReplay:
         rb.extend(_rows(6).reshape(2, 3))  # collector [envs, T] batches are flattened
         assert len(offline) == 100 and len(rb.online_buffer) == 11 and len(rb) == 111
 
-    def test_key_mismatch_is_a_clear_error(self):
+    def test_selected_transitions_are_stored_as_they_are(self):
+        # The runners extend with rows already cut to the offline keys: those go in unchanged.
         rb = MixedReplayBuffer(_offline(), online_capacity=100)
-        with pytest.raises(ValueError, match=r"not in the offline buffer: \['extra'\]"):
-            rb.extend(_rows(5, extra="extra"))
-        bad = _rows(5).exclude("action")
-        with pytest.raises(ValueError, match=r"missing from the online data: \['action'\]"):
+        rows = _rows(7)
+        rb.extend(rows)
+        stored = rb.online_buffer[:7]
+        assert _leaf_keys(stored) == _leaf_keys(rows)
+        for key in rows.keys(True, True):
+            assert torch.equal(stored[key], rows[key])
+
+    def test_extra_keys_of_the_data_are_not_stored(self):
+        rb = MixedReplayBuffer(_offline(), online_capacity=100, batch_size=10)
+        assert rb.stored_keys == ["action", "observation", ("next", "reward")]
+        batch = _rows(20, extra="extra")
+        batch["collector", "traj_ids"] = torch.zeros(20, dtype=torch.long)  # a collector's bookkeeping
+        rb.extend(batch)
+        assert _leaf_keys(rb.online_buffer[:20]) == {("observation",), ("action",), ("next", "reward")}
+        sample = rb.sample()
+        assert _leaf_keys(sample) == {("observation",), ("action",), ("next", "reward"), ("source",)}
+        assert int((sample["source"] == ONLINE).sum()) == 7  # the online rows are there, without the extras
+
+    def test_missing_stored_keys_are_a_clear_error(self):
+        rb = MixedReplayBuffer(_offline(), online_capacity=100)
+        with pytest.raises(ValueError, match=r"lacks stored keys \['action'\].*the offline buffer's keys"):
+            rb.extend(_rows(5).exclude("action"))
+        with pytest.raises(ValueError, match=r"lacks stored keys \['next.reward'\]"):
+            rb.extend(_rows(5, extra="extra").exclude(("next", "reward")))
+        assert len(rb.online_buffer) == 0  # nothing was written
+
+    @pytest.mark.parametrize("key,value,match", [
+        ("action", torch.rand(5, 3), r"action: \(3,\) torch.float32 \(stored: \(2,\) torch.float32\)"),
+        ("action", torch.rand(5, 2, dtype=torch.float64), r"action: \(2,\) torch.float64"),
+        (("next", "reward"), torch.zeros(5), r"next.reward: \(\) torch.float32 \(stored: \(1,\)"),
+    ])
+    def test_another_row_shape_or_dtype_is_a_clear_error(self, key, value, match):
+        rb = MixedReplayBuffer(_offline(), online_capacity=100)
+        bad = _rows(5)
+        bad.set(key, value)
+        with pytest.raises(ValueError, match=match):
             rb.extend(bad)
         assert len(rb.online_buffer) == 0
-        # without an offline buffer the first online batch defines the keys
-        rb0 = MixedReplayBuffer(None, online_capacity=100, offline_ratio=0.0)
+
+    def test_without_an_offline_buffer_the_first_batch_fixes_the_keys(self):
+        rb0 = MixedReplayBuffer(None, online_capacity=100, offline_ratio=0.0, batch_size=4)
+        assert rb0.stored_keys is None
         rb0.extend(_rows(5))
-        with pytest.raises(ValueError, match="extra"):
-            rb0.extend(_rows(5, extra="extra"))
+        rb0.extend(_rows(5, extra="extra"))  # more than the first batch: the extra is not stored
+        assert len(rb0.online_buffer) == 10 and "extra" not in rb0.online_buffer[:10].keys()
+        with pytest.raises(ValueError, match=r"lacks stored keys \['action'\].*the first batch's"):
+            rb0.extend(_rows(5).exclude("action"))
+
+    def test_declared_keys(self):
+        offline = _offline()
+        rb = MixedReplayBuffer(offline, online_capacity=100, batch_size=10, keys=["observation", "next"])
+        assert rb.stored_keys == ["observation", ("next", "reward")]  # a sub-tensordict stands for its leaves
+        rb.extend(_rows(10).exclude("action"))  # the offline buffer's action is not needed
+        sample = rb.sample()
+        assert _leaf_keys(sample) == {("observation",), ("next", "reward"), ("source",)}
+        assert torch.equal(sample["next", "reward"].squeeze(-1), (sample["source"] == OFFLINE).float())
+        with pytest.raises(ValueError, match=r"offline buffer lacks declared keys \['episode_id'\]"):
+            MixedReplayBuffer(offline, keys=["observation", "episode_id"])
+        with pytest.raises(TypeError, match="sequence of keys"):
+            MixedReplayBuffer(offline, keys="observation")
+        with pytest.raises(ValueError, match="at least one key"):
+            MixedReplayBuffer(offline, keys=[])
+        # declared with no offline buffer: the first batch must hold them
+        rb0 = MixedReplayBuffer(None, offline_ratio=0.0, online_capacity=100, keys=[("next", "reward"), "action"])
+        assert rb0.stored_keys is None
+        with pytest.raises(ValueError, match=r"data lacks declared keys \['action'\]"):
+            rb0.extend(_rows(3).exclude("action"))
+        rb0.extend(_rows(3, extra="extra"))
+        assert rb0.stored_keys == ["action", ("next", "reward")]
+
+    def test_a_tensordict_replay_buffer_offline_side_works_with_declared_keys(self):
+        # Its rows carry its own "index" entry; with the keys declared the merged batch holds those only.
+        offline = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+        offline.extend(_rows(50, offset=1.0))
+        with pytest.raises(ValueError, match=r"lacks stored keys \['index'\]"):
+            MixedReplayBuffer(offline, online_capacity=100).extend(_rows(20))
+        rb = MixedReplayBuffer(offline, online_capacity=100, batch_size=10, keys=["observation", "action", "next"])
+        rb.extend(_rows(20))
+        sample = rb.sample()
+        assert "index" not in sample.keys() and int((sample["source"] == OFFLINE).sum()) == 3
 
     @pytest.mark.parametrize("ratio", [-0.1, 1.0, 1.5, "0.3"])
     def test_ratio_validation(self, ratio):
@@ -277,3 +351,22 @@ class TestMixedReplay:
         fresh.load_state_dict(rb.state_dict())
         assert len(fresh.online_buffer) == 10 and len(fresh.offline_buffer) == 100 and fresh.offline_ratio == 0.4
         torch.testing.assert_close(fresh.online_buffer[:10]["observation"], rb.online_buffer[:10]["observation"])
+
+    def test_declared_keys_are_saved_and_older_states_load(self, tmp_path):
+        rb = MixedReplayBuffer(_offline(), online_capacity=100, batch_size=5, keys=["observation", "action"])
+        rb.extend(_rows(10))
+        rb.dumps(tmp_path / "mixed")
+        fresh = MixedReplayBuffer(_offline(n=1), online_capacity=100)
+        fresh.loads(tmp_path / "mixed")
+        assert fresh.stored_keys == ["action", "observation"]
+        with pytest.raises(ValueError, match=r"lacks stored keys \['action'\]"):
+            fresh.extend(_rows(3).exclude("action"))
+        fresh = MixedReplayBuffer(_offline(n=1), online_capacity=100)
+        fresh.load_state_dict(rb.state_dict())
+        assert fresh.stored_keys == ["action", "observation"]
+        # a state written before keys could be declared has no "keys" entry: the buffer keeps its own
+        state = rb.state_dict()
+        del state["config"]["keys"]
+        fresh = MixedReplayBuffer(_offline(n=1), online_capacity=100)
+        fresh.load_state_dict(state)
+        assert fresh.stored_keys == ["action", "observation", ("next", "reward")]

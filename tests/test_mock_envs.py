@@ -1,9 +1,11 @@
 """The learning parts on TorchRL's own mock env (``torchrl.testing.mocking_classes``), not only on the hand:
 data from a stock ``Collector`` goes through the next-action postproc, the mixed replay (checked against
-TorchRL's ``OfflineToOnlineReplayBuffer``) and all three losses, which train."""
+TorchRL's ``OfflineToOnlineReplayBuffer``) and all three losses, which train. The batches go in as the
+collector yields them: no key is selected or excluded by hand."""
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer
 from torchrl.envs import InitTracker, TransformedEnv
@@ -16,17 +18,23 @@ from torchrl_mpc.objectives import BCPretrainLoss, EnsembleSACLoss, SoftSARSALos
 DIM = 7  # the mock env's observation and action size
 
 
-def _collect(actor, frames: int, seed: int):
+def _collect(policy, frames: int, seed: int):
     torch.manual_seed(seed)
     env = TransformedEnv(ContinuousActionVecMockEnv(), InitTracker())
     env.set_seed(seed)
-    collector = Collector(env, actor, frames_per_batch=frames, total_frames=frames)
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames)
     batch = next(iter(collector))
     collector.shutdown()
-    add_next_action(batch)
-    keep = ["observation", "action", "next_action_valid", ("next", "observation"), ("next", "reward"),
-            ("next", "done"), ("next", "terminated"), ("next", "action")]
-    return batch.select(*keep).reshape(-1)
+    return add_next_action(batch)
+
+
+def _scripted():
+    """A scripted scaffold controller: a plain TensorDictModule (no loc, scale or log-prob outputs)."""
+    return TensorDictModule(lambda obs: (-0.5 * obs).clamp(-1, 1), in_keys=["observation"], out_keys=["action"])
+
+
+def _keys(td):
+    return {k if isinstance(k, tuple) else (k,) for k in td.keys(True, True)}
 
 
 @pytest.fixture(scope="module")
@@ -39,24 +47,28 @@ def learner():
 
 def test_mixed_replay_on_mock_env_data_draws_the_exact_split_like_offline_to_online(learner):
     actor, _ = learner
-    offline, online = _collect(actor, 64, seed=0), _collect(actor, 64, seed=1)
+    offline, online = _collect(_scripted(), 64, seed=0), _collect(actor, 64, seed=1)
+    extras = _keys(online) - _keys(offline)
+    assert extras == {("loc",), ("scale",), ("action_log_prob",)}  # the actor's outputs
     rb_off = ReplayBuffer(storage=LazyTensorStorage(1000))
     rb_off.extend(offline)
     mixed = MixedReplayBuffer(rb_off, online_capacity=1000, offline_ratio=0.3, batch_size=20)
-    mixed.extend(online)
+    mixed.extend(online)  # as the collector yielded it
     sample = mixed.sample()
     assert sample["source"].tolist() == [OFFLINE] * 6 + [ONLINE] * 14
+    assert _keys(sample) == _keys(offline) | {("source",)}
     # every row is a row of the side its tag names
     assert all((offline["observation"] == row).all(-1).any() for row in sample["observation"][:6])
     assert all((online["observation"] == row).all(-1).any() for row in sample["observation"][6:])
 
     # TorchRL's OfflineToOnlineReplayBuffer draws the same exact offline count (round(0.3 * 20) = 6);
     # ours adds the per-row source tag and runs without any offline data (the ablations without replay).
+    # The stock buffer needs the online data cut to the offline keys by hand.
     rb_off2 = ReplayBuffer(storage=LazyTensorStorage(1000))
     rb_off2.extend(offline)
     stock = OfflineToOnlineReplayBuffer(rb_off2, online_storage=LazyTensorStorage(1000),
                                         offline_fraction=0.3, batch_size=20)
-    stock.extend(online)
+    stock.extend(online.exclude(*extras))
     drawn = stock.sample()
     from_offline = torch.stack([(offline["observation"] == row).all(-1).any() for row in drawn["observation"]])
     assert int(from_offline.sum()) == 6 and drawn.shape == sample.shape
@@ -90,8 +102,17 @@ def test_the_losses_train_on_mock_env_data(learner, name):
 def test_a_mock_env_batch_with_the_wrong_keys_is_refused_by_the_replay(learner):
     actor, _ = learner
     rb_off = ReplayBuffer(storage=LazyTensorStorage(100))
-    rb_off.extend(_collect(actor, 16, seed=0))
+    rb_off.extend(_collect(_scripted(), 16, seed=0))
     mixed = MixedReplayBuffer(rb_off, online_capacity=100, offline_ratio=0.3, batch_size=4)
     wrong = TensorDict({"observation": torch.zeros(4, DIM)}, [4])
     with pytest.raises(ValueError, match="keys"):
         mixed.extend(wrong)
+    # a collector batch without the next-action postproc lacks what the offline side holds
+    torch.manual_seed(0)
+    env = TransformedEnv(ContinuousActionVecMockEnv(), InitTracker())
+    collector = Collector(env, actor, frames_per_batch=8, total_frames=8)
+    raw = next(iter(collector))
+    collector.shutdown()
+    with pytest.raises(ValueError, match=r"lacks stored keys \['next.action', 'next_action_valid'\]"):
+        mixed.extend(raw)
+    assert len(mixed.online_buffer) == 0

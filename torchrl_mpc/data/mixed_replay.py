@@ -8,10 +8,16 @@ learns from) and it needs an offline dataset even at fraction 0 (the ablations w
 So :class:`MixedReplayBuffer` sits beside it, composing two stock ``ReplayBuffer`` objects
 (``LazyTensorStorage`` / ``LazyMemmapStorage`` + ``RandomSampler``). The offline ratio is configurable; 0
 turns offline replay off.
+
+A merged minibatch can only hold the keys both sides hold (TorchRL drops a key that one member lacks
+without a word), so the buffer fixes its stored keys once, the offline buffer's by default, and takes a
+collector's batches as they come: extra entries (the collector's ``traj_ids``, the actor's ``loc`` and
+``scale``, the mixture's ``weights_version``...) are not stored, a missing one is an error naming it.
 """
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -26,12 +32,25 @@ ONLINE = 0
 OFFLINE = 1
 
 
+def _as_tuple(key) -> tuple:
+    if isinstance(key, str):
+        return (key,)
+    if isinstance(key, tuple) and key and all(isinstance(part, str) for part in key):
+        return key
+    raise TypeError(f"a key must be a string or a tuple of strings, got {key!r}")
+
+
 def _leaf_keys(td: TensorDictBase) -> set:
-    return {k if isinstance(k, tuple) else (k,) for k in td.keys(include_nested=True, leaves_only=True)}
+    return {_as_tuple(k) for k in td.keys(include_nested=True, leaves_only=True)}
 
 
 def _fmt(keys) -> list[str]:
     return sorted(".".join(k) for k in keys)
+
+
+def _layout(td: TensorDictBase, keys) -> dict:
+    """``{leaf key: (per-row shape, dtype)}`` of ``keys`` in ``td``."""
+    return {key: (td.get(key).shape[td.batch_dims:], td.get(key).dtype) for key in keys}
 
 
 class MixedReplayBuffer:
@@ -42,11 +61,18 @@ class MixedReplayBuffer:
     with an int64 ``source_key`` entry per row: :data:`OFFLINE` (1) or :data:`ONLINE` (0). The split is
     exact for every batch, not in expectation.
 
-    Writes (:meth:`extend`) go to the online buffer only; the offline buffer is never modified. The online
-    data must have exactly the offline buffer's keys (checked on every ``extend``, with a ``ValueError``
-    that lists the differing keys): keys present on one side only would otherwise silently vanish from or
-    break the merged batch. Use the same env, transforms and postprocs (e.g.
-    :class:`~torchrl_mpc.data.AddNextAction`) for both.
+    Writes (:meth:`extend`) go to the online buffer only; the offline buffer is never modified.
+
+    Stored keys. A merged batch holds exactly :attr:`stored_keys`, fixed once: the leaf keys of ``keys``
+    when given, else the leaf keys of the offline buffer, else (no offline buffer) those of the first
+    batch written. :meth:`extend` takes any tensordict that holds them, e.g. a
+    ``torchrl.collectors.Collector`` or :class:`~torchrl_mpc.collectors.ScaffoldedCollector` batch as
+    it comes: entries outside the stored keys (``("collector", "traj_ids")``, ``loc``, ``scale``,
+    ``action_log_prob``, ``weights_version``, ...) are not stored. A stored key that the data lacks, or
+    holds with another per-row shape or dtype, is a ``ValueError`` naming it, before anything is written;
+    so is a declared key that the offline buffer lacks. No key is ever present on one side only, which
+    TorchRL would silently drop from the merged batch. Run the same postprocs on both sources (e.g.
+    :class:`~torchrl_mpc.data.AddNextAction`, which writes the ``("next", "action")`` Soft-SARSA needs).
 
     Before the online buffer holds ``min_online`` rows (default: the online share of the batch), batches
     are drawn 100 % from the offline buffer (tag 1 on every row), so learning can start on the MPC data
@@ -56,19 +82,24 @@ class MixedReplayBuffer:
     Args:
         offline_buffer (ReplayBuffer, optional): the MPC demonstrations, already filled. May be ``None``
             only with ``offline_ratio=0``; with ratio 0 an offline buffer that is given is kept (and saved)
-            but never sampled.
+            but never sampled (it still fixes the stored keys).
 
     Keyword Args:
         online_buffer (ReplayBuffer, optional): where online data goes. Defaults to
             ``ReplayBuffer(storage=LazyTensorStorage(online_capacity), sampler=RandomSampler())``; pass a
-            ``LazyMemmapStorage`` one for large runs on disk. Use plain ``ReplayBuffer`` on both sides:
-            ``TensorDictReplayBuffer`` adds an ``index`` entry to samples.
+            ``LazyMemmapStorage`` one for large runs on disk. Plain ``ReplayBuffer`` objects on both sides
+            are simplest: a ``TensorDictReplayBuffer`` stores its own ``index`` entry in every row (then
+            declare ``keys``).
         online_capacity (int): capacity of the default online buffer. Defaults to ``1_000_000`` (the paper).
         offline_ratio (float): offline share of each batch, in ``[0, 1)``. Defaults to ``0.3`` (the paper).
         batch_size (int): default batch size. Defaults to ``256`` (the paper).
         min_online (int, optional): online rows needed before mixing starts. Defaults to the online share
             of the batch being drawn.
         source_key (NestedKey): where the tag is written. Defaults to ``"source"``.
+        keys (sequence of NestedKey, optional): the keys to store (a sub-tensordict key stands for its
+            leaves), e.g. :data:`torchrl_mpc.keys.TRANSITION_KEYS`. Declare them when the offline buffer
+            holds more than the learner needs, or when there is no offline buffer and the online data
+            should still hold a fixed set. Defaults to ``None``: the offline buffer's keys.
 
     Examples:
         >>> import torch
@@ -81,11 +112,20 @@ class MixedReplayBuffer:
         >>> rb = MixedReplayBuffer(offline, online_capacity=1000, offline_ratio=0.3, batch_size=10)
         >>> rb.sample()["source"].tolist()  # no online data yet: all offline
         [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
-        >>> _ = rb.extend(batch(50))
-        >>> rb.sample()["source"].tolist()  # exactly 3 offline + 7 online
+        >>> collected = batch(50).update({"loc": torch.zeros(50, 2), "collector": {"traj_ids": torch.zeros(50)}})
+        >>> _ = rb.extend(collected)  # a collector batch as it comes: its extra entries are not stored
+        >>> sample = rb.sample()
+        >>> sample["source"].tolist()  # exactly 3 offline + 7 online
         [1, 1, 1, 0, 0, 0, 0, 0, 0, 0]
+        >>> sorted(sample.keys()), rb.stored_keys
+        (['action', 'observation', 'source'], ['action', 'observation'])
         >>> len(rb.online_buffer), len(rb.offline_buffer)
         (50, 100)
+        >>> try:
+        ...     rb.extend(batch(5).exclude("action"))
+        ... except ValueError as error:
+        ...     print(str(error).split(";")[0])
+        the data lacks stored keys ['action']
     """
 
     def __init__(
@@ -98,6 +138,7 @@ class MixedReplayBuffer:
         batch_size: int = 256,
         min_online: int | None = None,
         source_key: NestedKey = "source",
+        keys: Sequence[NestedKey] | None = None,
     ):
         if not isinstance(offline_ratio, (int, float)) or not 0.0 <= offline_ratio < 1.0:
             raise ValueError(f"offline_ratio must lie in [0, 1) (0 disables offline replay), got {offline_ratio!r}")
@@ -119,7 +160,20 @@ class MixedReplayBuffer:
         self.batch_size = int(batch_size)
         self.min_online = min_online
         self.source_key = source_key
-        self._expected_keys = None
+        self._declared = self._declare(keys)
+        self._stored = None  # {leaf key: (per-row shape, dtype)} once known
+        self._reference()  # a declared key that the offline buffer lacks fails here, not at the first extend
+
+    @staticmethod
+    def _declare(keys) -> tuple | None:
+        if keys is None:
+            return None
+        if isinstance(keys, str):
+            raise TypeError(f"keys is a sequence of keys, e.g. [{keys!r}], got the string {keys!r}")
+        declared = tuple(dict.fromkeys(_as_tuple(k) for k in keys))
+        if not declared:
+            raise ValueError("keys must name at least one key, or be None (the offline buffer's keys)")
+        return declared
 
     # -- composition ---------------------------------------------------------------------------
     @property
@@ -131,6 +185,15 @@ class MixedReplayBuffer:
     def online_buffer(self) -> ReplayBuffer:
         """The online buffer that :meth:`extend` writes to."""
         return self._online
+
+    @property
+    def stored_keys(self) -> list[NestedKey] | None:
+        """The leaf keys every stored row and every sample holds (sorted; ``None`` until known: no offline
+        buffer, no declared keys and nothing written yet). The source tag is added to samples on top."""
+        stored = self._reference()
+        if stored is None:
+            return None
+        return sorted((k[0] if len(k) == 1 else k for k in stored), key=lambda k: (isinstance(k, tuple), k))
 
     def split(self, batch_size: int | None = None) -> tuple[int, int]:
         """``(n_offline, n_online)`` of a mixed batch: ``n_offline = floor(ratio * B + 0.5)``."""
@@ -150,37 +213,60 @@ class MixedReplayBuffer:
         """Whether :meth:`sample` would return a batch (rather than raise) now."""
         return self.is_mixing(batch_size) or (self.offline_ratio > 0 and len(self._offline) > 0)
 
-    def _offline_keys(self) -> set | None:
-        if self._expected_keys is None and self._offline is not None and len(self._offline) > 0:
-            self._expected_keys = _leaf_keys(self._offline[:1])
-        return self._expected_keys
+    def _select(self, data: TensorDictBase, source: str) -> dict:
+        """The stored layout as ``data`` holds it: the declared keys' leaves, or all its leaves."""
+        if self._declared is None:
+            return _layout(data, _leaf_keys(data))
+        missing = [k for k in self._declared if k not in data.keys(include_nested=True)]
+        if missing:
+            raise ValueError(f"the {source} lacks declared keys {_fmt(missing)}; it holds {_fmt(_leaf_keys(data))}")
+        return _layout(data, _leaf_keys(data.select(*self._declared)))
 
-    def _check_keys(self, data: TensorDictBase) -> None:
-        expected = self._offline_keys()
-        if expected is None:
-            if len(self._online) == 0:
-                return
-            expected = self._expected_keys = _leaf_keys(self._online[:1])
-        got = _leaf_keys(data)
-        if got != expected:
+    def _reference(self) -> dict | None:
+        """The stored layout: from the offline buffer when there is one, else from the online rows."""
+        if self._stored is None:
+            if self._offline is not None and len(self._offline) > 0:
+                self._stored = self._select(self._offline[:1], "offline buffer")
+            elif len(self._online) > 0:
+                self._stored = self._select(self._online[:1], "online buffer")
+        return self._stored
+
+    def _check(self, data: TensorDictBase, stored: dict) -> None:
+        have = _leaf_keys(data)
+        missing = [k for k in stored if k not in have]
+        if missing:
+            origin = "declared" if self._declared is not None else (
+                "the offline buffer's" if self._offline is not None else "the first batch's")
             raise ValueError(
-                "online data must have exactly the offline buffer's keys; "
-                f"missing from the online data: {_fmt(expected - got)}, "
-                f"not in the offline buffer: {_fmt(got - expected)}"
+                f"the data lacks stored keys {_fmt(missing)}; the replay stores {origin} keys {_fmt(stored)} "
+                "(write them before extend, e.g. AddNextAction for ('next', 'action') and next_action_valid)"
             )
+        wrong = {k: (data.get(k).shape[data.batch_dims:], data.get(k).dtype) for k in stored}
+        wrong = {k: v for k, v in wrong.items() if v != stored[k]}
+        if wrong:
+            detail = ", ".join(f"{'.'.join(k)}: {tuple(v[0])} {v[1]} (stored: {tuple(stored[k][0])} {stored[k][1]})"
+                               for k, v in sorted(wrong.items()))
+            raise ValueError(f"the data holds stored keys with another per-row shape or dtype: {detail}")
 
     # -- buffer API ------------------------------------------------------------------------------
     def extend(self, data: TensorDictBase) -> torch.Tensor:
-        """Write ``data`` (a tensordict with a leading batch dim) to the online buffer; returns indices."""
+        """Write the stored keys of ``data`` (a tensordict with a leading batch dim, e.g. a collector batch
+        as it comes) to the online buffer; returns indices. Other entries of ``data`` are not stored."""
         if not isinstance(data, TensorDictBase):
             raise TypeError(f"MixedReplayBuffer.extend takes a TensorDict, got {type(data).__name__}")
         if data.batch_dims > 1:
             data = data.reshape(-1)  # [envs, T] collector batches -> rows
-        self._check_keys(data)
-        return self._online.extend(data)
+        stored = self._reference()
+        if stored is None:  # no offline buffer and nothing written yet: this batch fixes the keys
+            stored = self._select(data, "data")
+        self._check(data, stored)
+        index = self._online.extend(data.select(*stored))
+        self._stored = stored
+        return index
 
     def sample(self, batch_size: int | None = None) -> TensorDictBase:
-        """A ``[batch_size]`` batch: offline rows first, then online rows, tagged in ``source_key``."""
+        """A ``[batch_size]`` batch of the stored keys: offline rows first, then online rows, tagged in
+        ``source_key``."""
         batch_size = self.batch_size if batch_size is None else int(batch_size)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -192,12 +278,15 @@ class MixedReplayBuffer:
                     f"and offline_ratio=0 has no offline fallback: collect more before sampling"
                 )
             n_offline, n_online = batch_size, 0
+        stored = self._reference()
         parts, tags = [], []
+        # Both sides are cut to the stored keys: with declared keys the offline buffer may hold more (for
+        # instance the "index" entry of a TensorDictReplayBuffer).
         if n_offline:
-            parts.append(self._offline.sample(n_offline))
+            parts.append(self._offline.sample(n_offline).select(*stored))
             tags.append(torch.full((n_offline,), OFFLINE, dtype=torch.long))
         if n_online:
-            parts.append(self._online.sample(n_online))
+            parts.append(self._online.sample(n_online).select(*stored))
             tags.append(torch.full((n_online,), ONLINE, dtype=torch.long))
         if len(parts) == 1:
             out = parts[0]
@@ -205,10 +294,11 @@ class MixedReplayBuffer:
             try:
                 out = torch.cat(parts, 0)
             except (KeyError, RuntimeError) as err:
-                off, on = _leaf_keys(parts[0]), _leaf_keys(parts[1])
+                off, on = (_layout(part, stored.keys() & _leaf_keys(part)) for part in parts)
+                differ = _fmt(k for k in stored if off.get(k) != on.get(k))
                 raise ValueError(
-                    f"offline and online samples differ (offline only: {_fmt(off - on)}, online only: "
-                    f"{_fmt(on - off)}); use plain ReplayBuffer on both sides with the same data layout"
+                    f"offline and online samples differ at {differ}: the online buffer was filled outside extend "
+                    "or loaded from another layout"
                 ) from err
         out.set(self.source_key, torch.cat(tags) if len(tags) > 1 else tags[0])
         return out
@@ -232,6 +322,7 @@ class MixedReplayBuffer:
             "min_online": self.min_online,
             "source_key": list(self.source_key) if isinstance(self.source_key, tuple) else self.source_key,
             "has_offline": self._offline is not None,
+            "keys": None if self._declared is None else [list(k) for k in self._declared],
         }
 
     def _load_config(self, config: dict) -> None:
@@ -240,7 +331,9 @@ class MixedReplayBuffer:
         self.min_online = config["min_online"]
         key = config["source_key"]
         self.source_key = tuple(key) if isinstance(key, list) else key
-        self._expected_keys = None
+        if "keys" in config:  # saved before the stored keys could be declared: keep this buffer's
+            self._declared = None if config["keys"] is None else tuple(tuple(k) for k in config["keys"])
+        self._stored = None
 
     def state_dict(self) -> dict[str, Any]:
         """Both buffers' state dicts (contents included) and the mixing settings."""
