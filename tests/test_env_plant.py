@@ -8,6 +8,7 @@ import pytest
 
 from torchrl_mpc.envs import (
     OBJECTS,
+    PRESETS,
     REORIENTATION_ID,
     ROTATION_ID,
     DigitalTwin,
@@ -18,7 +19,7 @@ from torchrl_mpc.envs import (
     get_preset,
     make_gym_env,
 )
-from torchrl_mpc.envs.scene import HOME_QPOS
+from torchrl_mpc.envs.scene import HAND_XML, HOME_QPOS, HandModel
 
 HW = get_preset("hardware-like")
 
@@ -230,3 +231,87 @@ def test_a_copy_of_the_plant_replays_it_exactly():
         (a, *_), (b, *_) = env.step(action), twin.step(action)
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(env.step(np.ones(16, np.float32))[0], twin.step(-np.ones(16, np.float32))[0])
+
+
+def _hand_model_of(model: mujoco.MjModel, index) -> dict:
+    dofs = index.joint_dof
+    return dict(cone=int(model.opt.cone), impratio=float(model.opt.impratio),
+                armature=model.dof_armature[dofs].copy(), frictionloss=model.dof_frictionloss[dofs].copy(),
+                forcerange=model.actuator_forcerange.copy(), forcelimited=model.actuator_forcelimited.copy())
+
+
+def test_hardware_v2_applies_its_hand_model_to_the_plant():
+    from torchrl_mpc.envs.reality_gap import CALIBRATED_PRESET, V4_TORQUE_LIMITS
+
+    assert CALIBRATED_PRESET == "hardware-v2" and "hardware-v2" in PRESETS
+    gap = get_preset("hardware-v2")
+    plant = MujocoPlant("hex45", "hardware-v2", seed=3)
+    plant.reset(HOME_QPOS)
+    got = _hand_model_of(plant.model, plant.index)
+    assert got["cone"] == int(mujoco.mjtCone.mjCONE_ELLIPTIC) and got["impratio"] == pytest.approx(gap.model.impratio)
+    np.testing.assert_allclose(got["armature"], gap.model.armature)
+    np.testing.assert_allclose(got["frictionloss"], gap.model.frictionloss)
+    # actuators are declared in JOINT_NAMES order: one cap per joint, the V4 driver's
+    np.testing.assert_allclose(got["forcerange"][:, 1], V4_TORQUE_LIMITS)
+    np.testing.assert_allclose(got["forcerange"][:, 0], -np.asarray(V4_TORQUE_LIMITS))
+    assert got["forcelimited"].all()
+    # its per-episode draws are hardware-like's: the same seed draws the same sample
+    hw = MujocoPlant("hex45", "hardware-like", seed=3)
+    hw.reset(HOME_QPOS)
+    assert plant.sample == hw.sample
+
+
+def test_hardware_like_and_the_twin_keep_the_mjcf_hand_model():
+    # a new preset must not move the plants earlier results were measured on, nor the MPC's twin
+    assert HW.model == get_preset("nominal").model == get_preset("sim-dr").model
+    mjcf = mujoco.MjModel.from_xml_path(str(HAND_XML))
+    expected = dict(cone=int(mjcf.opt.cone), impratio=float(mjcf.opt.impratio), armature=mjcf.dof_armature[:16],
+                    frictionloss=mjcf.dof_frictionloss[:16], forcerange=mjcf.actuator_forcerange)
+    assert expected["cone"] == int(mujoco.mjtCone.mjCONE_PYRAMIDAL) and expected["impratio"] == 1.0
+    np.testing.assert_allclose(expected["forcerange"], np.tile([-0.7, 0.7], (16, 1)))
+    plant = MujocoPlant("hex45", "hardware-like", seed=3)
+    plant.reset(HOME_QPOS)
+    twin = DigitalTwin("hex45")
+    for model, index in ((plant.model, plant.index), (twin.model, twin.index)):
+        got = _hand_model_of(model, index)
+        assert got["cone"] == expected["cone"] and got["impratio"] == expected["impratio"]
+        for key in ("armature", "frictionloss", "forcerange"):
+            np.testing.assert_allclose(got[key], expected[key])
+
+
+def test_a_twin_can_share_a_hand_model():
+    twin = DigitalTwin("hex45", hand_model=HandModel(armature=0.002, torque_limits=(0.3, 0.5, 0.4, 0.2)))
+    got = _hand_model_of(twin.model, twin.index)
+    np.testing.assert_allclose(got["armature"], 0.002)
+    np.testing.assert_allclose(got["forcerange"][:, 1], [0.3, 0.5, 0.4, 0.2] * 4)  # 4 caps: every finger alike
+    assert got["cone"] == int(mujoco.mjtCone.mjCONE_PYRAMIDAL)  # unset fields keep the MJCF's
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(cone="soft"), "cone"),
+        (dict(impratio=0.5), "impratio"),
+        (dict(armature=-0.001), "armature"),
+        (dict(frictionloss=2.0), "frictionloss"),
+        (dict(torque_limits=(0.3, 0.5)), "torque_limits"),
+        (dict(torque_limits=(0.3, 0.5, 0.4, -0.2)), "torque_limits"),
+    ],
+)
+def test_bad_hand_model_settings_are_rejected(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        HandModel(**kwargs)
+    with pytest.raises(ValueError, match="HandModel"):
+        RealityGap(model=dict(armature=0.001))
+
+
+def test_check_env_specs_passes_on_hardware_v2():
+    from torchrl.envs.utils import check_env_specs
+
+    from torchrl_mpc.envs import make_env
+
+    env = make_env("rotation", gap="hardware-v2", seed=0)
+    check_env_specs(env)
+    td = env.rollout(5)
+    assert td["next", "observation"].shape == (5, 60) and not td["next", "dropped"].any()
+    env.close()

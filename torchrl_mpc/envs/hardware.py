@@ -155,6 +155,7 @@ class MujocoPlant(HandInterface):
             object_friction=sample.object_friction,
             fingertip_friction=sample.fingertip_friction,
             hand_friction=sample.hand_friction,
+            hand_model=self.gap.model,
         )
         idx = SceneIndex.from_model(model)
         # The gap's mass is for the nominal object; other objects keep their own nominal mass ratio.

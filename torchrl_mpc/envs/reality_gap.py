@@ -40,7 +40,9 @@ from typing import Tuple
 
 import numpy as np
 
-__all__ = ["RealityGap", "GapSample", "PRESETS", "get_preset", "NOMINAL_PARAMS"]
+from torchrl_mpc.envs.scene import HandModel
+
+__all__ = ["RealityGap", "GapSample", "PRESETS", "get_preset", "NOMINAL_PARAMS", "CALIBRATED_PRESET", "V4_TORQUE_LIMITS"]
 
 Range = Tuple[float, float]
 
@@ -103,6 +105,9 @@ class RealityGap:
             damping_scale, init_y_offset: ``(low, high)`` uniform ranges.
         latency_probs: probabilities of a command latency of 0, 1, ... control steps.
         object_pos_noise (m), object_rot_noise (rad), joint_pos_noise (rad): Gaussian sigmas per reading.
+        model: a :class:`~torchrl_mpc.envs.scene.HandModel`: hand-model properties (cone, impratio, armature,
+            joint friction, torque caps) the plant builds with, fixed for every episode; the default keeps the
+            MJCF as written (as every preset but ``hardware-v2`` does). The twin does not read it.
 
     Examples:
         >>> gap = get_preset("hardware-like")
@@ -123,8 +128,11 @@ class RealityGap:
     object_pos_noise: float = 0.0
     object_rot_noise: float = 0.0
     joint_pos_noise: float = 0.0
+    model: HandModel = HandModel()
 
     def __post_init__(self):
+        if not isinstance(self.model, HandModel):
+            raise ValueError(f"RealityGap.model={self.model!r} is invalid: need a HandModel")
         for name, (lo_ok, hi_ok) in _ALLOWED.items():
             value = getattr(self, name)
             if not isinstance(value, (tuple, list)) or len(value) != 2 or not all(
@@ -190,8 +198,38 @@ PRESETS["sim-dr"] = dataclasses.replace(PRESETS["hardware-like"], damping_scale=
                                         object_pos_noise=0.0, object_rot_noise=0.0, joint_pos_noise=0.0)
 
 
+# The Allegro V4 driver's per-joint torque caps (N m): its PWM limits (roll, near, middle, far: 250, 450, 300, 190 x 1.5
+# for the fingers, 350, 270, 180, 180 x 1.5 for the thumb) over its torque-to-PWM factor for a V4 hand (1200), each
+# finger base -> tip, then the thumb (simlabrobotics/allegro_hand_ros_v4, src/allegro_hand_driver/src/AllegroHandDrv.cpp).
+V4_TORQUE_LIMITS = (0.3125, 0.5625, 0.375, 0.2375) * 3 + (0.4375, 0.3375, 0.225, 0.225)
+
+# hardware-v2: hardware-like's per-episode ranges (the paper's table) on a hand model moved, property by property, to
+# the public figures for an Allegro hand (shared/notes/allegro-hand-facts.md, "Fidelity"; the choice and its
+# measurements: experiments/plant_fidelity/calibration). The twin keeps the MJCF as written: none of these is
+# something the paper's twin is said to know, so each is part of the gap.
+PRESETS["hardware-v2"] = dataclasses.replace(
+    PRESETS["hardware-like"],
+    model=HandModel(
+        # Real dry friction is isotropic: the elliptic cone of Menagerie's wonik_allegro scene, with impratio 10
+        # (MuJoCo's XML reference: impratio > 1 with an elliptic cone stops contacts creeping inside the cone;
+        # 10 as in Menagerie's gripper scenes, below the 100 of its LEAP hand).
+        cone="elliptic",
+        impratio=10.0,
+        # Reflected rotor inertia: 0.001 in HORA and IsaacGymEnvs' Allegro task, 0.002 in DeXtreme's; the middle.
+        armature=0.0015,
+        # Joint dry friction: no Allegro measurement is public; 0.02 is mujoco_playground's LEAP-hand figure.
+        frictionloss=0.02,
+        # The V4 driver's torque caps per joint instead of the one 0.7 N m of the older velocity-saturation node.
+        torque_limits=V4_TORQUE_LIMITS,
+    ),
+)
+#: The newest calibrated preset (the one experiments/plant_fidelity/calibration measures).
+CALIBRATED_PRESET = "hardware-v2"
+
+
 def get_preset(name_or_gap: str | RealityGap) -> RealityGap:
-    """Look a preset up by name (``nominal``, ``hardware-like``, ``sim-dr``) or pass a :class:`RealityGap` through."""
+    """Look a preset up by name (``nominal``, ``hardware-like``, ``sim-dr``, ``hardware-v2``) or pass a
+    :class:`RealityGap` through."""
     if isinstance(name_or_gap, RealityGap):
         return name_or_gap
     try:

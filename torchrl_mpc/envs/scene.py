@@ -26,6 +26,7 @@ __all__ = [
     "JOINT_NAMES",
     "FINGERTIP_SITES",
     "HOME_QPOS",
+    "HandModel",
     "SceneIndex",
     "build_scene",
     "object_rest_pose",
@@ -61,6 +62,75 @@ def object_rest_pose(obj: ObjectSpec, palm_surface_z: float, y_offset: float = 0
     )
 
 
+_CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+
+
+@dataclasses.dataclass(frozen=True)
+class HandModel:
+    """Model-level properties of the hand that the MJCF fixes for every preset alike (``None``: keep the MJCF's).
+
+    A plant preset sets them to describe a different hand (a calibration); they are fixed per hand, not drawn
+    per episode, because a rig's motors, bearings and driver do not change when the object is put back.
+    They are applied to the model spec before it compiles, so MuJoCo derives everything that depends on them.
+
+    Keyword Args:
+        cone: friction cone, ``"pyramidal"`` or ``"elliptic"``.
+        impratio: ratio of frictional to normal constraint impedance (MuJoCo's ``option/impratio``, >= 1;
+            with an elliptic cone, > 1 makes friction stiffer so contacts creep less inside the cone).
+        armature: reflected rotor inertia added to every hand joint (kg m^2).
+        frictionloss: dry (Coulomb) joint friction of every hand joint (N m).
+        torque_limits: 16 actuator torque caps (N m), one per joint in ``JOINT_NAMES`` order, or 4 values
+            (base to tip) used for each of the three fingers and the thumb alike.
+
+    Examples:
+        >>> model = build_scene("hex45", hand_model=HandModel(cone="elliptic", armature=0.001))
+        >>> int(model.opt.cone) == int(mujoco.mjtCone.mjCONE_ELLIPTIC), float(model.dof_armature[0])
+        (True, 0.001)
+    """
+
+    cone: str | None = None
+    impratio: float | None = None
+    armature: float | None = None
+    frictionloss: float | None = None
+    torque_limits: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        if self.cone is not None and self.cone not in _CONES:
+            raise ValueError(f"HandModel.cone={self.cone!r} is invalid: need one of {sorted(_CONES)} or None")
+        checks = dict(impratio=(1.0, 1000.0), armature=(0.0, 1.0), frictionloss=(0.0, 1.0))
+        for name, (lo, hi) in checks.items():
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and lo <= value <= hi):
+                raise ValueError(f"HandModel.{name}={value!r} is invalid: need a number in [{lo}, {hi}] or None")
+        if self.torque_limits is not None:
+            limits = tuple(self.torque_limits)
+            if len(limits) not in (4, 16) or not all(isinstance(v, (int, float)) and 0 < v <= 10 for v in limits):
+                raise ValueError(
+                    f"HandModel.torque_limits={self.torque_limits!r} is invalid: need 16 caps (one per joint, "
+                    "JOINT_NAMES order) or 4 (base to tip, every finger alike), each in (0, 10] N m, or None"
+                )
+            object.__setattr__(self, "torque_limits", limits * 4 if len(limits) == 4 else limits)
+
+    def apply(self, spec: mujoco.MjSpec) -> None:
+        """Write the set properties into ``spec`` (before it compiles)."""
+        if self.cone is not None:
+            spec.option.cone = _CONES[self.cone]
+        if self.impratio is not None:
+            spec.option.impratio = self.impratio
+        joints = {joint.name: joint for joint in spec.joints}
+        for name in JOINT_NAMES:
+            if self.armature is not None:
+                joints[name].armature = self.armature
+            if self.frictionloss is not None:
+                joints[name].frictionloss = self.frictionloss
+        if self.torque_limits is not None:
+            caps = dict(zip(JOINT_NAMES, self.torque_limits))
+            for actuator in spec.actuators:
+                cap = caps[actuator.target]
+                actuator.forcerange = [-cap, cap]
+                actuator.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+
+
 def scale_dynamics(model: mujoco.MjModel, index: "SceneIndex", *, object_mass: float, gain_scale: float = 1.0,
                    damping_scale: float = 1.0) -> None:
     """Set the object's mass (inertia scaled with it) and scale the joints' PD gains and damping, in place."""
@@ -79,6 +149,7 @@ def build_scene(
     object_friction: float = 0.4,
     fingertip_friction: float = 0.65,
     hand_friction: float = 0.2,
+    hand_model: HandModel | None = None,
 ) -> mujoco.MjModel:
     """Compile the hand with ``obj`` lying in it.
 
@@ -86,6 +157,8 @@ def build_scene(
         obj: an object name from :data:`torchrl_mpc.envs.objects.OBJECTS` or an :class:`ObjectSpec`.
         timestep: physics step (s); the plant uses 2 ms, a twin may use 5 ms.
         object_friction, fingertip_friction, hand_friction: sliding friction coefficients.
+        hand_model: a :class:`HandModel` (cone, impratio, armature, joint friction, torque caps) applied to
+            the MJCF before it compiles; ``None`` keeps the MJCF as written.
     """
     obj = get_object(obj)
     if not timestep > 0:
@@ -100,6 +173,8 @@ def build_scene(
     palm_surface_z = 0.3 + 0.0111  # palm body height + inner-face offset (see the XML)
     pos, quat = object_rest_pose(obj, palm_surface_z)
     add_object(spec, obj, pos=pos, quat=quat, friction=object_friction)
+    if hand_model is not None:
+        hand_model.apply(spec)
     return spec.compile()
 
 

@@ -13,7 +13,7 @@ from torchrl_mpc.envs.measured_state import pack_measured_state, unpack_measured
 from torchrl_mpc.envs.objects import ObjectSpec, get_object
 from torchrl_mpc.envs.reality_gap import NOMINAL_PARAMS
 from torchrl_mpc.envs.rotations import quat_conj, quat_rotate
-from torchrl_mpc.envs.scene import SceneIndex, build_scene, scale_dynamics
+from torchrl_mpc.envs.scene import HandModel, SceneIndex, build_scene, scale_dynamics
 
 __all__ = ["DigitalTwin"]
 
@@ -29,6 +29,8 @@ class DigitalTwin:
         params: overrides of the nominal parameters (keys of :data:`NOMINAL_PARAMS` but ``size_scale``), e.g.
             a pessimistic twin at the edges of the reality gap for a safety check
             (``dict(object_friction=0.3, object_mass=0.2, gain_scale=0.6)``). Default: the nominal twin.
+        hand_model: a :class:`~torchrl_mpc.envs.scene.HandModel` the twin shares with the plant (hand
+            properties a lab has identified, such as the driver's torque caps); ``None``: the MJCF as written.
 
     Examples:
         >>> twin = DigitalTwin("hex45", timestep=0.005)
@@ -39,7 +41,8 @@ class DigitalTwin:
         True
     """
 
-    def __init__(self, obj: str | ObjectSpec = "hex45", *, timestep: float = 0.005, params: dict | None = None):
+    def __init__(self, obj: str | ObjectSpec = "hex45", *, timestep: float = 0.005, params: dict | None = None,
+                 hand_model: HandModel | None = None):
         self.object = get_object(obj)
         self.timestep = timestep
         allowed = set(NOMINAL_PARAMS) - {"size_scale"}
@@ -54,6 +57,7 @@ class DigitalTwin:
             object_friction=p["object_friction"],
             fingertip_friction=p["fingertip_friction"],
             hand_friction=p["hand_friction"],
+            hand_model=hand_model,
         )
         self.index = SceneIndex.from_model(self.model)
         if params:  # the nominal twin keeps the object's own mass: only an override rescales it
