@@ -1,6 +1,8 @@
 """The learned drop predictor: fits a drop signal it can see, sets its false-alarm threshold, saves, and
 makes the safety shield hand over where it warns."""
 import math
+import os
+import re
 
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ from torchrl_mpc.envs import make_env
 from torchrl_mpc.envs.measured_state import MEASURED_STATE_LAYOUT
 from torchrl_mpc.modules import DropPredictor, SafetyShield, make_allegro_mpc
 from torchrl_mpc.modules.drop_predictor import steps_to_drop
+from torchrl_mpc.persistence import CheckpointError
 
 HOLD = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])
 _Y = MEASURED_STATE_LAYOUT["object_pos"].start + 1  # the object's y: where the prism slides out on the plant
@@ -71,6 +74,30 @@ def test_bad_fits_and_files_are_refused(tmp_path):
     torch.save({"actor": 1}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="is not a DropPredictor file"):
         DropPredictor.load(tmp_path / "other.pt")
+
+
+class _Payload:
+    """Runs a shell command if unpickled with plain pickle (a crafted predictor file)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_crafted_or_damaged_predictor_file_is_refused_naming_it(tmp_path):
+    marker = tmp_path / "pwned"
+    torch.save(dict(horizon=10, num_cells=[8], state_dict=_Payload(marker)), tmp_path / "crafted.pt")
+    with pytest.raises(CheckpointError, match=re.escape(str(tmp_path / "crafted.pt"))) as refused:
+        DropPredictor.load(tmp_path / "crafted.pt")
+    assert "would need unpickling" in str(refused.value) and not marker.exists()
+    (tmp_path / "garbled.pt").write_bytes(b"\x00" * 64)
+    with pytest.raises(CheckpointError, match=re.escape(str(tmp_path / "garbled.pt"))):
+        DropPredictor.load(tmp_path / "garbled.pt")
+    torch.save(dict(horizon=10, num_cells=[8], state_dict={"w": torch.ones(2)}), tmp_path / "other_shape.pt")
+    with pytest.raises(ValueError, match=re.escape(str(tmp_path / "other_shape.pt"))):
+        DropPredictor.load(tmp_path / "other_shape.pt")
 
 
 @pytest.fixture(scope="module")

@@ -186,14 +186,23 @@ class DropPredictor(nn.Module):
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DropPredictor:
-        """A predictor written by :meth:`save`."""
+        """A predictor written by :meth:`save`; every error names ``path``, and nothing is unpickled."""
+        from torchrl_mpc.persistence.safe_io import check_finite, load_tensors
+
         if not os.path.exists(path):
             raise FileNotFoundError(f"no drop predictor at {path}: fit one with examples/rotation/fit_drop_predictor.py")
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(blob, dict) or "state_dict" not in blob:
+        blob = load_tensors(path, what="DropPredictor file")  # CheckpointError naming the file, never a pickle run
+        if not isinstance(blob, dict) or not isinstance(blob.get("state_dict"), dict):
             raise ValueError(f"{path} is not a DropPredictor file (DropPredictor.save writes one)")
-        predictor = cls(int(blob["horizon"]), blob["num_cells"])
-        predictor.load_state_dict(blob["state_dict"])
+        # The weights must be finite; the threshold may be +-inf (inf: never warns, as before fitting).
+        weights = {k: v for k, v in blob["state_dict"].items() if k != "threshold"}
+        check_finite(weights, where=str(path))
+        try:
+            predictor = cls(int(blob["horizon"]), blob["num_cells"])
+            predictor.load_state_dict(blob["state_dict"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{path} is not a DropPredictor file this version can read ({err}); fit it again with "
+                             "examples/rotation/fit_drop_predictor.py") from err
         return predictor.eval()
 
 

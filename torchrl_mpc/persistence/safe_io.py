@@ -11,6 +11,7 @@ import io
 import json
 import os
 import pickle
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -35,9 +36,33 @@ class NonFiniteError(CheckpointError):
     """A tensor about to be saved, or just loaded, holds NaN or infinity."""
 
 
+#: How torch words a ``weights_only`` refusal. It goes on to advise retrying with ``weights_only=False``,
+#: which for a file that names ``os.system`` would run it: that message is replaced, never passed on.
+_WEIGHTS_ONLY_REFUSAL = "Weights only load failed"
+_REFUSED_GLOBAL = re.compile(r"GLOBAL ([\w.]+)")
+_REFUSED_OPERAND = re.compile(r"Unsupported operand \S+")
+_NO_RETRY = "do not load it with weights_only=False (that would run whatever code it names)"
+
+
 def _raise_load_error(path: Path, err: BaseException, what: str) -> None:
+    message = str(err)
+    if isinstance(err, pickle.UnpicklingError) and message.startswith(_WEIGHTS_ONLY_REFUSAL):
+        # ``from None``: chained, torch's own message (and its unsafe advice) would be printed as well.
+        named = _REFUSED_GLOBAL.search(message)
+        if named:
+            raise CheckpointError(
+                f"cannot load {path}: refused, because it would need unpickling: it names {named.group(1)}, and a "
+                f"{what} holds tensors and plain values only, so the file was crafted or written by another "
+                f"program. Replace it with a file you trust; {_NO_RETRY}"
+            ) from None
+        operand = _REFUSED_OPERAND.search(message)
+        raise CheckpointError(
+            f"cannot load {path}: refused ({operand.group(0).lower() if operand else 'a pickle instruction'} that "
+            f"only full unpickling would run): the file is damaged, or is not a {what}. Restore it, or start the "
+            f"run (or collection) again; {_NO_RETRY}"
+        ) from None
     raise CheckpointError(
-        f"cannot load {path}: {type(err).__name__}: {err}. The file is damaged, truncated, or not a {what}; "
+        f"cannot load {path}: {type(err).__name__}: {message}. The file is damaged, truncated, or not a {what}; "
         "restore it, or start the run (or collection) again"
     ) from err
 
