@@ -115,10 +115,106 @@ def test_cem_keeps_the_warm_start_and_rejects_non_finite_costs():
     (dict(num_samples=1), "num_samples"),
     (dict(iterations=0), "iterations"),
     (dict(std_min=0.5, std_init=0.1), "std_min"),
+    (dict(sub_batch=0), "sub_batch"),
+    (dict(sub_batch=2.5), "sub_batch"),
+    (dict(cost_smoothing=0.0), "cost_smoothing"),
 ])
 def test_cem_rejects_bad_settings(kwargs, match):
     with pytest.raises(ValueError, match=match):
         CEM(np.zeros(2), np.ones(2), **kwargs)
+
+
+# -- the anytime CEM: a deadline on a fake clock (exact, whatever the machine's speed) --------------
+def reference_optimize(cem, cost_fn, mean, std=None):
+    """The CEM's iterations as they were before deadlines existed: the fixed budget must stay bit-identical."""
+    mean = np.clip(np.asarray(mean, dtype=float), cem.low, cem.high)
+    std = cem.std_init.copy() if std is None else np.asarray(std, dtype=float)
+    best, best_cost = mean, np.inf
+    for _ in range(cem.iterations):
+        candidates = cem.sample(mean, std)
+        costs = np.asarray(cost_fn(candidates), dtype=float)
+        finite = np.isfinite(costs)
+        if not finite.any():
+            continue
+        order = np.argsort(np.where(finite, costs, np.inf))[: min(cem.num_elites, int(finite.sum()))]
+        if costs[order[0]] < best_cost:
+            best, best_cost = candidates[order[0]], float(costs[order[0]])
+        elites = candidates[order]
+        mean = cem.alpha * mean + (1 - cem.alpha) * elites.mean(axis=0)
+        elite_std = elites.std(axis=0) if len(elites) > 1 else std
+        std = np.maximum(cem.alpha * std + (1 - cem.alpha) * elite_std, cem.std_min)
+    return best, best_cost, std
+
+
+class FakeClock:
+    """A clock that moves only when a cost is evaluated: by ``durations[k]`` s at the k-th call (or a constant)."""
+
+    def __init__(self, durations):
+        self.now, self.durations, self.batches = 0.0, durations, []
+
+    def __call__(self):
+        return self.now
+
+    def cost(self, x):
+        k = len(self.batches)
+        self.now += self.durations[k] if isinstance(self.durations, list) else self.durations
+        self.batches.append(x.copy())
+        return ((x - 0.5) ** 2).sum(axis=1)
+
+
+def test_cem_without_deadline_is_the_fixed_budget_bit_for_bit(point_mass):
+    model, roll = point_mass
+    cost = point_mass_cost(model, roll)
+    kwargs = dict(num_samples=16, num_elites=4, iterations=4, std_init=0.5, std_min=0.02, sub_batch=3, seed=7)
+    cem, ref = CEM(np.full(20, -1.0), np.full(20, 1.0), **kwargs), CEM(np.full(20, -1.0), np.full(20, 1.0), **kwargs)
+    for mean in (np.zeros(20), np.full(20, 0.3)):  # two calls: the generator's state carries over alike
+        got, want = cem.optimize(cost, mean), reference_optimize(ref, cost, mean)
+        np.testing.assert_array_equal(got[0], want[0])
+        assert got[1] == want[1]
+        np.testing.assert_array_equal(got[2], want[2])
+        assert (cem.last_iterations, cem.last_samples) == (4, 64)
+    # A deadline that leaves room for everything, in sub-batches of 3, finds exactly the same.
+    far, ref = CEM(np.full(20, -1.0), np.full(20, 1.0), **kwargs), CEM(np.full(20, -1.0), np.full(20, 1.0), **kwargs)
+    got, want = far.optimize(cost, np.zeros(20), deadline=1e18), reference_optimize(ref, cost, np.zeros(20))
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[2], want[2])
+    assert far.last_samples == 64 and far.batch_s is not None
+
+
+def test_cem_stops_before_the_sub_batch_that_would_end_past_its_deadline():
+    clock = FakeClock(0.01)  # every sub-batch of 2 takes 10 ms
+    cem = CEM(np.full(3, -1.0), np.full(3, 1.0), num_samples=8, num_elites=2, iterations=3, sub_batch=2, seed=0)
+    _, cost, _ = cem.optimize(clock.cost, np.zeros(3), deadline=0.055, clock=clock)
+    # 4 sub-batches fill iteration 1 (to 40 ms), a 5th starts iteration 2 (to 50 ms); a 6th would end at 60 ms.
+    assert clock.now <= 0.055 and len(clock.batches) == 5
+    assert (cem.last_iterations, cem.last_samples) == (2, 10) and np.isfinite(cost)
+    # Past its deadline it still scores the first sub-batch, which holds the warm start, and no more.
+    clock = FakeClock(0.01)
+    clock.now = 1.0
+    mean = np.full(3, 0.2)
+    cem.optimize(clock.cost, mean, deadline=0.5, clock=clock)
+    assert len(clock.batches) == 1 and (cem.last_iterations, cem.last_samples) == (1, 2)
+    np.testing.assert_array_equal(clock.batches[0][0], mean)
+    # With sub_batch=None a sub-batch is an iteration: at least one full iteration runs.
+    whole = CEM(np.full(3, -1.0), np.full(3, 1.0), num_samples=8, num_elites=2, iterations=3, seed=0)
+    whole.optimize(clock.cost, np.zeros(3), deadline=0.0, clock=clock)
+    assert (whole.last_iterations, whole.last_samples) == (1, 8)
+
+
+def test_cem_estimates_the_next_sub_batch_by_an_exponential_average():
+    # One slow sub-batch (50 ms) among 10 ms ones: the average (30 ms after it), not the last duration, decides.
+    clock = FakeClock([0.01, 0.01, 0.05, 0.01, 0.01, 0.01])
+    cem = CEM(np.full(2, -1.0), np.full(2, 1.0), num_samples=8, num_elites=2, iterations=2, sub_batch=2,
+              cost_smoothing=0.5, seed=0)
+    cem.optimize(clock.cost, np.zeros(2), deadline=0.1025, clock=clock)
+    # at 70 ms: 70 + 30 <= 102.5 runs (the last duration alone, 50, would stop); at 80: 80 + 20 runs; at 90 ms
+    # the estimate is 15 ms and 105 > 102.5: stop.
+    assert len(clock.batches) == 5 and (cem.last_iterations, cem.last_samples) == (2, 10)
+    assert cem.batch_s == pytest.approx(0.015)
+    # The estimate carries to the next call: a 102.5 ms budget from 0 now fits 6 sub-batches (the 6th from 75 ms).
+    clock2 = FakeClock(0.015)
+    cem.optimize(clock2.cost, np.zeros(2), deadline=0.1025, clock=clock2)
+    assert len(clock2.batches) == 6 and clock2.now <= 0.1025 + 1e-12
 
 
 def test_vectorised_angles_match_the_task_definitions():
@@ -197,8 +293,8 @@ def test_mpc_warm_start_and_reset_on_is_init(twin, measured):
     calls = []
     optimize = mpc.cem.optimize
 
-    def recording(cost_fn, mean, std=None):
-        out = optimize(cost_fn, mean, std)
+    def recording(cost_fn, mean, std=None, **kwargs):
+        out = optimize(cost_fn, mean, std, **kwargs)
         calls.append((mean.copy(), out[0].copy()))
         return out
 
@@ -234,6 +330,68 @@ def test_mpc_all_diverged_holds_the_current_targets(twin, measured, monkeypatch)
     held = measured["measured_state"][-16:].double().numpy()
     from torchrl_mpc.envs.scene import targets_to_action
     np.testing.assert_allclose(out["action"].numpy(), np.clip(targets_to_action(held), -1, 1), atol=1e-6)
+
+
+def slow_rollout(mpc, monkeypatch, seconds):
+    """Make each twin rollout take ``seconds`` (the object stays where it is): a slow machine, on any machine."""
+    import time
+
+    def rollout(state0, controls):
+        time.sleep(seconds)
+        return np.broadcast_to(state0, (len(controls), controls.shape[1], state0.shape[0])).copy(), np.zeros(
+            len(controls), bool)
+
+    monkeypatch.setattr(mpc.rollout, "rollout", rollout)
+
+
+def test_mpc_with_a_deadline_returns_in_time_on_a_slow_rollout(twin, measured, monkeypatch):
+    # 3 iterations x 8 candidates in sub-batches of 2 = 12 rollouts of 50 ms: 600 ms of work for a 200 ms budget.
+    settings = dict(horizon=2, num_samples=8, num_elites=2, iterations=3, sub_batch=2, seed=0)
+    full = make_allegro_mpc(twin, **settings)
+    slow_rollout(full, monkeypatch, 0.05)
+    out = call(full, measured)
+    assert (out["mpc_iterations"].item(), out["mpc_samples"].item()) == (3, 24)  # no deadline: the fixed budget
+    mpc = make_allegro_mpc(twin, deadline_s=0.2, **settings)
+    slow_rollout(mpc, monkeypatch, 0.05)
+    for _ in range(3):
+        out = call(mpc, measured)
+        plan_ms, work = out["mpc_plan_ms"].item(), (out["mpc_iterations"].item(), out["mpc_samples"].item())
+        # Stated tolerance: the budget plus one sub-batch (a rollout that ran longer than its estimate, as on a
+        # loaded machine) plus 100 ms for the Python around it; the full budget would take 600 ms or more.
+        assert plan_ms <= 200 + 50 + 100, (plan_ms, work)
+        assert 1 <= work[0] < 3 and 2 <= work[1] < 24, work
+        assert mpc.spec["mpc_samples"].is_in(out["mpc_samples"]) and mpc.spec["action"].is_in(out["action"])
+    assert mpc.cem.batch_s >= 0.05  # the estimate learnt the rollout's time (50 ms of sleep and the cost)
+
+
+def test_mpc_deadline_counts_from_the_published_tick_start(twin, measured, monkeypatch):
+    import time
+    mpc = make_allegro_mpc(twin, deadline_s=0.5, **{**TINY, "iterations": 3, "sub_batch": 2})
+    slow_rollout(mpc, monkeypatch, 0.01)
+    td = measured.clone()
+    td["tick_start"] = torch.tensor(time.monotonic() - 1.0, dtype=torch.float64)  # the tick's budget is spent
+    out = mpc(td)
+    assert (out["mpc_iterations"].item(), out["mpc_samples"].item()) == (1, 2)  # only the warm start's sub-batch
+    td["tick_start"] = torch.tensor(time.monotonic(), dtype=torch.float64)
+    assert mpc(td)["mpc_samples"].item() == 12  # a fresh tick: 0.5 s is ample for 6 rollouts of 10 ms
+    td["tick_start"] = torch.tensor(time.monotonic(), dtype=torch.float32)
+    with pytest.raises(TypeError, match="float64"):
+        mpc(td)
+
+
+def test_mpc_far_deadline_plans_exactly_as_without_one(twin, measured):
+    settings = dict(horizon=2, num_samples=6, num_elites=2, iterations=2, sub_batch=4, seed=3)
+    plain, timed = make_allegro_mpc(twin, **settings), make_allegro_mpc(twin, deadline_s=1e3, **settings)
+    a = torch.stack([call(plain, measured)["action"] for _ in range(3)])
+    outs = [call(timed, measured) for _ in range(3)]
+    assert torch.equal(a, torch.stack([o["action"] for o in outs]))
+    assert all(o["mpc_samples"].item() == 12 and o["mpc_iterations"].item() == 2 for o in outs)
+
+
+@pytest.mark.parametrize("deadline_s", [0.0, -0.1, float("inf"), float("nan"), True, "0.05"])
+def test_mpc_rejects_bad_deadlines(twin, deadline_s):
+    with pytest.raises(ValueError, match="deadline_s"):
+        make_allegro_mpc(twin, deadline_s=deadline_s, **TINY)
 
 
 @pytest.mark.parametrize("kwargs, match", [

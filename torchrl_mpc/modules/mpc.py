@@ -5,6 +5,12 @@ sample plans around the warm-started mean, roll them out on the twin, score them
 first step of the best plan (receding horizon). The plan mean, CEM std and gait phase persist between
 calls and are reset where ``is_init`` is set.
 
+With ``deadline_s`` the MPC plans against the control tick rather than for a fixed amount of work: the
+CEM is anytime (:class:`~torchrl_mpc.modules.CEM` with a deadline) and returns its best plan when the
+next sub-batch of candidates would end past ``deadline_s`` after the tick's start, so one config stays
+on time on a slower or busier machine, doing less search there. Each call reports the iterations and
+candidates it managed (``mpc_iterations``, ``mpc_samples``).
+
 :class:`MPCPolicy` is composed from parts: the twin (what it plans on), an optimiser such as
 :class:`~torchrl_mpc.modules.CEM`, the plan parameterisation (:class:`~torchrl_mpc.modules.GaitPrimitives`)
 and a cost over the predicted rollouts (:class:`~torchrl_mpc.modules.RotationCost`,
@@ -74,11 +80,23 @@ class MPCPolicy(TensorDictModuleBase):
         env_id_key: optional integer key naming which env each row belongs to; plans are kept per
             env id (by default the row index of the flattened batch). A scheduler that hands the
             MPC only some envs of a batch sets it.
+        deadline_s: time budget (s) of one call, counted from the tick's start: the optimiser stops
+            searching when its next piece of work (a sub-batch of candidates, see ``CEM(sub_batch=...)``)
+            would end later, by a running average of the earlier ones, and the plan goes out. Every env of
+            a batched call shares the budget (what is left is split evenly between the envs still to plan).
+            The first sub-batch of each plan always runs (it scores the warm start), so a plan may end
+            late by up to one sub-batch when the budget is already spent. ``None`` (default): no
+            deadline; the optimiser's full fixed budget runs, with exactly the results it always had.
+        tick_start_key: optional float64 key holding the tick's start as ``time.monotonic()`` seconds (a
+            plant that publishes when its reading was taken); where absent, the tick starts when the call
+            does. Only read with ``deadline_s``.
 
     Writes ``action`` (in [-1, 1]^16, the env's action space) and diagnostics ``mpc_cost`` (best
     predicted cost), ``mpc_plan_ms`` (wall time of the plan), ``mpc_physics_ms`` (time inside MuJoCo),
-    ``mpc_diverged`` (fraction of diverged rollouts) and ``mpc_safe_action`` (True when every rollout
-    diverged and the current targets were held instead).
+    ``mpc_diverged`` (fraction of diverged rollouts), ``mpc_safe_action`` (True when every rollout
+    diverged and the current targets were held instead), ``mpc_iterations`` and ``mpc_samples`` (the
+    CEM iterations begun, a cut one included, and the candidates scored: the fixed budget without a
+    deadline, what the deadline left room for with one).
 
     Examples:
         >>> from torchrl_mpc.envs import make_env
@@ -89,6 +107,12 @@ class MPCPolicy(TensorDictModuleBase):
         >>> td = make_env("rotation", gap="nominal", seed=0).rollout(3, mpc)
         >>> td["action"].shape, bool(td["mpc_safe_action"].any())
         (torch.Size([3, 16]), False)
+        >>> late = MPCPolicy(twin, CEM(primitives.low, primitives.high, num_samples=8, num_elites=2, iterations=3,
+        ...                            sub_batch=4, seed=0), primitives, RotationCost(GraspCost.from_twin(twin)),
+        ...                  deadline_s=1e-6)  # a budget spent before it starts: only the first sub-batch runs
+        >>> td = make_env("rotation", gap="nominal", seed=0).rollout(3, late)
+        >>> td["mpc_iterations"].tolist(), td["mpc_samples"].tolist()
+        ([1, 1, 1], [4, 4, 4])
     """
 
     def __init__(
@@ -105,6 +129,8 @@ class MPCPolicy(TensorDictModuleBase):
         action_key="action",
         is_init_key="is_init",
         env_id_key="env_id",
+        deadline_s: float | None = None,
+        tick_start_key="tick_start",
     ):
         super().__init__()
         if not isinstance(twin, DigitalTwin):
@@ -115,7 +141,17 @@ class MPCPolicy(TensorDictModuleBase):
         if np.shape(optimizer.low) != np.shape(primitives.low):
             raise ValueError(f"the optimizer searches {np.shape(optimizer.low)} parameters but the primitives have "
                              f"{np.shape(primitives.low)}: build it on primitives.low and primitives.high")
+        if deadline_s is not None and (isinstance(deadline_s, bool) or not isinstance(deadline_s, (int, float))
+                                       or not 0 < deadline_s < math.inf):
+            raise ValueError(f"deadline_s must be None (no deadline) or a positive, finite number of seconds, "
+                             f"got {deadline_s!r}")
         self.twin, self.cem, self.primitives, self.cost = twin, optimizer, primitives, cost
+        self.deadline_s = None if deadline_s is None else float(deadline_s)
+        self.tick_start_key = tick_start_key
+        # Running estimate of the time from the last plan's search ending to the call returning (turning the
+        # plan into an action, writing the outputs): the search must stop that much before the deadline.
+        self._finish_s = 0.0
+        self._searched_at = 0.0
         self.w_prior = w_prior
         self.needs_goal = bool(getattr(cost, "needs_goal", False))
         self.rollout = TwinRollout(self.twin.model, control_dt=CONTROL_DT, nthread=nthread)
@@ -128,7 +164,8 @@ class MPCPolicy(TensorDictModuleBase):
             measured_state_key, goal_key, action_key, is_init_key)
         self.env_id_key = env_id_key
         self.in_keys = [measured_state_key, is_init_key] + ([goal_key] if self.needs_goal else [])
-        self.out_keys = [action_key, "mpc_cost", "mpc_plan_ms", "mpc_physics_ms", "mpc_diverged", "mpc_safe_action"]
+        self.out_keys = [action_key, "mpc_cost", "mpc_plan_ms", "mpc_physics_ms", "mpc_diverged", "mpc_safe_action",
+                         "mpc_iterations", "mpc_samples"]
         self._prior = self.primitives.default_mean()
         self._span = self.primitives.high - self.primitives.low
         self._states: dict[int, _PlanState] = {}
@@ -149,6 +186,8 @@ class MPCPolicy(TensorDictModuleBase):
                 "mpc_physics_ms": Unbounded((), dtype=torch.float32),
                 "mpc_diverged": Unbounded((), dtype=torch.float32),
                 "mpc_safe_action": Binary(shape=(), dtype=torch.bool),
+                "mpc_iterations": Unbounded((), dtype=torch.int64),
+                "mpc_samples": Unbounded((), dtype=torch.int64),
             }
         )
 
@@ -185,8 +224,11 @@ class MPCPolicy(TensorDictModuleBase):
 
         return cost
 
-    def plan(self, measured: np.ndarray, state: _PlanState, goal: float | None = None) -> tuple[np.ndarray, dict]:
-        """One receding-horizon step for one env: returns the action and diagnostics."""
+    def plan(self, measured: np.ndarray, state: _PlanState, goal: float | None = None,
+             deadline: float | None = None) -> tuple[np.ndarray, dict]:
+        """One receding-horizon step for one env: returns the action and diagnostics.
+
+        ``deadline`` (a ``time.monotonic()`` time) is when the search must end (``None``: the full budget)."""
         start = time.perf_counter()
         physics0 = self.rollout.physics_s
         self.twin.set_state(self._data, measured)
@@ -201,7 +243,8 @@ class MPCPolicy(TensorDictModuleBase):
             n_diverged[1] += len(costs)
             return costs
 
-        best, best_cost, std = self.cem.optimize(counted, state.mean, state.std)
+        best, best_cost, std = self.cem.optimize(counted, state.mean, state.std, deadline=deadline)
+        self._searched_at = time.monotonic()
         safe = not np.isfinite(best_cost)
         if safe:
             # Every rollout diverged: hold the current targets and restart the search next time.
@@ -219,9 +262,26 @@ class MPCPolicy(TensorDictModuleBase):
             "mpc_physics_ms": 1e3 * (self.rollout.physics_s - physics0),
             "mpc_diverged": n_diverged[0] / max(n_diverged[1], 1),
             "mpc_safe_action": safe,
+            "mpc_iterations": self.cem.last_iterations,
+            "mpc_samples": self.cem.last_samples,
         }
 
+    def _call_deadline(self, tensordict: TensorDictBase, called_at: float) -> float | None:
+        """When this call's plans must be out (``time.monotonic()`` s), or ``None`` without a deadline."""
+        if self.deadline_s is None:
+            return None
+        tick_start = tensordict.get(self.tick_start_key, None)
+        if tick_start is None:
+            start = called_at
+        elif tick_start.dtype != torch.float64:
+            raise TypeError(f"{self.tick_start_key!r} must be float64 time.monotonic() seconds (float32 rounds "
+                            f"such times to tens of ms), got {tick_start.dtype}")
+        else:
+            start = float(tick_start.min())  # the rows of one call share the tick: the earliest reading counts
+        return start + self.deadline_s - self._finish_s
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        called_at = time.monotonic()
         if self.measured_state_key not in tensordict.keys(include_nested=True):
             raise KeyError(
                 f"MPCPolicy needs the measured state under {self.measured_state_key!r} (what the rig measures); "
@@ -246,12 +306,17 @@ class MPCPolicy(TensorDictModuleBase):
             goals = tensordict.get(self.goal_key).reshape(n).cpu().double().numpy()
         env_ids = tensordict.get(self.env_id_key, None)
         env_ids = range(n) if env_ids is None else env_ids.reshape(n).tolist()
+        deadline = self._call_deadline(tensordict, called_at)
         actions = np.empty((n, 16))
         diags = []
         for i, env_id in enumerate(env_ids):
             if is_init[i] or env_id not in self._states:
                 self._states[env_id] = self._fresh_state()
-            actions[i], diag = self.plan(flat[i], self._states[env_id], None if goals is None else float(goals[i]))
+            # The envs still to plan share what is left of the budget evenly.
+            now = time.monotonic()
+            share = None if deadline is None else now + (deadline - now) / (n - i)
+            actions[i], diag = self.plan(flat[i], self._states[env_id], None if goals is None else float(goals[i]),
+                                         deadline=share)
             diags.append(diag)
         device = measured.device
         tensordict.set(self.action_key, torch.as_tensor(actions, dtype=torch.float32, device=device).reshape(*batch_shape, 16))
@@ -260,6 +325,11 @@ class MPCPolicy(TensorDictModuleBase):
             tensordict.set(key, values.reshape(batch_shape))
         safe = torch.tensor([d["mpc_safe_action"] for d in diags], dtype=torch.bool, device=device)
         tensordict.set("mpc_safe_action", safe.reshape(batch_shape))
+        for key in ("mpc_iterations", "mpc_samples"):
+            tensordict.set(key, torch.tensor([d[key] for d in diags], dtype=torch.int64, device=device).reshape(batch_shape))
+        if deadline is not None:
+            took = time.monotonic() - self._searched_at
+            self._finish_s = self.cem.cost_smoothing * took + (1 - self.cem.cost_smoothing) * self._finish_s
         return tensordict
 
 
@@ -289,6 +359,8 @@ def make_allegro_mpc(
     drop_penalty: float = 1.0e3,
     drop_radius: float = 0.10,
     nthread: int = 2,
+    deadline_s: float | None = None,
+    sub_batch: int | None = 4,
     seed: int | None = None,
     **keys,
 ) -> MPCPolicy:
@@ -309,9 +381,13 @@ def make_allegro_mpc(
         w_prior: see :class:`MPCPolicy`.
         grasp_tolerance, w_position, w_velocity, w_axial, drop_penalty, drop_radius: the :class:`GraspCost`.
         nthread: twin rollout threads.
+        deadline_s: the plan's time budget from the tick's start (s), see :class:`MPCPolicy`; ``None``: no
+            deadline, the fixed budget ``iterations x num_samples``.
+        sub_batch: with ``deadline_s``, candidates rolled out per batch, the step at which the search can stop
+            (``None``: a whole iteration; see :class:`CEM`).
         seed: seeds the CEM sampling.
         **keys: tensordict keys of :class:`MPCPolicy` (``measured_state_key``, ``goal_key``, ``action_key``,
-            ``is_init_key``, ``env_id_key``).
+            ``is_init_key``, ``env_id_key``, ``tick_start_key``).
 
     Examples:
         >>> from torchrl_mpc.envs import make_env
@@ -330,7 +406,8 @@ def make_allegro_mpc(
     primitives = GaitPrimitives(horizon=horizon, num_knots=num_knots, residual_scale=residual_scale,
                                 control_dt=CONTROL_DT)
     optimizer = CEM(primitives.low, primitives.high, num_samples=num_samples, num_elites=num_elites,
-                    iterations=iterations, alpha=alpha, std_init=std_init, std_min=std_min, seed=seed)
+                    iterations=iterations, alpha=alpha, std_init=std_init, std_min=std_min, sub_batch=sub_batch,
+                    seed=seed)
     grasp = GraspCost.from_twin(twin, tolerance=grasp_tolerance, w_position=w_position, w_velocity=w_velocity,
                                 w_axial=w_axial, drop_radius=drop_radius, drop_penalty=drop_penalty)
     if task == "rotation":
@@ -338,4 +415,4 @@ def make_allegro_mpc(
         cost = RotationCost(grasp, w_rotation=w_rotation, max_progress=cap, direction=direction)
     else:
         cost = HeadingCost(grasp, w_heading=w_heading, direction=direction)
-    return MPCPolicy(twin, optimizer, primitives, cost, w_prior=w_prior, nthread=nthread, **keys)
+    return MPCPolicy(twin, optimizer, primitives, cost, w_prior=w_prior, nthread=nthread, deadline_s=deadline_s, **keys)

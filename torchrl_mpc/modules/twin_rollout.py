@@ -98,8 +98,11 @@ class TwinRollout:
         if nu != self.model.nu:
             raise ValueError(f"controls have {nu} entries per step, the twin has {self.model.nu} actuators")
         nsteps = horizon * self.n_substeps
-        if self._out is None or self._out.shape[:2] != (n, nsteps):
+        # One buffer for the largest batch so far: a deadline-bound planner rolls out sub-batches of
+        # varying size, and a leading slice of a C-contiguous array is C-contiguous, as MuJoCo needs.
+        if self._out is None or self._out.shape[0] < n or self._out.shape[1] != nsteps:
             self._out = np.empty((n, nsteps, self.layout.size))
+        out = self._out[:n]
         held = np.repeat(controls, self.n_substeps, axis=1)
         start = time.perf_counter()
         self._pool.rollout(
@@ -108,11 +111,11 @@ class TwinRollout:
             np.broadcast_to(state0, (n, state0.shape[-1])),
             held,
             initial_warmstart=warmstart,
-            state=self._out,
+            state=out,
             skip_checks=False,
         )
         self.physics_s += time.perf_counter() - start
-        states = self._out[:, self.n_substeps - 1 :: self.n_substeps]
+        states = out[:, self.n_substeps - 1 :: self.n_substeps]
         expected_end = state0[self.layout.time] + nsteps * self.model.opt.timestep
         final = states[:, -1]
         diverged = (final[:, self.layout.time] < expected_end - 0.5 * self.model.opt.timestep) | ~np.isfinite(

@@ -23,3 +23,5 @@ w_axial: 2000.0               # per m^2 of offset along the knuckle line (the ob
 drop_penalty: 1000.0          # added to candidates predicted to drop
 drop_radius: 0.10             # the task's drop rule (m from the palm centre)
 nthread: 2                    # twin rollout threads
+deadline_s: null              # plan time budget (s) from the tick's start: anytime CEM returns its best plan so far; null: fixed budget
+sub_batch: 4                  # with deadline_s: candidates rolled out per batch, the step at which the search can stop
