@@ -29,6 +29,7 @@ from torchrl_mpc.persistence import (
     InsufficientDiskSpace,
     NonFiniteError,
     RunLock,
+    buffer_payload,
     load_buffer,
     load_learner_file,
     read_json,
@@ -208,6 +209,15 @@ def _buffer(n=10):
     return rb
 
 
+def printed_chain(err: BaseException) -> str:
+    """Every message a traceback of ``err`` prints: its own and its causes' and contexts'."""
+    messages = []
+    while err is not None:
+        messages.append(str(err))
+        err = err.__cause__ or (None if err.__suppress_context__ else err.__context__)
+    return "\n".join(messages)
+
+
 def test_crafted_payloads_are_refused_and_run_nothing(tmp_path):
     marker = tmp_path / "pwned"
     # a single learner file (pretrained learner, snapshot, PPO checkpoint)
@@ -222,9 +232,17 @@ def test_crafted_payloads_are_refused_and_run_nothing(tmp_path):
     store = CheckpointStore(tmp_path / "ckpt")
     store.save({"learner.pt": {"w": torch.ones(2)}})
     forge(store.root, "learner.pt", crafted_bytes(marker))
-    with pytest.raises(CheckpointError, match="learner.pt"):
+    with pytest.raises(CheckpointError, match="learner.pt") as refused:
         load_learner_file(store.root)
     assert not marker.exists()
+    # Our refusal, naming the file and the global; not torch's advice to retry with weights_only=False
+    # (which would run the payload), neither in the message nor in a chained cause printed with it.
+    printed = printed_chain(refused.value)
+    assert "refused, because it would need unpickling" in printed and "posix.system" in printed
+    assert "will likely succeed" not in printed and "Weights only load failed" not in printed
+    with pytest.raises(CheckpointError, match=re.escape(str(tmp_path / "learner.pt"))) as refused:
+        load_learner_file(tmp_path / "learner.pt")
+    assert "will likely succeed" not in printed_chain(refused.value)
     # the same payload does run under plain unpickling: the check above is not vacuous
     pickle.loads(pickle.dumps(Payload(marker)))
     assert marker.exists()
@@ -288,8 +306,6 @@ def test_generation_pointer_and_leftovers(tmp_path):
     for step in range(1, 4):
         store.save({"a.pt": {"x": torch.full((2,), float(step))}, "b.pt": {"fixed": torch.ones(4)}}, meta={"step": step})
     assert store.generations() == ["gen-00000002", "gen-00000003"]  # the previous one is kept
-    # the file whose bytes did not change is a hard link to the previous generation's copy, not a new write
-    assert os.path.samefile(store.root / "gen-00000002" / "b.pt", store.root / "gen-00000003" / "b.pt")
     # leftovers of a killed write: a temp dir and a generation renamed into place but never committed
     (store.root / ".tmp-gen-00000004-1-x").mkdir()
     shutil.copytree(store.root / "gen-00000003", store.root / "gen-00000004")
@@ -302,6 +318,84 @@ def test_generation_pointer_and_leftovers(tmp_path):
     (store.root / "CURRENT").unlink()
     with pytest.warns(RuntimeWarning, match="not valid JSON"):
         assert store.load().meta["step"] == 2
+
+
+def _flip_in_place(path: Path, offset: int = 100) -> None:
+    """One byte changed inside the file's own inode (a bad sector, a stray write), not a new file."""
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        byte = f.read(1)
+        f.seek(offset)
+        f.write(bytes([byte[0] ^ 0xFF]))
+
+
+def test_a_byte_flipped_in_the_newest_generation_leaves_the_previous_one_loadable(tmp_path):
+    # Full replay chunks do not change between checkpoints; each generation must still hold its own copy.
+    rb = ReplayBuffer(storage=LazyTensorStorage(100))
+    rb.extend(TensorDict({"obs": torch.arange(10.0), "next": {"r": torch.ones(10)}}, [10]))
+    store = CheckpointStore(tmp_path / "ckpt")
+
+    def commit(step):
+        files, meta = buffer_payload(rb, "replay", chunk_rows=4)
+        return store.save({**files, "learner.pt": {"w": torch.full((2,), float(step))}}, meta=dict(replay=meta))
+
+    commit(1)
+    rb.extend(TensorDict({"obs": torch.arange(10.0, 12.0), "next": {"r": torch.ones(2)}}, [2]))
+    newest = commit(2)
+    full_chunk = "replay/chunk-00000.pt"  # the same bytes in both generations
+    assert (store.root / "gen-00000001" / full_chunk).read_bytes() == (newest.path / full_chunk).read_bytes()
+    _flip_in_place(newest.path / full_chunk)
+    with pytest.warns(RuntimeWarning, match="chunk-00000.pt does not match its manifest"):
+        gen = CheckpointStore(store.root).load()
+    assert gen.name == "gen-00000001" and gen.load("learner.pt")["w"].tolist() == [1.0, 1.0]
+    rows = restore_buffer(ReplayBuffer(storage=LazyTensorStorage(100)), gen, "replay", gen.meta["replay"])
+    assert rows[:10]["obs"].tolist() == list(range(10))
+    assert not os.path.samefile(store.root / "gen-00000001" / full_chunk, newest.path / full_chunk)
+
+
+def test_pruning_after_a_fallback_keeps_the_last_verified_generation(tmp_path):
+    def save(store, step):
+        return store.save({"learner.pt": {"w": torch.full((64,), float(step))}}, meta={"step": step})
+
+    store = CheckpointStore(tmp_path / "ckpt")
+    save(store, 1)
+    save(store, 2)
+    _flip_in_place(store.root / "gen-00000002" / "learner.pt")
+    resumed = CheckpointStore(store.root)  # a resumed run: gen-2 is damaged, gen-1 loads
+    with pytest.warns(RuntimeWarning, match="using the previous generation gen-00000001"):
+        assert resumed.load().meta["step"] == 1
+    save(resumed, 3)
+    # gen-1, the last generation that verifies, stays as gen-3's fallback; the damaged gen-2 goes
+    assert resumed.generations() == ["gen-00000001", "gen-00000003"]
+    _flip_in_place(store.root / "gen-00000003" / "learner.pt")
+    with pytest.warns(RuntimeWarning, match="using the previous generation gen-00000001"):
+        assert CheckpointStore(store.root).load().meta["step"] == 1
+
+
+def test_a_current_rewound_without_its_hash_is_not_followed(tmp_path):
+    store = CheckpointStore(tmp_path / "ckpt")
+    for step in (1, 2):
+        store.save({"learner.pt": {"w": torch.full((2,), float(step))}}, meta={"step": step})
+    (store.root / "CURRENT").write_text(json.dumps({"generation": "gen-00000001"}))  # rewound by hand
+    with pytest.warns(RuntimeWarning, match="names gen-00000001 without the sha256 of its manifest"):
+        assert store.load().meta["step"] == 2
+    assert store.clean() == [] and store.generations() == ["gen-00000001", "gen-00000002"]  # nothing deleted
+
+
+def test_the_first_checkpoint_on_a_full_disk_says_there_is_none_and_the_margin_scales(tmp_path, monkeypatch):
+    store = CheckpointStore(tmp_path / "ckpt")
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=1024))
+    with pytest.raises(InsufficientDiskSpace, match="no checkpoint exists yet") as full:
+        store.save({"a.pt": {"x": torch.ones(2)}}, meta={"step": 1})
+    assert "intact" not in str(full.value) and "as it was" not in str(full.value)
+    # A 20 MiB disk holds a small checkpoint; the margin grows with the checkpoint's size
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=20 * 2**20))
+    store.save({"a.pt": {"x": torch.ones(1000)}}, meta={"step": 1})
+    assert store.disk_margin(1000) == 8 * 2**20 and store.disk_margin(4 * 10**9) == 10**9
+    with pytest.raises(InsufficientDiskSpace, match="as it was"):
+        store.save({"a.pt": {"x": torch.ones(4 * 2**20)}}, meta={"step": 2})  # 16 MiB + a 8 MiB margin
+    assert store.load().meta["step"] == 1
 
 
 def test_a_full_disk_is_a_clear_error_and_the_old_checkpoint_stays(tmp_path, monkeypatch):

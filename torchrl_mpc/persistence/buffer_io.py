@@ -5,9 +5,9 @@ and save a storage at its full capacity; a lab's shared MPC dataset is exactly t
 payload would ride in. Here a buffer's filled rows go into ``chunk_rows``-row files of flat
 ``{"observation": tensor, "next.reward": tensor, ...}`` dicts written with ``torch.save`` and read back
 with ``weights_only=True``, and the ring state (length, cursor, write count, capacity) goes into the
-generation's JSON metadata. Fixed-size chunks let :class:`~torchrl_mpc.persistence.CheckpointStore`
-hard-link every full chunk that did not change since the previous checkpoint, so a checkpoint
-writes the learner and the newest chunk, not the whole history.
+generation's JSON metadata. Fixed-size chunks keep every file to a few MB (one ``torch.save`` of a
+chunk's copy at a time, not of the whole history); each generation writes all of them afresh, so the
+previous one never shares a damaged file (see :mod:`~torchrl_mpc.persistence.generations`).
 """
 from __future__ import annotations
 

@@ -15,12 +15,18 @@ as a new generation directory::
 
 Writing goes to ``.tmp-gen-...`` (every file fsynced), is renamed to ``gen-N`` and only then does
 ``CURRENT`` switch to it (a temp file, fsync, ``os.replace``). Loading checks ``CURRENT``'s manifest
-hash, every file's size and sha256, and falls back to the previous complete generation, with a
-warning that says why, when the current one is damaged. Files whose bytes equal a file of the same
-name in the previous generation are hard-linked instead of written again, so the full chunks of a
-replay buffer cost nothing after their first checkpoint. Leftovers of killed writes (``.tmp-*``,
-generations newer than ``CURRENT``) are removed by :meth:`CheckpointStore.clean`. Payloads are
-serialised with ``torch.save`` and read back with ``weights_only=True``: nothing is unpickled.
+hash, every file's size and sha256, and falls back to the newest older complete generation that
+verifies, with a warning that says why, when the current one is damaged.
+
+Every generation holds its own copy of every file, even of bytes equal to the previous generation's
+(a replay chunk that did not change): generations that share an inode share its damage, and one
+sector flipped in a hard-linked chunk would make the current generation and its fallback unusable
+together. (A reflink would share the damaged extent the same way.) Pruning keeps, besides the new
+generation, the newest older ones that still verify, so a damaged generation never displaces the last
+good one. A ``CURRENT`` without its manifest's hash (edited by hand, e.g. rewound) is not trusted: it
+is treated as damaged. Leftovers of killed writes (``.tmp-*``, generations newer than ``CURRENT``) are
+removed by :meth:`CheckpointStore.clean`. Payloads are serialised with ``torch.save`` and read back with
+``weights_only=True``: nothing is unpickled.
 """
 from __future__ import annotations
 
@@ -46,12 +52,16 @@ __all__ = ["CheckpointStore", "Generation", "InsufficientDiskSpace"]
 
 FORMAT = "torchrl_mpc.generations/1"
 _GEN = re.compile(r"^gen-(\d{8})$")
-#: Free space kept on the disk beyond the new files, so a checkpoint never fills it to the last byte.
-DISK_MARGIN_BYTES = 64 * 1024 * 1024
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+#: Free space kept on the disk beyond the new files, so a checkpoint never fills it to the last byte: the
+#: larger of this floor and :data:`DISK_MARGIN_FRACTION` of the new generation's bytes (the CSV rows and
+#: logs written until the next checkpoint grow with the run, as the checkpoint does).
+DISK_MARGIN_MIN_BYTES = 8 * 1024 * 1024
+DISK_MARGIN_FRACTION = 0.25
 
 
 class InsufficientDiskSpace(CheckpointError, OSError):
-    """Not enough free disk for the next generation; nothing was written and the old checkpoint is intact."""
+    """Not enough free disk for the next generation; nothing was written (an older checkpoint stays as it was)."""
 
 
 def _fsync_dir(path: Path) -> None:
@@ -145,8 +155,11 @@ class CheckpointStore:
 
     Keyword Args:
         keep (int): complete generations kept, the current one included. Defaults to ``2`` (the current
-            and the previous one, the fallback if the current one turns out damaged).
-        disk_margin_bytes (int): free space required beyond the new files. Defaults to 64 MiB.
+            one and a fallback if it turns out damaged). The older ones kept are the newest that still
+            verify when a new one is committed: a damaged generation is removed, never kept in place of
+            a good one.
+        disk_margin_bytes (int, optional): free space required beyond the new files. Defaults to ``None``:
+            the larger of 8 MiB and a quarter of the new generation's bytes.
 
     Examples:
         >>> import tempfile, torch
@@ -159,12 +172,20 @@ class CheckpointStore:
         ('gen-00000002', 200, [0.0, 0.0], ['gen-00000001', 'gen-00000002'])
     """
 
-    def __init__(self, root: str | os.PathLike, *, keep: int = 2, disk_margin_bytes: int = DISK_MARGIN_BYTES):
+    def __init__(self, root: str | os.PathLike, *, keep: int = 2, disk_margin_bytes: int | None = None):
         if keep < 1:
             raise ValueError(f"keep must be >= 1 (the current generation), got {keep}")
+        if disk_margin_bytes is not None and disk_margin_bytes < 0:
+            raise ValueError(f"disk_margin_bytes must be >= 0 or None (scaled with the checkpoint), got {disk_margin_bytes}")
         self.root = Path(root)
         self.keep = int(keep)
-        self.disk_margin_bytes = int(disk_margin_bytes)
+        self.disk_margin_bytes = disk_margin_bytes
+
+    def disk_margin(self, new_bytes: int) -> int:
+        """Free bytes required beyond a new generation of ``new_bytes`` (see ``disk_margin_bytes``)."""
+        if self.disk_margin_bytes is not None:
+            return int(self.disk_margin_bytes)
+        return max(DISK_MARGIN_MIN_BYTES, int(DISK_MARGIN_FRACTION * new_bytes))
 
     # -- inspection -----------------------------------------------------------------------------
     def generations(self) -> list[str]:
@@ -181,10 +202,20 @@ class CheckpointStore:
             pointer = json.loads(path.read_text())
             if not isinstance(pointer, dict) or not _GEN.match(str(pointer.get("generation"))):
                 raise ValueError("no generation name")
-            return pointer
         except (ValueError, UnicodeDecodeError) as err:
             raise CheckpointError(f"{path} is damaged ({err}); the generations in {self.root} are "
                                   f"{self.generations()}") from err
+        # Every pointer CheckpointStore writes carries its manifest's hash; one without it was edited by
+        # hand (e.g. rewound to an older generation) and would otherwise be followed unchecked, and
+        # ``clean`` would delete the newer generations as leftovers.
+        if not _SHA256.match(str(pointer.get("manifest_sha256"))):
+            raise CheckpointError(
+                f"{path} names {pointer['generation']} without the sha256 of its manifest, which every pointer "
+                "CheckpointStore writes carries: it was edited or written by hand (rewound?), so it is not "
+                f"followed; the generations in {self.root} are {self.generations()}. To resume from an older "
+                "generation on purpose, delete the newer generation directories instead"
+            )
+        return pointer
 
     def exists(self) -> bool:
         """Whether the store has a committed generation (``CURRENT`` or, after a damaged pointer, any)."""
@@ -204,6 +235,8 @@ class CheckpointStore:
             raise CheckpointError(f"{path} is not valid JSON ({err})") from err
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
             raise CheckpointError(f"{path} is not a {FORMAT} manifest")
+        if manifest.get("generation") != name:  # a directory renamed or copied over another one
+            raise CheckpointError(f"{path} is the manifest of {manifest.get('generation')!r}, not of {name}")
         return manifest, _sha256(raw)
 
     def _open(self, name: str, sha256: str | None = None) -> Generation:
@@ -232,12 +265,12 @@ class CheckpointStore:
         if pointer is not None:
             current = pointer["generation"]
             try:
-                return self._open(current, pointer.get("manifest_sha256"))
+                return self._open(current, pointer["manifest_sha256"])
             except CheckpointError as err:
                 errors.append(str(err))
-        limit = int(_GEN.match(current).group(1)) if current else None
+        limit = _number(current) if current else None
         for name in reversed(self.generations()):
-            if name == current or (limit is not None and int(_GEN.match(name).group(1)) > limit):
+            if name == current or (limit is not None and _number(name) > limit):
                 continue  # a generation newer than CURRENT was never committed
             try:
                 gen = self._open(name)
@@ -246,8 +279,8 @@ class CheckpointStore:
                 continue
             gen.fell_back_from = current or "CURRENT"
             why = "; ".join(errors) or f"{self.root / 'CURRENT'} is missing (a write stopped before its commit)"
-            warnings.warn(f"{self.root}: using the previous generation {name} because {why}", RuntimeWarning,
-                          stacklevel=2)
+            which = "the previous generation" if current else "generation"
+            warnings.warn(f"{self.root}: using {which} {name} because {why}", RuntimeWarning, stacklevel=2)
             return gen
         raise CheckpointError(f"no usable checkpoint generation in {self.root}: " + "; ".join(errors))
 
@@ -255,8 +288,10 @@ class CheckpointStore:
     def clean(self) -> list[str]:
         """Remove what killed writes left behind: ``.tmp-*`` and generations newer than ``CURRENT``.
 
-        Call it only while holding the run's lock (:class:`~torchrl_mpc.persistence.RunLock`): another live
-        writer's temp directory looks the same. Returns the names removed.
+        Generations are removed only behind a ``CURRENT`` that carries its manifest's hash (one that
+        :meth:`save` wrote). Call it only while holding the run's lock
+        (:class:`~torchrl_mpc.persistence.RunLock`): another live writer's temp directory looks the same.
+        Returns the names removed.
         """
         if not self.root.is_dir():
             return []
@@ -265,37 +300,17 @@ class CheckpointStore:
             pointer = self._pointer()
         except CheckpointError:
             pointer = None
-        limit = int(_GEN.match(pointer["generation"]).group(1)) if pointer else None
+        limit = _number(pointer["generation"]) if pointer else None
         for p in self.root.iterdir():
-            orphan = limit is not None and _GEN.match(p.name) and int(_GEN.match(p.name).group(1)) > limit
+            orphan = limit is not None and _GEN.match(p.name) and _number(p.name) > limit
             if p.name.startswith(".tmp-") or orphan:
                 shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
                 removed.append(p.name)
         return removed
 
-    def _committed(self) -> Generation | None:
-        """The generation ``CURRENT`` points at, its manifest checked but not its files (None if unusable)."""
-        try:
-            pointer = self._pointer()
-            if pointer is None:
-                return None
-            name = pointer["generation"]
-            return Generation(self.root / name, *self._read_manifest(name, pointer.get("manifest_sha256")))
-        except CheckpointError:
-            return None
-
-    @staticmethod
-    def _intact(path: Path, entry: dict) -> bool:
-        try:
-            data = path.read_bytes()
-        except OSError:
-            return False
-        return len(data) == entry["bytes"] and _sha256(data) == entry["sha256"]
-
     def _next_name(self) -> str:
         names = [p.name for p in self.root.iterdir() if _GEN.match(p.name)] if self.root.is_dir() else []
-        last = max((int(_GEN.match(n).group(1)) for n in names), default=0)
-        return f"gen-{last + 1:08d}"
+        return f"gen-{max((_number(n) for n in names), default=0) + 1:08d}"
 
     def save(self, payloads: Mapping[str, Any], *, meta: dict | None = None, check: bool = True) -> Generation:
         """Write ``payloads`` (file name -> object for ``torch.save``, or ``bytes``) as the next generation.
@@ -306,6 +321,8 @@ class CheckpointStore:
         Every floating tensor is checked for NaN/inf first (``check``): a diverged learner raises
         :class:`~torchrl_mpc.persistence.NonFiniteError` and the previous checkpoint stays current. Free disk
         space is checked before anything is written. ``meta`` (JSON-serialisable) goes into the manifest.
+        Every file is written afresh (none is shared with an older generation; see the module docstring).
+        After the commit, older generations are pruned down to the newest ``keep - 1`` that verify.
         """
         meta = dict(meta or {})
         json.dumps(meta)  # fail before writing anything if it is not JSON
@@ -319,20 +336,18 @@ class CheckpointStore:
                 obj = serialize(obj)
             blobs[name] = obj
         self.root.mkdir(parents=True, exist_ok=True)
-        previous = self._committed()
-        prev_files = previous.manifest["files"] if previous is not None else {}
         entries = {name: dict(bytes=len(data), sha256=_sha256(data)) for name, data in blobs.items()}
-        # Link a file only if the previous generation's copy still hashes right: one damaged inode must
-        # not spread into the new generation (it is written afresh instead).
-        reuse = {name for name, e in entries.items()
-                 if prev_files.get(name) == e and self._intact(previous.path / name, e)}
-        needed = sum(len(blobs[n]) for n in entries if n not in reuse) + self.disk_margin_bytes
+        new_bytes = sum(len(data) for data in blobs.values())
+        margin = self.disk_margin(new_bytes)
         free = shutil.disk_usage(self.root).free
-        if free < needed:
+        if free < new_bytes + margin:
+            older = self.generations()
+            kept = (f"the checkpoint {older[-1]} is as it was" if older else
+                    "no checkpoint exists yet (this was the first)")
             raise InsufficientDiskSpace(
-                f"{self.root}: {free / 2**20:.0f} MiB free, the next checkpoint needs {needed / 2**20:.0f} MiB "
-                f"(with a {self.disk_margin_bytes / 2**20:.0f} MiB margin); nothing was written and the previous "
-                "checkpoint is intact: free some disk and resume"
+                f"{self.root}: {free / 2**20:.1f} MiB free, the next checkpoint needs "
+                f"{(new_bytes + margin) / 2**20:.1f} MiB ({new_bytes / 2**20:.1f} MiB of files and a "
+                f"{margin / 2**20:.1f} MiB margin); nothing was written and {kept}: free some disk and resume"
             )
         name = self._next_name()
         tmp = self.root / f".tmp-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -341,12 +356,6 @@ class CheckpointStore:
             for fname, data in blobs.items():
                 target = tmp / fname
                 target.parent.mkdir(parents=True, exist_ok=True)
-                if fname in reuse:
-                    try:
-                        os.link(previous.path / fname, target)
-                        continue
-                    except OSError:  # no hard links here (another filesystem, some network mounts): copy
-                        pass
                 _write_file(target, data)
             manifest = dict(format=FORMAT, generation=name, created_unix=time.time(), files=entries, meta=meta)
             raw = (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode()
@@ -365,7 +374,40 @@ class CheckpointStore:
         self._prune(name)
         return Generation(self.root / name, manifest, _sha256(raw))
 
+    def _verifies(self, name: str) -> bool | None:
+        """Whether every file of generation ``name`` still matches its manifest (``None``: could not read).
+
+        Sizes and sha256 only, without loading: what pruning needs to know that a generation it keeps
+        in place of the others is a good one.
+        """
+        try:
+            manifest, _ = self._read_manifest(name)
+        except CheckpointError:
+            return False
+        for fname, entry in manifest["files"].items():
+            try:
+                data = (self.root / name / fname).read_bytes()
+            except FileNotFoundError:
+                return False
+            except OSError:
+                return None
+            if len(data) != entry["bytes"] or _sha256(data) != entry["sha256"]:
+                return False
+        return True
+
     def _prune(self, current: str) -> None:
-        complete = [n for n in self.generations() if n <= current]
-        for old in complete[: max(len(complete) - self.keep, 0)]:
-            shutil.rmtree(self.root / old, ignore_errors=True)
+        # Keep the newest `keep - 1` older generations that verify now: after a fallback (gen-2 damaged,
+        # gen-1 loaded, gen-3 written) gen-1 is the fallback to keep, not gen-2. A generation that could
+        # not be read (an I/O error, not a mismatch) is left alone: it may be good.
+        older = [n for n in reversed(self.generations()) if n < current]
+        kept = 0
+        for name in older:
+            verdict = self._verifies(name) if kept < self.keep - 1 else False
+            if verdict:
+                kept += 1
+            elif verdict is False:
+                shutil.rmtree(self.root / name, ignore_errors=True)
+
+
+def _number(name: str) -> int:
+    return int(_GEN.match(name).group(1))
