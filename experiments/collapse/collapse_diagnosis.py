@@ -6,7 +6,7 @@ MPC's own action), each learner's critic ensemble on every learner's actions, th
 at the first learner's actions (its size, and its mean over states: a consistent sign across states is a
 direction the actor is pushed in everywhere), and the largest parameter change of the actor.
 
-    python scripts/collapse_diagnosis.py --mpc-data runs/demo \\
+    python experiments/collapse/collapse_diagnosis.py --mpc-data runs/demo \\
         pretrained=examples/rotation/pretrained/hex45_seed0.pt \\
         min3=runs/demo/online/full_seed0/checkpoint/gen-00000004/learner.pt \\
         min4=runs/demo/online/full_seed0/checkpoint/gen-00000005/learner.pt \\
@@ -26,7 +26,7 @@ from torchrl_mpc.persistence import CheckpointError, load_learner_state, load_mp
 from torchrl_mpc.modules import make_actor, make_critic
 from torchrl_mpc.objectives import EnsembleSACLoss
 
-ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent  # this experiment's folder: its results are written beside it
 
 
 def load(path: Path):
@@ -75,7 +75,7 @@ def main() -> None:
     parser.add_argument("--replay", type=Path, default=None,
                         help="a checkpoint generation's online replay chunk (gen-*/replay/online/chunk-00000.pt): "
                              "what each controller collected, and each learner's Q on those states")
-    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "experiments" / "collapse" / "diagnosis.json")
+    parser.add_argument("--out", type=Path, default=HERE / "diagnosis.json")
     args = parser.parse_args()
     named = dict(item.split("=", 1) for item in args.learners if "=" in item)
     if len(named) != len(args.learners) or len(named) < 2:

@@ -2,13 +2,13 @@
 # One variant of the demo's online stage, for choosing the demo's scale by measurement: the small scale's
 # online settings as they were before the collapse experiments (2400 steps at UTD 4, ramp 1200, the pretrained
 # std 0.3; the small scale now runs 3600 steps at std 0.05) plus the given overrides, so that the commands in
-# docs/experiments/{demo_scale,actor_delay,collapse} reproduce their runs; from the shipped learner and the demo's MPC data (made by the
+# experiments/{demo_scale,actor_delay,collapse} reproduce their runs; from the shipped learner and the demo's MPC data (made by the
 # README's main job in runs/demo), then the demo's final evaluation (5 policy-only episodes; the MPC is left out: the main job measures it).
 # One torch thread, so another run or the test suite can share the machine.
-#   bash scripts/demo_variant.sh ramp2400 0 schedule.ramp_steps=2400
+#   bash experiments/demo_scale/demo_variant.sh ramp2400 0 schedule.ramp_steps=2400
 # Results: runs/demo_variants/online/<name>_seed<seed>/ (evaluations.csv, evaluation.json) and <name>_seed<seed>.log
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."  # the repository root
 name=$1 seed=$2; shift 2
 RUN_DIR=$(realpath -m "${RUN_DIR:-runs/demo_variants}")
 SRC=${SRC:-runs/demo}

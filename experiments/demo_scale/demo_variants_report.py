@@ -1,8 +1,8 @@
-"""The demo-scale variants (scripts/demo_variant.sh) as one table: each variant's curve and final evaluation.
+"""The demo-scale variants (experiments/demo_scale/demo_variant.sh) as one table: each variant's curve and final evaluation.
 
-    python scripts/demo_variants_report.py runs/demo_variants docs/experiments/demo_scale
-    python scripts/demo_variants_report.py runs/std_test docs/experiments/collapse/variants --title collapse
-Copies each run's evaluations.csv / final.json / summary.json and writes <out>/README.md.
+    python experiments/demo_scale/demo_variants_report.py runs/demo_variants experiments/demo_scale
+    python experiments/demo_scale/demo_variants_report.py runs/std_test experiments/collapse/variants --title collapse
+Copies each run's evaluations.csv / final.json / summary.json and writes <out>/results.md.
 """
 from __future__ import annotations
 
@@ -27,9 +27,9 @@ CHANGES = {  # what each variant changes on the small scale (2400 steps, UTD 4, 
 }
 TITLES = {
     "demo_scale": ("# Choosing the demo's scale: variants of the small scale, seed 0",
-                   "`python scripts/demo_variants_report.py runs/demo_variants docs/experiments/demo_scale`"),
+                   "`python experiments/demo_scale/demo_variants_report.py runs/demo_variants experiments/demo_scale`"),
     "collapse": ("# The early collapse: variants of the demo's online stage that test its causes",
-                 "`python scripts/demo_variants_report.py runs/std_test docs/experiments/collapse/variants "
+                 "`python experiments/demo_scale/demo_variants_report.py runs/std_test experiments/collapse/variants "
                  "--title collapse`"),
 }
 
@@ -42,12 +42,12 @@ def main() -> None:
     args = parser.parse_args()
     src, out = args.src, args.out
     if not (src / "online").is_dir():
-        parser.error(f"{src} has no online/ runs (made by RUN_DIR={src} bash scripts/demo_variant.sh ...)")
+        parser.error(f"{src} has no online/ runs (made by RUN_DIR={src} bash experiments/demo_scale/demo_variant.sh ...)")
     title, command = TITLES[args.title]
     out.mkdir(parents=True, exist_ok=True)
     lines = [title, "",
-             "Made by `RUN_DIR=<src> bash scripts/demo_variant.sh <name> <seed> <overrides>` (from the README main job's "
-             "`runs/demo`: its 5 MPC trajectories and the shipped learner; one torch thread, beside other runs) and "
+             "Made by `RUN_DIR=<src> bash experiments/demo_scale/demo_variant.sh <name> <seed> <overrides>` (from the README "
+             "main job's `runs/demo`: its 5 MPC trajectories and the shipped learner; one torch thread, beside other runs) and "
              f"{command}. The README main job itself (2400 steps at UTD 4, 3 episodes per evaluation) ended at 0/5 on "
              "seed 0.", "",
              "| variant | what changed | success rate at each evaluation (online minute: rate) | "
@@ -64,7 +64,7 @@ def main() -> None:
         final = json.loads((run / "final.json").read_text())["policy"] if (run / "final.json").exists() else None
         result = f"{final['successes']}/{final['trials']}, {final.get('rotation_speed_deg_s', 0):.1f}" if final else "not run"
         lines.append(f"| {run.name} | {CHANGES.get(name, name)} | {curve} | {result} | {rows[-1]['drops']} |")
-    (out / "README.md").write_text("\n".join(lines) + "\n")
+    (out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -1,9 +1,9 @@
 """The README's main job on several seeds, as one table: each run's final evaluation, curve and drops.
 
     OMP_NUM_THREADS=1 python examples/rotation/run_all.py --scale small --seed 1 --run-dir runs/demo_seed1
-    python scripts/demo_seeds_report.py runs/demo runs/demo_seed1 runs/demo_seed2 --note "..."
-Copies each run's report.md, curves.png and online files to docs/experiments/demo_seeds/<run>/ and writes
-its README.md; the last line is the summary.
+    python experiments/demo_seeds/demo_seeds_report.py runs/demo runs/demo_seed1 runs/demo_seed2 --note "..."
+Copies each run's report.md, curves.png and online files to experiments/demo_seeds/<run>/ and writes
+its results.md; the last line is the summary.
 """
 from __future__ import annotations
 
@@ -13,8 +13,7 @@ import json
 import shutil
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "docs" / "experiments" / "demo_seeds"
+OUT = Path(__file__).resolve().parent  # this experiment's folder
 ONLINE_FILES = ("evaluations.csv", "final.json", "summary.json", "drops.csv")
 
 
@@ -30,7 +29,7 @@ def main() -> None:
             parser.error(f"{run_dir}: expected one finished online/full_seed<k> run with final.json, found {online}")
         runs[run_dir] = online[0]
     lines = ["# The README's main job on three seeds", "",
-             f"`python scripts/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}`. {args.note}", "",
+             f"`python experiments/demo_seeds/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}`. {args.note}", "",
              "| run | seed | final: policy successes, speed (deg/s) | MPC successes, speed (deg/s) | policy / MPC speed | "
              "training drops | success rate at each evaluation (online minute: rate) |",
              "|---|---|---|---|---|---|---|"]
@@ -57,7 +56,7 @@ def main() -> None:
         summary.append(f"{online.name}: {policy['successes']}/{policy['trials']} at {policy['rotation_speed_deg_s']:.1f} deg/s "
                        f"(MPC {mpc.get('rotation_speed_deg_s', 0):.1f}), {drops} drops")
     lines += ["", "Each run's `report.md` and `curves.png` are in its folder (the videos are not kept here)."]
-    (OUT / "README.md").write_text("\n".join(lines) + "\n")
+    (OUT / "results.md").write_text("\n".join(lines) + "\n")
     print("; ".join(summary))
 
 

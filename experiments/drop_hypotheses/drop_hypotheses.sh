@@ -9,15 +9,15 @@
 #   shielded   collection behind the MPC safety shield (shield.enabled=true: its MPC chunks count as the MPC's)
 #   std135     online collection starts at std 0.135 instead of the pretrained 0.3 (online.start_std: the std at
 #              which the pretrained policy's entropy on the MPC data is SAC's target, -16)
-#   std05      online collection starts at std 0.05 (scripts/exploration_noise.py: the pretrained policy sampled at
+#   std05      online collection starts at std 0.05 (experiments/exploration_noise: the pretrained policy sampled at
 #              0.3 drops in 10 of 10 episodes on the plant, at 0.05 in 4 of 10, its mean action in 1 of 10)
 #   std05_ent32 as std05, with SAC's target entropy at -32 (the pretrained policy's entropy at std 0.05) instead of
 #              -16, so that the temperature does not raise the noise back to the entropy of std 0.135: the
 #              exploration=low_noise preset (config/exploration/low_noise.yaml)
-#   bash scripts/drop_hypotheses.sh baseline speedcap warmupgrad
+#   bash experiments/drop_hypotheses/drop_hypotheses.sh baseline speedcap warmupgrad
 # Results: runs/drop_hypotheses/online/<variant>/ (evaluations.csv, drops.csv); WAIT=1 waits for them.
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:-runs/drop_hypotheses}")
 SRC=${SRC:-runs/paper}
 MINUTES=${MINUTES:-15}

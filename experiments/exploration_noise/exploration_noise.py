@@ -6,8 +6,8 @@ std on the hardware-like plant (the same seeds for every std), sampling its acti
 and once with the mean action (the evaluation protocol). It also gives the policy's entropy at each std on
 the states of an MPC dataset, against SAC's target entropy (config/sac: -16).
 
-    python scripts/exploration_noise.py examples/rotation/pretrained/hex45_seed0.pt --mpc-data runs/demo
-Writes docs/experiments/exploration_noise/<name>.json and <name>.md; the last line is the summary.
+    python experiments/exploration_noise/exploration_noise.py examples/rotation/pretrained/hex45_seed0.pt --mpc-data runs/demo
+Writes experiments/exploration_noise/<name>.json and <name>.md; the last line is the summary.
 """
 from __future__ import annotations
 
@@ -23,8 +23,7 @@ from torchrl_mpc.persistence import CheckpointError, load_learner_state, load_mp
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.modules import make_actor, set_constant_std
 
-ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "docs" / "experiments" / "exploration_noise"
+OUT = Path(__file__).resolve().parent  # this experiment's folder
 
 
 def episodes(actor, *, seed: int, n: int, sample: bool) -> list[dict]:
@@ -81,8 +80,8 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     write_json(OUT / f"{args.name}.json", result)
     lines = [f"# Exploration noise on the plant: {args.name}", "",
-             f"`python scripts/exploration_noise.py {args.learner} --mpc-data {args.mpc_data} --episodes {args.episodes} "
-             f"--seed {args.seed} --name {args.name}`", "",
+             f"`python experiments/exploration_noise/exploration_noise.py {args.learner} --mpc-data {args.mpc_data} "
+             f"--episodes {args.episodes} --seed {args.seed} --name {args.name}`", "",
              f"{args.episodes} policy-only rotation episodes per row on the hardware-like plant (seed {args.seed}, the same "
              "draws for every row); actions sampled from the tanh-Gaussian at a constant std, as the collector does, or "
              "the mean action, as evaluation does. Entropy: on the MPC dataset's states (SAC's target: -16).", "",

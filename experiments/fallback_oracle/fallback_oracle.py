@@ -15,8 +15,8 @@ and lets a fallback take over there, as the shield would, then hands back to the
 A fallback saves the drop when the object is still in the hand ``--after`` steps past the original drop step.
 A perfect warning k steps ahead, with these fallbacks, can do no better than the saved share.
 
-    python scripts/fallback_oracle.py runs/safety/online/continuous_low_noise_seed0/checkpoint --drops 40
-Writes docs/experiments/fallback_oracle/<name>.json and README.md; the last line is the summary.
+    python experiments/fallback_oracle/fallback_oracle.py runs/safety/online/continuous_low_noise_seed0/checkpoint --drops 40
+Writes experiments/fallback_oracle/<name>.json and results.md; the last line is the summary.
 """
 from __future__ import annotations
 
@@ -38,7 +38,8 @@ from torchrl_mpc.envs.measured_state import MEASURED_STATE_KEY
 from torchrl_mpc.modules import make_actor
 from torchrl_mpc.modules.safety_shield import _holding
 
-ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent  # this experiment's folder
+ROOT = HERE.parents[1]
 FALLBACKS = ("policy", "mpc", "hold", "mpc_throughout")
 CHUNK = 10  # the shield's chunk_length (config/shield)
 
@@ -129,21 +130,20 @@ def main() -> None:
                                for k, by in saved.items()},
                   saved_count={k: {f: f"{sum(v)} of {len(v)}" for f, v in by.items()} for k, by in saved.items()},
                   per_drop=drops, wall_s=time.perf_counter() - start)
-    out = ROOT / "docs" / "experiments" / "fallback_oracle"
-    write_json(out / f"{args.name}.json", result)
-    write_readme(out)
+    write_json(HERE / f"{args.name}.json", result)
+    write_results(HERE)
     best = max(args.leads)
     print(f"saved_share_at_lead{best}: " + " ".join(f"{f}={result['saved_share'][best][f]:.2f}" for f in FALLBACKS))
 
 
-def write_readme(out: Path) -> None:
+def write_results(out: Path) -> None:
     import json
 
     rows = ["# Could a fallback save the object with a perfect warning?", "",
-            "Made by `scripts/fallback_oracle.py` (its docstring has the protocol): each plant drop of the learner's "
-            "deterministic policy on calibration plants is replayed from a copy of the plant k steps before it, with "
-            f"a fallback taking over there ({CHUNK}-step chunk, then the policy; or the MPC throughout). Saved: the "
-            "object still in the hand the stated number of steps after the original drop step. The policy column is "
+            "Made by `experiments/fallback_oracle/fallback_oracle.py` (its docstring has the protocol): each plant drop of "
+            "the learner's deterministic policy on calibration plants is replayed from a copy of the plant k steps "
+            f"before it, with a fallback taking over there ({CHUNK}-step chunk, then the policy; or the MPC throughout). "
+            "Saved: the object still in the hand the stated number of steps after the original drop step. The policy column is "
             "the replay check: a replay with nobody taking over must drop again.", ""]
     for f in sorted(out.glob("*.json")):
         r = json.loads(f.read_text())
@@ -156,7 +156,7 @@ def write_readme(out: Path) -> None:
         for k, by in r["saved_count"].items():
             rows.append(f"| {k} | " + " | ".join(by[f] for f in FALLBACKS) + " |")
         rows.append("")
-    (out / "README.md").write_text("\n".join(rows))
+    (out / "results.md").write_text("\n".join(rows))
 
 
 if __name__ == "__main__":

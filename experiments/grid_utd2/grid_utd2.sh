@@ -5,11 +5,11 @@
 # the same line after a stop. WAIT=1 waits for the runs to end (to queue runs one after another).
 # OVERRIDES adds Hydra overrides to every run; SHARED_PRETRAIN=1 starts every seed from <run_dir>/pretrain
 # (the online stage's seeds only, without their own 30-minute pretraining).
-#   bash scripts/grid_utd2.sh full:0 no_pretrain:0
-#   SHARED_PRETRAIN=1 RUN_DIR=runs/safety OVERRIDES=exploration=low_noise bash scripts/grid_utd2.sh full:0 full:1 full:2
-#   WAIT=1 bash scripts/grid_utd2.sh replay_only:0 && WAIT=1 bash scripts/grid_utd2.sh rl_only:0
+#   bash experiments/grid_utd2/grid_utd2.sh full:0 no_pretrain:0
+#   SHARED_PRETRAIN=1 RUN_DIR=runs/safety OVERRIDES=exploration=low_noise bash experiments/grid_utd2/grid_utd2.sh full:0 full:1 full:2
+#   WAIT=1 bash experiments/grid_utd2/grid_utd2.sh replay_only:0 && WAIT=1 bash experiments/grid_utd2/grid_utd2.sh rl_only:0
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:-runs/grid_utd2}")
 mkdir -p "$RUN_DIR"
 PY=".venv/bin/python"

@@ -8,8 +8,8 @@ controller allegro_node_velsat.cpp): the driver's joint speed limit is 10 rad/s 
 6 rad/s is achieved within the ~90 degree range of each finger joint"; "13 rad/s (envelope) is a high max";
 "maxTorque = 0.7 N.m"), with the torque loop at 3 ms (Allegro CAN protocol v4.0, Wonik Robotics wiki).
 
-    python scripts/plant_fidelity.py runs/paper/online/async_full_seed0/checkpoint --steps 3000
-Writes docs/experiments/plant_fidelity/joint_speeds.json; the last line is the summary.
+    python experiments/plant_fidelity/plant_fidelity.py runs/paper/online/async_full_seed0/checkpoint --steps 3000
+Writes experiments/plant_fidelity/joint_speeds.json; the last line is the summary.
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from torchrl_mpc.envs import make_env
 from torchrl_mpc.envs.measured_state import MEASURED_STATE_LAYOUT
 from torchrl_mpc.modules import make_actor
 
-ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent  # this experiment's folder: its results are written beside it
 
 DRIVER = dict(velocity_limit_rad_s=10.0, achieved_rad_s=6.0, envelope_rad_s=13.0, max_torque_nm=0.7, torque_loop_ms=3.0)
 
@@ -36,7 +36,7 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path, help="a learner: a run's checkpoint/ directory or a learner file")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--seed", type=int, default=5)
-    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "experiments" / "plant_fidelity" / "joint_speeds.json")
+    parser.add_argument("--out", type=Path, default=HERE / "joint_speeds.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
     actor = make_actor(60, 16)  # the paper's actor (examples/rotation/config/network); only the actor is loaded

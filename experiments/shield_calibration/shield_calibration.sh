@@ -3,14 +3,14 @@
 # rotation test, capped at STEPS steps (5 simulated minutes), with and without the shield, for each setting
 # (lookahead:chunk_length[:edge]), on plant seeds set apart from the evaluation's (evaluate.seed_offset=777).
 # The learner: the 45-minute asynchronous run of runs/paper (train_async.py; see docs/results.md).
-#   bash scripts/shield_calibration.sh 5:10 10:10 15:10 10:10:edge
-# Results: docs/experiments/shield_calibration/<setting>.json and README.md (the table).
+#   bash experiments/shield_calibration/shield_calibration.sh 5:10 10:10 15:10 10:10:edge
+# Results: experiments/shield_calibration/<setting>.json and results.md (the table; the logs beside them are not committed).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:-runs/paper}")
 RUN_NAME=${RUN_NAME:-async_full_seed0}
 STEPS=${STEPS:-3000}
-OUT=docs/experiments/shield_calibration
+OUT=experiments/shield_calibration
 mkdir -p "$OUT"
 PY="$PWD/.venv/bin/python"
 EDGE='{object_friction:0.3,fingertip_friction:0.5,object_mass:0.2,gain_scale:0.6}'
@@ -29,7 +29,7 @@ import json, sys
 from pathlib import Path
 out = Path(sys.argv[1])
 rows = ["# Safety-shield calibration", "",
-        "Made by `scripts/shield_calibration.sh` (calibration plant seeds, evaluate.seed_offset=777; the evaluation "
+        "Made by `experiments/shield_calibration/shield_calibration.sh` (calibration plant seeds, evaluate.seed_offset=777; the evaluation "
         "in docs/results.md uses other seeds). Each test: consecutive rotations, capped at its step count.", "",
         "| setting | steps | without the shield: rotations, drops, deg/s | with it: rotations, drops, deg/s | "
         "interventions (share of checks) | MPC share of steps | decision p50 / p95 (ms) |", "|---|---|---|---|---|---|---|"]
@@ -40,6 +40,6 @@ for f in sorted(out.glob("*.json")):
     rows.append(f"| {f.stem} | {b['steps']} | {a['rotations']}, {a['drops']}, {speed(a):.1f} | {b['rotations']}, "
                 f"{b['drops']}, {speed(b):.1f} | {b['interventions']} ({100 * b['intervention_rate']:.1f} %) | "
                 f"{100 * b['mpc_share']:.1f} % | {b['decision_ms_p50']:.1f} / {b['decision_ms_p95']:.1f} |")
-(out / "README.md").write_text("\n".join(rows) + "\n")
+(out / "results.md").write_text("\n".join(rows) + "\n")
 print("\n".join(rows))
 PY
