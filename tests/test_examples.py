@@ -11,6 +11,7 @@ import torch
 
 EXAMPLES = Path(__file__).parents[1] / "examples" / "rotation"
 RESULTS = Path(__file__).parents[1] / "examples" / "results"  # the results tooling
+RESULTS_CONFIG = Path(__file__).parents[1] / "experiments" / "report" / "results.yaml"  # what docs/results.md reports
 TINY_TRAIN = [
     "online.frames_per_batch=20", "online.utd=1", "online.actor_every=1", "online.batch_size=32", "online.learning_starts=20",
     "eval.every_steps=20", "eval.episodes=1", "eval.max_steps=10", "schedule.ramp_steps=30",
@@ -120,7 +121,7 @@ def test_incompatible_checkpoint_is_refused(tiny_run):
     (["checkpoint_every_steps=0"], "checkpoint_every_steps=0 is not allowed: it must be an integer >= 1"),
     (["eval.every_steps=-1"], "eval.every_steps=-1 is not allowed"),
     (["checkpoint_every_steps=610"], "must be a multiple of online.frames_per_batch"),
-    (["optim.actor_warmup_unit=epochs"], "optim.actor_warmup_unit='epochs' is not allowed"),
+    (["optim.actor_lr=0"], "optim.actor_lr=0 is not allowed: it must be a number > 0"),
 ])
 def test_bad_settings_fail_before_any_work(tmp_path, overrides, message):
     proc = run("train_online.py", f"run_dir={tmp_path}", *overrides, check=False)
@@ -133,14 +134,21 @@ def test_missing_mpc_dataset_is_a_clear_error(tmp_path):
 
 
 def test_results_doc_is_generated_from_the_logged_runs(tiny_run, tmp_path):
-    run("make_results.py", "--run-dir", str(tiny_run), "--docs-dir", str(tmp_path))
-    doc = (tmp_path / "results.md").read_text()
+    run("make_results.py", "--run-dir", str(tiny_run), "--root", str(tmp_path))
+    doc = (tmp_path / "docs" / "results.md").read_text()
     assert "| full_seed0 |" in doc and "7.4" in doc  # our row beside the paper's figure
-    assert (tmp_path / "results" / "runs" / "runs" / "full_seed0" / "evaluations.csv").exists()
-    assert (tmp_path / "results" / "curves_runs.png").stat().st_size > 0
+    assert (tmp_path / "experiments" / "report" / "runs" / "runs" / "full_seed0" / "evaluations.csv").exists()
+    assert (tmp_path / "docs" / "results" / "curves_runs.png").stat().st_size > 0
     # Regenerating from the copied files alone gives the same document.
-    run("make_results.py", "--from-docs", "--run-dir", str(tiny_run), "--docs-dir", str(tmp_path))
-    assert (tmp_path / "results.md").read_text() == doc
+    (tmp_path / "docs" / "results.md").unlink()
+    run("make_results.py", "--from-committed", "--run-dir", str(tiny_run), "--root", str(tmp_path))
+    assert (tmp_path / "docs" / "results.md").read_text() == doc
+
+
+def test_the_committed_results_doc_is_what_the_committed_run_files_give():
+    # The rebuild check: docs/results.md (and each drops.md) from experiments/report/ alone, byte for byte.
+    proc = run("make_results.py", "--check", check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
 
 
 def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_run, tmp_path):
@@ -169,7 +177,7 @@ def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_r
                                         command="long 1")]),
         ppo=dict(run_dir=str(tmp_path / "ppo"), command="train ppo"),
     )))  # JSON is YAML
-    run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
+    run("make_results.py", "--config", str(config), "--root", str(tmp_path))
     doc = (tmp_path / "docs" / "results.md").read_text()
     assert "## Extended evaluation" in doc and "| PPO sim-to-real (0.00M sim steps) | plant |" in doc
     assert "## Consecutive rotations" in doc and "| snapshot | " in doc and "20/28 at 31.5 deg/s" in doc
@@ -177,7 +185,7 @@ def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_r
     assert re.search(r"\| snapshot \|.*\| \d+ of \d+ \|\n", doc)  # failures before a run's first rotation
     assert (doc.index("run tiny") < doc.index("train ppo") < doc.index("evaluate tiny") < doc.index("evaluate seed 1")
             < doc.index("long test tiny") < doc.index("long 1"))
-    copied = tmp_path / "docs" / "results" / "runs"
+    copied = tmp_path / "experiments" / "report" / "runs"
     assert sorted(p.name for p in (copied / "tiny_one").glob("*_seed*")) == ["full_seed1"]
     assert sorted(p.name for p in (copied / "tiny").glob("*_seed*")) == ["full_seed0", "full_seed1"]
     assert "## Tiny one" in doc
@@ -270,11 +278,11 @@ def test_results_doc_reports_adaptation_and_reorientation(tiny_run, tiny_adaptat
                            also=[dict(run_dir=str(tagged), command="reorient other")]),
         extended=dict(experiment="tiny", run="full_seed0", file="none.json", command="-"),  # the targets table
     )))
-    run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"))
+    run("make_results.py", "--config", str(config), "--root", str(tmp_path))
     doc = (tmp_path / "docs" / "results.md").read_text()
     assert "## Geometry adaptation" in doc and "| hex35 |" in doc and "51.0 -> 74.1" in doc
     assert "## Goal-conditioned reorientation" in doc and doc.count("| paper (learned policy) | 100/103 | 0.971 |") == 2
-    copied = tmp_path / "docs" / "results" / "reorientation"
+    copied = tmp_path / "experiments" / "report" / "reorientation"
     assert (copied / "full_seed0" / "final.json").exists() and (copied / "full_other_seed0" / "mpc_summary.json").exists()
     assert "MPC data of `full_other_seed0` (its own run_dir)" in doc and "reorient other" in doc
     target = next(line for line in doc.splitlines() if line.startswith("| reorientation: at least 97 % success"))
@@ -308,48 +316,13 @@ def test_a_resumed_table_drops_the_rows_logged_after_its_checkpoint(tmp_path):
     assert (tmp_path / "t.csv").read_text().splitlines() == ["frames,value", "10,1.0", "20,2.0", "30,9.0"]
 
 
-@pytest.mark.parametrize("unit, steps_per_actor_update", [("actor_updates", 1), ("gradient_steps", 4)])
-def test_the_actor_warmup_counts_actor_updates_or_gradient_steps(monkeypatch, unit, steps_per_actor_update):
-    monkeypatch.syspath_prepend(str(EXAMPLES))
-    from omegaconf import OmegaConf
-    from train_online import sac_update
-
-    class Loss:  # the three losses of EnsembleSACLoss, on one parameter each
-        q, pi = torch.nn.Parameter(torch.ones(())), torch.nn.Parameter(torch.ones(()))
-        alpha = log_alpha = torch.nn.Parameter(torch.zeros(()))
-
-        def qvalue_loss(self, batch):
-            return self.q ** 2, {}
-
-        def actor_loss(self, batch):
-            return self.pi ** 2, {"log_prob": torch.zeros(())}
-
-        def alpha_loss(self, log_prob):
-            return self.log_alpha * 0, {}
-
-        def update_target_params(self):
-            pass
-
-    loss = Loss()
-    optimizers = {k: torch.optim.Adam([p], lr=1.0) for k, p in (("critic", loss.q), ("actor", loss.pi),
-                                                                   ("alpha", loss.log_alpha))}
-    warmup = torch.optim.lr_scheduler.LambdaLR(optimizers["actor"], lambda k: min(1.0, (k + 1) / 100))
-    counters = dict(updates=0, actor_updates=0, online_steps=0)
-    online = OmegaConf.create(dict(actor_every=4, actor_delay_steps=0))
-    for _ in range(40):  # 40 critic updates, 10 actor updates
-        sac_update(None, loss, optimizers, warmup, counters, online, unit)
-    assert counters == dict(updates=40, actor_updates=10, online_steps=0)
-    assert optimizers["actor"].param_groups[0]["lr"] == pytest.approx((10 * steps_per_actor_update + 1) / 100)
-
-
 @pytest.mark.parametrize("start_std, target_entropy", [(None, -16), (0.135, -16), (0.05, -32)])
 def test_the_online_stage_starts_from_the_pretrained_std_or_from_start_std(monkeypatch, tmp_path, start_std,
                                                                            target_entropy):
     monkeypatch.syspath_prepend(str(EXAMPLES))
     from omegaconf import OmegaConf
     from tensordict import TensorDict
-    from train_online import start_learner
-    from utils import fingerprint, make_learner
+    from utils import fingerprint, make_learner, start_learner
 
     from torchrl_mpc.persistence import save_learner_state
     from torchrl_mpc.modules import set_constant_std
@@ -372,67 +345,9 @@ def test_the_online_stage_starts_from_the_pretrained_std_or_from_start_std(monke
         start_learner(cfg, tmp_path, *make_learner(cfg))
 
 
-def test_the_mpc_anchor_clones_only_the_offline_rows_and_anneals_to_zero(monkeypatch):
-    monkeypatch.syspath_prepend(str(EXAMPLES))
-    from omegaconf import OmegaConf
-    from tensordict import TensorDict
-    from train_online import MPCAnchor, make_optimizers, sac_update
-    from utils import make_learner
-
-    from torchrl_mpc.data import OFFLINE, ONLINE
-
-    cfg = OmegaConf.create(dict(seed=0, env=dict(task="rotation"), network=dict(num_cells=[32, 32], ensemble_size=2),
-                                sac=dict(gamma=0.99, tau=0.01, alpha_init=0.05, target_entropy=-16, sub_sample_len=2),
-                                optim=dict(actor_lr=1e-2, critic_lr=1e-3, alpha_lr=1e-3, actor_warmup_updates=1)))
-    n = 64
-    torch.manual_seed(0)
-    batch = TensorDict({"observation": torch.randn(n, 60), "action": torch.rand(n, 16) * 1.6 - 0.8,
-                        "source": torch.tensor([OFFLINE] * (n // 2) + [ONLINE] * (n // 2)),
-                        "next": {"observation": torch.randn(n, 60), "reward": torch.randn(n, 1),
-                                 "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
-
-    def clone_error(weight):
-        """Post-tanh error of the actor's mean on the offline and on the online rows after 60 updates."""
-        actor, loss = make_learner(cfg)
-        optimizers, warmup = make_optimizers(cfg, loss)
-        anchor = MPCAnchor(actor, weight=weight, steps=10_000) if weight else None
-        counters = dict(updates=0, actor_updates=0, online_steps=0)
-        online = OmegaConf.create(dict(actor_every=1, actor_delay_steps=0))
-        for _ in range(60):
-            out = sac_update(batch, loss, optimizers, warmup, counters, online, anchor=anchor)
-        assert ("loss_anchor" in out) == bool(weight)
-        error = (torch.tanh(actor.module[0](batch.select("observation"))["loc"]) - batch["action"]).abs().mean(-1).detach()
-        return error[: n // 2].mean(), error[n // 2:].mean()
-
-    plain_offline, plain_online = clone_error(0.0)
-    anchored_offline, anchored_online = clone_error(1.0)
-    assert anchored_offline < 0.5 * plain_offline  # the offline rows' actions are cloned ...
-    assert anchored_online > 0.8 * plain_online  # ... the online rows' are not
-
-    actor, _ = make_learner(cfg)
-    anchor = MPCAnchor(actor, weight=2.0, steps=100)
-    assert [anchor.weight(t) for t in (0, 50, 100, 150)] == [2.0, 1.0, 0.0, 0.0]
-    assert anchor.loss(batch, torch.tensor(10.0), online_steps=100) is None
-    assert anchor.loss(batch[n // 2:], torch.tensor(10.0), online_steps=0) is None  # no offline row
-    with pytest.raises(ValueError, match="weight > 0 and steps > 0"):
-        MPCAnchor(actor, weight=0.0, steps=100)
-
-
-def test_the_logged_mpc_fraction_is_the_measured_share_since_the_last_row(monkeypatch):
-    monkeypatch.syspath_prepend(str(EXAMPLES))
-    from train_online import interval_mpc_share
-
-    counters = dict(online_steps=0, mpc_steps=0)
-    assert interval_mpc_share(counters) == 0.0
-    counters.update(online_steps=600, mpc_steps=300)
-    assert interval_mpc_share(counters) == 0.5
-    counters.update(online_steps=1200, mpc_steps=450)  # 150 MPC steps of the last 600
-    assert interval_mpc_share(counters) == 0.25
-
-
 def test_targets_table_is_computed_from_the_figures(monkeypatch):
     monkeypatch.syspath_prepend(str(RESULTS))
-    from result_tables import targets_lines
+    from result_tables import readme_targets_lines, targets, targets_lines
 
     def figures(first, drops):
         return dict(first_5of5_min=first, drops_total=drops)
@@ -444,29 +359,83 @@ def test_targets_table_is_computed_from_the_figures(monkeypatch):
                  "b": dict(rotations=1000, drops=2, steps=60000, shield={}, intervention_rate=0.05)}
     safety = dict(cylinder={"adapt_cylinder55_seed0": dict(drops=9, successes=20, trials=20)},
                   reorientation={"full_seed0": dict(successes=100, trials=103, success_rate=100 / 103)})
-    doc = "\n".join(targets_lines({"grid": ("", grid)}, ext, {"full_seed1": speeds(40.0)}, long_test,
-                                  {"speed_ratio": "MPC too fast"}, safety=safety))
-    assert "| 4.0 min (2/2 seeds reach 5/5) | yes |" in doc and "| 2.5 (2, 3) | yes |" in doc
-    assert "| 6.00x, 4.00x (1 of 2 seeds) | no | MPC too fast |" in doc  # a note shows only while missed
-    assert "a: 1000 rotations, 0 drops | yes |" in doc and "paper full < no_pretrain | yes |" in doc
-    assert "a: 0 drops at 100.0 deg/s | yes |" in doc  # at most 5 drops at 55 deg/s or more
-    assert "b: 1000 rotations, 2 drops at 60.0 deg/s, 5.0 % of checks intervened | no |" in doc  # the shield: 0 drops
-    assert "| adapt_cylinder55_seed0: 9 drops, 20/20 | no |" in doc and "| full_seed0: 100/103 (97.1 %) | yes |" in doc
+    rows = targets({"grid": ("", grid)}, ext, {"full_seed1": speeds(40.0)}, long_test, safety=safety, ext_run="full_seed0")
+    notes = {"speed_ratio": dict(limit="MPC too fast", why="Our MPC is faster than the paper's."),
+             "consecutive": dict(limit="never shown", why="Never shown either.")}
+    doc = "\n".join(targets_lines(rows, notes))
+    assert "| first 5/5 of online learning, minute 0 not counted | 7.4 min | 4.0 min (2/2 seeds) | yes |  |" in doc
+    assert "| 3 | 2.5 (2, 3) | yes |" in doc
+    # A missed target: a short cell and its one-line limit in the table; the reasoning and every figure below it.
+    assert "| 5.6x | 4.00x to 6.00x (1 of 2 seeds at 5x) | no | MPC too fast |" in doc
+    assert "**learned policy at least 5x the MPC's speed over 20 rotations.** Our MPC is faster" in doc
+    assert "Ours: full_seed0 6.00x, full_seed1 4.00x." in doc
+    assert "| 0 drops | fewest 0 drops (1 learner) | yes |  |" in doc and "Never shown" not in doc  # met: no note
+    assert "| fewest at 55 deg/s or more: 0 drops at 100.0 deg/s | yes |" in doc  # at most 5 drops at 55 deg/s or more
+    assert "| - (no shield) | fewest 2 drops, at 60.0 deg/s (1 test) | no |" in doc  # the shield: 0 drops
+    assert "| fewest 9 drops, 20/20 (1 run) | no |" in doc and "| best 97.1 % (1 run) | yes |" in doc
+    assert "| full first, no_pretrain last | the same | yes |" in doc
+    assert "Minute 0 is the pretrained learner's evaluation" in doc
+    # The README's table: the same rows, claim / paper / ours / met.
+    readme = readme_targets_lines(rows)
+    assert readme[0] == "| claim | paper | ours | met |" and len(readme) == 2 + len(rows)
+    assert "| learned policy at least 5x the MPC's speed over 20 rotations | 5.6x | 4.00x to 6.00x " in readme[2 + 2]
     grid["full_seed1"] = figures(None, 40)  # a seed that never reaches 5/5 fails the time target
-    assert "| 2.0 min (1/2 seeds reach 5/5) | no |" in "\n".join(targets_lines({"grid": ("", grid)}, None, {}, {}))
+    assert "| 2.0 min (1/2 seeds) | no |" in "\n".join(targets_lines(targets({"grid": ("", grid)}, None, {}, {})))
     # A second experiment (another setting) gets rows of its own, labelled, with its own note where one is given.
     low = {"full_seed0": figures(3.0, 1), "full_seed1": figures(5.0, 2)}
-    doc = "\n".join(targets_lines({"grid": ("paper", grid), "low": ("low noise", low)}, None, {}, {},
-                                  {"drops": "noise", "drops:low": "other"}))
-    assert "| full method (paper): at most 3 drops in the window (mean of seeds) | 21.0 (2, 40) | no | noise |" in doc
-    assert "| full method (low noise): at most 3 drops in the window (mean of seeds) | 1.5 (1, 2) | yes |  |" in doc
-    assert "| full method (low noise): first 5/5 within 7.4 online minutes (mean of seeds) | 4.0 min" in doc
+    doc = "\n".join(targets_lines(targets({"grid": ("paper", grid), "low": ("low noise", low)}, None, {}, {}),
+                                   {"drops": dict(limit="noise", why="N."), "drops:low": dict(limit="other", why="O.")}))
+    assert "| training drops in the 45-minute window, mean of seeds (paper) | 3 | 21.0 (2, 40) | no | noise |" in doc
+    assert "| training drops in the 45-minute window, mean of seeds (low noise) | 3 | 1.5 (1, 2) | yes |  |" in doc
+    assert "| first 5/5 of online learning, minute 0 not counted (low noise) | 7.4 min | 4.0 min" in doc
     # <experiment>/<ablation>: the window targets on another group of that experiment's runs.
     low["shielded_seed0"] = figures(4.0, 9)
-    doc = "\n".join(targets_lines({"low/shielded": ("behind the shield", low)}, None, {}, {}))
-    assert "| full method (behind the shield): at most 3 drops in the window (mean of seeds) | 9.0 (9) | no |" in doc
-    doc = "\n".join(targets_lines({}, ext, {"full_seed1": speeds(40.0), "low/full_seed0": speeds(70.0)}, {}))
-    assert "| 6.00x, 4.00x, low/full_seed0 7.00x (2 of 3 seeds) | no |" in doc
+    doc = "\n".join(targets_lines(targets({"low/shielded": ("behind the shield", low)}, None, {}, {})))
+    assert "| training drops in the 45-minute window, mean of seeds (behind the shield) | 3 | 9.0 (9) | no |" in doc
+    doc = "\n".join(targets_lines(targets({}, ext, {"full_seed1": speeds(40.0), "low/full_seed0": speeds(70.0)}, {})))
+    assert "| 4.00x to 7.00x (2 of 3 seeds at 5x) | no |" in doc and "low/full_seed0 7.00x" in doc
+
+
+def test_first_5of5_of_online_learning_does_not_count_minute_0(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(RESULTS))
+    from result_tables import run_figures
+
+    # Minute 0 is the pretrained learner's evaluation, before any online step: 5/5 there is not online learning's.
+    (tmp_path / "evaluations.csv").write_text("online_minutes,success_rate,drops,rotation_speed_deg_s,wall_s\n"
+                                              "0.0,1.0,0,90.0,0\n1.0,0.6,1,40.0,60\n2.0,1.0,2,80.0,120\n")
+    f = run_figures(tmp_path)
+    assert f["first_5of5_min"] == 2.0 and f["drops_at_first_5of5"] == 2
+
+
+def test_a_target_note_needs_a_one_line_limit(monkeypatch, tmp_path):
+    import yaml
+
+    cfg = yaml.safe_load(RESULTS_CONFIG.read_text())
+    cfg["target_notes"]["ordering"] = "a paragraph without its one-line limit"
+    config = tmp_path / "results.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    proc = run("make_results.py", "--config", str(config), "--root", str(tmp_path / "out"), check=False)
+    assert proc.returncode != 0 and "target_notes.ordering must be a mapping with limit" in proc.stderr
+    cfg["target_notes"]["ordering"] = dict(limit="x" * 101, why="the reasoning")
+    config.write_text(yaml.safe_dump(cfg))
+    proc = run("make_results.py", "--config", str(config), "--root", str(tmp_path / "out"), check=False)
+    assert proc.returncode != 0 and "limit must be one line of at most 100 characters" in proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_readme_results_table_is_written_between_its_markers(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(RESULTS))
+    from make_results import README_BEGIN, README_END, write_readme_table
+    from result_tables import Target
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\n{README_BEGIN}\nstale\n{README_END}\n\nafter\n")
+    write_readme_table(readme, [Target("drops", "drops", "3", "41.7", False)])
+    assert readme.read_text() == (f"# x\n\n{README_BEGIN}\n| claim | paper | ours | met |\n|---|---|---|---|\n"
+                                  f"| drops | 3 | 41.7 | no |\n{README_END}\n\nafter\n")
+    readme.write_text("# no markers\n")
+    with pytest.raises(SystemExit, match="expected one results table between the lines"):
+        write_readme_table(readme, [])
 
 
 def test_the_shield_table_says_which_fallback_took_over_and_who_dropped(monkeypatch):
@@ -605,7 +574,6 @@ def test_two_plants_on_the_clock_feed_the_async_learner_the_same_replay_rows_as_
     (["env.clock=lockstep"], "env.clock must be wall"),
     (["ablation=no_guidance"], "has no guidance"),
     (["async_learning.plants=0"], "async_learning.plants"),
-    (["shield.enabled=true"], "train_async.py does not put its plants behind it"),
 ])
 def test_async_bad_settings_fail_before_any_work(tiny_run, tmp_path, overrides, message):
     run_dir = _with_tiny_inputs(tiny_run, tmp_path)
@@ -637,8 +605,9 @@ def test_a_failing_learner_stops_the_plants_and_commits_its_checkpoint(tiny_run,
 
     monkeypatch.syspath_prepend(str(EXAMPLES))
     import train_async
+    import utils
 
-    make_learner = train_async.make_learner
+    make_learner = utils.make_learner
     calls = {"n": 0}
 
     def failing_learner(cfg):
@@ -654,7 +623,7 @@ def test_a_failing_learner_stops_the_plants_and_commits_its_checkpoint(tiny_run,
         loss.qvalue_loss = fail_on_the_third
         return actor, loss
 
-    monkeypatch.setattr(train_async, "make_learner", failing_learner)
+    monkeypatch.setattr(utils, "make_learner", failing_learner)
     run_dir = _with_tiny_inputs(tiny_run, tmp_path)
     with pytest.raises(RuntimeError, match="injected learner fault"):
         train_async.train(_compose(run_dir, "online.total_steps=200"))
@@ -673,14 +642,16 @@ def test_a_plant_that_dies_stops_the_run_with_the_learner_checkpoint_consistent(
     monkeypatch.syspath_prepend(str(EXAMPLES))
     import train_async
 
-    class DyingPlant(train_async.ScaffoldedCollector):
+    from torchrl_mpc.trainers import asynchronous
+
+    class DyingPlant(asynchronous.ScaffoldedCollector):
         def __iter__(self):
             for i, batch in enumerate(super().__iter__()):
                 if i == 2:
                     os.kill(self.collector.procs[0].pid, signal.SIGKILL)
                 yield batch
 
-    monkeypatch.setattr(train_async, "ScaffoldedCollector", DyingPlant)
+    monkeypatch.setattr(asynchronous, "ScaffoldedCollector", DyingPlant)
     run_dir = _with_tiny_inputs(tiny_run, tmp_path)
     with pytest.raises(RuntimeError, match="a plant stopped"):
         train_async.train(_compose(run_dir, "online.total_steps=400"))
@@ -715,12 +686,12 @@ def test_an_async_cuda_learner_feeds_cpu_plants(tiny_run, tmp_path):
 def test_a_results_config_with_an_unknown_key_fails_before_any_copy(tmp_path, change, message):
     import yaml
 
-    cfg = yaml.safe_load((RESULTS / "config" / "results.yaml").read_text())
+    cfg = yaml.safe_load(RESULTS_CONFIG.read_text())
     change(cfg)
     config = tmp_path / "results.yaml"
     config.write_text(yaml.safe_dump(cfg))
-    proc = run("make_results.py", "--config", str(config), "--docs-dir", str(tmp_path / "docs"), check=False)
-    assert proc.returncode != 0 and message in proc.stderr and not (tmp_path / "docs").exists()
+    proc = run("make_results.py", "--config", str(config), "--root", str(tmp_path / "out"), check=False)
+    assert proc.returncode != 0 and message in proc.stderr and not (tmp_path / "out").exists()
 
 
 def test_the_shipped_results_config_is_well_formed(monkeypatch):
@@ -729,7 +700,7 @@ def test_the_shipped_results_config_is_well_formed(monkeypatch):
     monkeypatch.syspath_prepend(str(RESULTS))
     from make_results import check_config
 
-    check_config(yaml.safe_load((RESULTS / "config" / "results.yaml").read_text()))  # raises SystemExit otherwise
+    check_config(yaml.safe_load(RESULTS_CONFIG.read_text()))  # raises SystemExit otherwise
 
 
 def test_the_drop_report_groups_scripted_drops(monkeypatch, tmp_path):

@@ -14,8 +14,9 @@ import torchrl_mpc
 MODULES = sorted(m.name for m in pkgutil.walk_packages(torchrl_mpc.__path__, "torchrl_mpc."))
 # Modules with nothing to show in an example: the package indexes (their names are re-exports) and the
 # video writer (it needs a rendering backend; tests/test_examples.py records a video end to end).
-WITHOUT_EXAMPLES = {"torchrl_mpc.collectors", "torchrl_mpc.data", "torchrl_mpc.envs", "torchrl_mpc.modules",
-                    "torchrl_mpc.objectives", "torchrl_mpc.envs.video"}
+WITHOUT_EXAMPLES = {"torchrl_mpc.collectors", "torchrl_mpc.data", "torchrl_mpc.envs", "torchrl_mpc.evaluation",
+                    "torchrl_mpc.modules", "torchrl_mpc.objectives", "torchrl_mpc.persistence", "torchrl_mpc.trainers",
+                    "torchrl_mpc.envs.video"}
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -29,7 +29,8 @@ from tqdm import tqdm
 from torchrl_mpc.collectors import MPC
 from torchrl_mpc.data import add_next_action
 from torchrl_mpc.persistence import CheckpointStore, RunLock, load_buffer, save_buffer
-from utils import label_episode, make_buffer, make_mpc, make_train_env, prepare_run_dir, require, select_transitions, write_json
+from torchrl_mpc.trainers import prepare_run_dir
+from utils import label_episode, make_buffer, make_mpc, make_train_env, require, select_transitions, write_json
 
 
 @hydra.main(config_path="config", config_name="collect", version_base="1.3")

@@ -11,25 +11,10 @@ from hydra.utils import instantiate
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from torchrl_mpc.collectors import CONTROLLER_KEY
 from torchrl_mpc.envs import make_env
+from torchrl_mpc.keys import CONTROLLER_KEY, TRANSITION_KEYS
 from torchrl_mpc.modules import MPCPolicy, SafetyShield
-
-# The keys every stored transition has, in the offline (MPC) and the online buffer alike.
-TRANSITION_KEYS = [
-    "observation",
-    "action",
-    CONTROLLER_KEY,
-    "episode_id",
-    "episode_return",
-    "next_action_valid",
-    ("next", "observation"),
-    ("next", "reward"),
-    ("next", "done"),
-    ("next", "terminated"),
-    ("next", "truncated"),
-    ("next", "action"),
-]
+from torchrl_mpc.persistence import load_mpc_buffer, mpc_dataset_path, write_json  # noqa: F401  (stage scripts import them from here)
 
 
 def make_train_env(cfg, seed_offset: int = 0, continuous: bool = False, on_clock: bool = False):
@@ -122,11 +107,6 @@ def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_succ
                     drop_log=drop_log, online_step=online_step)
 
 
-def linear_warmup(optimizer, steps: int):
-    """LambdaLR that ramps the learning rate linearly from ~0 to its value over ``steps`` updates."""
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: min(1.0, (k + 1) / max(steps, 1)))
-
-
 def make_logger(cfg, out_dir: Path, name: str):
     """A TorchRL logger: CSV files (``<out_dir>/logs/<name>/scalars/*.csv``) or an offline wandb run."""
     from torchrl.record.loggers import CSVLogger, WandbLogger
@@ -137,9 +117,6 @@ def make_logger(cfg, out_dir: Path, name: str):
     if backend == "wandb":
         return WandbLogger(exp_name=name, offline=True, save_dir=str(Path(out_dir) / "logs"), project="torchrl_mpc")
     raise ValueError(f"logger.backend must be 'csv' or 'wandb', got {backend!r}")
-
-
-
 
 
 def fingerprint(cfg, keys=("network", "sac")) -> dict:
@@ -168,36 +145,170 @@ def require(cfg, key: str, kind: type, check, allowed: str) -> None:
         raise ValueError(f"{key}={value!r} is not allowed: it must be {allowed}")
 
 
-def prepare_run_dir(out: Path, store, *, resume: bool, outputs=()) -> bool:
-    """Decide, under the run's lock, whether a run resumes; returns True to resume from ``store``.
+# -- the online stage (train_online.py, train_async.py) ------------------------------------------
+# Everything that defines an online run: a checkpoint resumes only a run with the same values
+# (``online.total_steps`` may grow).
+RESUME_KEYS = ("seed", "network", "sac", "optim", "ablation", "online", "schedule", "env", "mpc", "shield", "eval",
+               "checkpoint_every_steps")
+# Settings that earlier versions had and this one dropped (hypotheses that did not help; experiments/collapse
+# and experiments/actor_delay reproduce them from the commit that still had them), with the value that
+# reproduces today's behaviour: a checkpoint written at that value still resumes.
+RETIRED = dict(online=dict(mpc_anchor_weight=0.0, mpc_anchor_steps=None, actor_delay_steps=0),
+               optim=dict(actor_warmup_unit="actor_updates"))
 
-    Leftovers of killed checkpoint writes are removed first. A run directory holding ``outputs`` (or an
-    older run's files) but no checkpoint is never silently restarted: with ``resume`` it is an error, and
-    ``resume=False`` starts over after moving everything there to ``<out>.old-<time>``.
-    """
-    import time
 
-    removed = store.clean()
-    if removed:
-        print(f"removed leftovers of an interrupted checkpoint write in {store.root}: {removed}")
-    if resume and store.exists():
-        return True
-    legacy = ("checkpoint.pt", "replay")  # an older torchrl_mpc's checkpoint: not loaded (it unpickles)
-    found = [name for name in (*outputs, *legacy) if (out / name).exists()] + (["checkpoint"] if store.exists() else [])
-    if not found:
-        return False
-    aside = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
-    if resume:
-        why = ("an older torchrl_mpc's checkpoint.pt, which is not loaded (its replay dump unpickles code)"
-               if "checkpoint.pt" in found else "no checkpoint")
-        raise RuntimeError(
-            f"{out} holds the outputs of an earlier run ({', '.join(found)}) but {why}: refusing to start over "
-            f"silently. Run with resume=false to start over (the old outputs are moved to {aside.name}), or restore "
-            "the checkpoint"
-        )
-    aside.mkdir()
-    for p in out.iterdir():
-        if p.name != "run.lock":
-            os.replace(p, aside / p.name)
-    print(f"resume=false: the earlier outputs of {out} were moved to {aside}")
-    return False
+def resume_fingerprint(cfg, runner: str = "lockstep") -> dict:
+    """What a resumed run must share with its checkpoint, including where its learner started from."""
+    out = dict(fingerprint(cfg, RESUME_KEYS), start=dict(init_checkpoint=cfg.init_checkpoint,
+                                                           pretrain_dir=cfg.pretrain_dir))
+    if runner == "async":
+        out.update(runner="async", async_learning=fingerprint(cfg, ("async_learning",)))
+    return out
+
+
+def learner_device(cfg) -> torch.device:
+    """``learner.device`` as a torch device; a CUDA device that this machine lacks is a clear error."""
+    name = str(cfg.learner.device)
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"learner.device={name!r} is not a device: use cpu, cuda or cuda:N") from err
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"learner.device={name!r} is not supported: use cpu, cuda or cuda:N")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"learner.device={name!r} but this machine has no usable CUDA device (torch "
+                             f"{torch.__version__}, torch.cuda.is_available() is False): use learner.device=cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"learner.device={name!r} but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return device
+
+
+def check_train_config(cfg, run_dir: Path) -> None:
+    """Fail before any long work: bad types, bad schedule, bad ratio, bad device, missing inputs."""
+    from torchrl_mpc.collectors import ChunkSchedule
+
+    learner_device(cfg)
+    ChunkSchedule(p0=cfg.schedule.p0, ramp_steps=cfg.schedule.ramp_steps, chunk_length=cfg.schedule.chunk_length)
+    o, a = cfg.online, cfg.ablation
+    require(cfg, "online.offline_ratio", float, lambda v: 0.0 <= v < 1.0, "a number in [0, 1)")
+    for key in ("online.total_steps", "online.frames_per_batch", "online.batch_size", "online.actor_every",
+                "online.replay_capacity", "checkpoint_every_steps", "eval.every_steps", "eval.episodes",
+                "eval.max_steps", "env.max_steps"):
+        require(cfg, key, int, lambda v: v >= 1, "an integer >= 1")
+    require(cfg, "online.utd", int, lambda v: v >= 0, "an integer >= 0")
+    require(cfg, "online.learning_starts", int, lambda v: v >= 0, "an integer >= 0")
+    require(cfg, "seed", int, lambda v: True, "an integer")
+    for key in ("optim.actor_lr", "optim.critic_lr", "optim.alpha_lr"):
+        require(cfg, key, float, lambda v: v > 0, "a number > 0")
+    require(cfg, "optim.actor_warmup_updates", int, lambda v: v >= 0, "an integer >= 0")
+    if any(k % o.frames_per_batch for k in cfg.snapshot_steps):
+        raise ValueError(f"snapshot_steps {list(cfg.snapshot_steps)} must be multiples of online.frames_per_batch "
+                         f"({o.frames_per_batch}): snapshots are taken between collection batches")
+    if cfg.checkpoint_every_steps % o.frames_per_batch:
+        raise ValueError(f"checkpoint_every_steps ({cfg.checkpoint_every_steps}) must be a multiple of "
+                         f"online.frames_per_batch ({o.frames_per_batch}): checkpoints are taken between batches")
+    if cfg.env.clock not in ("lockstep", "wall"):
+        raise ValueError(f"env.clock={cfg.env.clock!r} is not allowed: it must be lockstep or wall")
+    require(cfg, "env.time_scale", float, lambda v: v > 0, "a number > 0 (1 = real time)")
+    if cfg.env.continuous and cfg.env.task != "rotation":
+        raise ValueError(f"env.continuous applies to the rotation task only, env.task is {cfg.env.task!r}")
+    if o.start_std is not None:
+        require(cfg, "online.start_std", float, lambda v: 1e-5 <= v <= 5, "a std in [1e-5, 5] or null")
+    if a.replay or a.pretrain:
+        mpc_dataset_path(run_dir)  # raises with the command to run when the dataset is missing
+    if cfg.init_checkpoint:
+        if a.pretrain:
+            raise ValueError("init_checkpoint and ablation.pretrain both choose the starting learner: use one of them")
+        if not Path(cfg.init_checkpoint).exists():
+            raise FileNotFoundError(f"init_checkpoint {cfg.init_checkpoint} does not exist")
+    elif a.pretrain and not (run_dir / cfg.pretrain_dir / "learner.pt").exists():
+        raise FileNotFoundError(f"ablation {a.name!r} starts from {run_dir / cfg.pretrain_dir / 'learner.pt'}: "
+                                f"run pretrain.py pretrain_dir={cfg.pretrain_dir} first")
+
+
+def start_learner(cfg, run_dir: Path, actor, sac_loss) -> None:
+    """Load the run's starting learner into ``actor``/``sac_loss``: the pretrained one for P, or
+    ``init_checkpoint`` (another run's, e.g. to adapt to a new object); from scratch otherwise."""
+    from torchrl_mpc.modules import set_constant_std
+    from torchrl_mpc.persistence import apply_learner_state, load_learner_file
+    from torchrl_mpc.trainers import check_fingerprint
+
+    if cfg.init_checkpoint:
+        start_from = Path(cfg.init_checkpoint)
+    elif cfg.ablation.pretrain:
+        start_from = run_dir / cfg.pretrain_dir / "learner.pt"
+    else:
+        return
+    state = load_learner_file(start_from)
+    # The target entropy is the online stage's own: pretraining never uses it, so a starting learner may differ there.
+    saved = state.get("config", {})
+    saved = dict(saved, sac=dict(saved["sac"], target_entropy=cfg.sac.target_entropy)) if "sac" in saved else saved
+    check_fingerprint(saved, fingerprint(cfg), start_from)
+    target_entropy = sac_loss.target_entropy.clone()  # this run's (the loaded state holds the starting learner's)
+    apply_learner_state(state, source=str(start_from), actor=actor, sac_loss=sac_loss)
+    sac_loss.target_entropy.copy_(target_entropy)
+    if cfg.online.get("start_std") is not None:
+        # The exploration noise the online stage starts with (the pretrained learner's constant std otherwise).
+        set_constant_std(actor, float(cfg.online.start_std))
+
+
+def make_replay(cfg, offline):
+    """The online replay, mixed with the fixed MPC buffer ``offline`` when R is on."""
+    from torchrl_mpc.data import MixedReplayBuffer
+
+    a, o = cfg.ablation, cfg.online
+    return MixedReplayBuffer(offline if a.replay else None, offline_ratio=o.offline_ratio if a.replay else 0.0,
+                             batch_size=o.batch_size, online_capacity=o.replay_capacity,
+                             min_online=None if a.replay else o.learning_starts)
+
+
+def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
+    """The online stage's :class:`~torchrl_mpc.trainers.OnlineLearner`; ``start`` loads its starting learner
+    (pretrained, ``init_checkpoint`` or none; a resumed run gets its state from the checkpoint instead)."""
+    from torchrl_mpc.trainers import OnlineLearner
+
+    actor, loss = make_learner(cfg)
+    if start:
+        start_learner(cfg, run_dir, actor, loss)
+    o, opt = cfg.online, cfg.optim
+    return OnlineLearner(actor, loss, make_replay(cfg, offline), actor_lr=opt.actor_lr, critic_lr=opt.critic_lr,
+                         alpha_lr=opt.alpha_lr, actor_warmup_updates=opt.actor_warmup_updates,
+                         actor_every=o.actor_every, utd=o.utd, device=learner_device(cfg))
+
+
+def make_schedule(cfg):
+    """The MPC guidance's chunk schedule of ``config/train.yaml``'s ``schedule``."""
+    from torchrl_mpc.collectors import ChunkSchedule
+
+    s = cfg.schedule
+    return ChunkSchedule(p0=s.p0, ramp_steps=s.ramp_steps, chunk_length=s.chunk_length)
+
+
+def make_evaluation(cfg):
+    """The periodic evaluation: ``eval.episodes`` policy-only episodes on a plant of its own, seeded by the
+    online step so that a resumed run evaluates the same episodes."""
+    eval_env = make_train_env(cfg, seed_offset=10_000)  # its own plant: eval never touches training counters
+
+    def evaluate(policy, *, online_step: int, drop_log=None) -> dict:
+        eval_env.set_seed(cfg.seed + 10_000 + online_step)
+        return evaluate_task(cfg, eval_env, policy, episodes=cfg.eval.episodes, max_steps=cfg.eval.max_steps,
+                             drop_log=drop_log, online_step=online_step)
+
+    return evaluate
+
+
+def make_online_run(cfg, out: Path, learner, *, generation, dataset_id, runner: str = "lockstep"):
+    """The :class:`~torchrl_mpc.trainers.OnlineRun` of ``config/train.yaml``: cadence, fingerprint, records."""
+    from omegaconf import OmegaConf
+
+    from torchrl_mpc.trainers import OnlineRun
+
+    return OnlineRun(learner, out, evaluate=make_evaluation(cfg), eval_every=cfg.eval.every_steps,
+                     checkpoint_every=cfg.checkpoint_every_steps, fingerprint=resume_fingerprint(cfg, runner),
+                     resume_from=generation, retired=RETIRED, meta=dict(mpc_dataset=dataset_id),
+                     snapshot_steps=list(cfg.snapshot_steps),
+                     logger=make_logger(cfg, out, "online" if runner == "lockstep" else "online_async"),
+                     total_steps=cfg.online.total_steps, desc=f"{runner} {cfg.ablation.name}",
+                     summary=dict(ablation=OmegaConf.to_container(cfg.ablation), seed=cfg.seed, obj=cfg.env.obj,
+                                  init_checkpoint=cfg.init_checkpoint))

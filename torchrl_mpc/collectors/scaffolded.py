@@ -36,19 +36,29 @@ from torchrl_mpc.keys import CONTROLLER_KEY, POLICY
 __all__ = ["ScaffoldedCollector", "mixture_spec"]
 
 
+def _output_leaves(module: TensorDictModuleBase, env: EnvBase) -> dict:
+    """``{key: spec}`` of what ``module`` writes: its ``spec`` where that covers its ``out_keys``; for a wrapper
+    whose spec covers only its own outputs (a :class:`~torchrl_mpc.modules.SafetyShield`: the MPC's and the
+    shield's keys) the wrapped ``.policy``'s outputs are added; anything else is probed with one call."""
+    spec = getattr(module, "spec", None)
+    leaves = dict(spec.items(include_nested=True, leaves_only=True)) if isinstance(spec, Composite) else {}
+    complete = bool(leaves) and all(leaf is not None for leaf in leaves.values())
+    if complete and all(key in leaves for key in module.out_keys):
+        return leaves
+    inner = getattr(module, "policy", None)
+    if complete and isinstance(inner, TensorDictModuleBase):
+        return {**_output_leaves(inner, env), **leaves}
+    with torch.no_grad(), torch.random.fork_rng():  # probing must not move the run's random stream
+        out = module(env.fake_tensordict().clone())
+    return {key: Unbounded(out.get(key).shape, dtype=out.get(key).dtype)
+            for key in module.out_keys if key in out.keys(include_nested=True)}
+
+
 def mixture_spec(policy: TensorDictModuleBase, mpc: TensorDictModuleBase, env: EnvBase) -> Composite:
-    """Output spec of a chunked mixture: the policy's outputs (from one call on ``env.fake_tensordict()``)
-    and the MPC's (its ``spec`` when it has one, else one call as well), ``action`` from the env."""
-    specs = {}
-    for module in (mpc, policy):
-        spec = getattr(module, "spec", None)
-        leaves = dict(spec.items(include_nested=True, leaves_only=True)) if isinstance(spec, Composite) else {}
-        if not leaves or any(leaf is None for leaf in leaves.values()):  # no spec, or an incomplete one
-            with torch.no_grad(), torch.random.fork_rng():  # probing must not move the run's random stream
-                out = module(env.fake_tensordict().clone())
-            leaves = {key: Unbounded(out.get(key).shape, dtype=out.get(key).dtype)
-                      for key in module.out_keys if key in out.keys(include_nested=True)}
-        specs.update(leaves)
+    """Output spec of a chunked mixture: the policy's outputs and the MPC's (from their ``spec`` where it is
+    complete, else from one call on ``env.fake_tensordict()``, so an MPC with a spec never plans here),
+    ``action`` from the env."""
+    specs = {**_output_leaves(mpc, env), **_output_leaves(policy, env)}
     specs["action"] = env.action_spec.clone()
     return Composite(specs)
 
@@ -59,8 +69,9 @@ class ScaffoldedCollector:
     Args:
         create_env_fn: an env, an env constructor, or (with ``backend``) a list of constructors, one per plant.
         policy: the learned policy (a TensorDict module writing ``action``).
-        mpc: the scaffold controller (e.g. :class:`~torchrl_mpc.modules.MPCPolicy`).
-        schedule: a :class:`ChunkSchedule` (policy probability ramp and chunk length).
+        mpc: the scaffold controller (e.g. :class:`~torchrl_mpc.modules.MPCPolicy`), or ``None`` for the
+            learned policy alone (the ablations without guidance: every step is the policy's).
+        schedule: a :class:`ChunkSchedule` (policy probability ramp and chunk length); ``None`` with ``mpc=None``.
 
     Keyword Args:
         frames_per_batch (int): steps per yielded batch (per worker with several plants).
@@ -89,8 +100,8 @@ class ScaffoldedCollector:
         self,
         create_env_fn: EnvBase | Callable[[], EnvBase] | Sequence[Callable[[], EnvBase]],
         policy: TensorDictModuleBase,
-        mpc: TensorDictModuleBase,
-        schedule: ChunkSchedule,
+        mpc: TensorDictModuleBase | None,
+        schedule: ChunkSchedule | None,
         *,
         frames_per_batch: int,
         total_frames: int = -1,
@@ -102,26 +113,45 @@ class ScaffoldedCollector:
         weights_version: int = 0,
         **collector_kwargs: Any,
     ):
-        if not isinstance(schedule, ChunkSchedule):
+        if mpc is not None and not isinstance(schedule, ChunkSchedule):
             raise TypeError(f"schedule must be a ChunkSchedule, got {type(schedule).__name__}")
+        if mpc is None and schedule is not None:
+            raise ValueError("a schedule without an MPC: pass mpc (the scaffold) or schedule=None for the policy alone")
         several = isinstance(create_env_fn, Sequence)
         if several and backend is None:
             raise ValueError("several env constructors (plants) need a backend: backend='process' or 'ray'")
-        probe = create_env_fn[0] if several else create_env_fn
-        env = probe if isinstance(probe, EnvBase) else probe()
-        spec = mixture_spec(policy, mpc, env)
-        if env is not probe:
-            env.close()
-        self.policy = ChunkedMixturePolicy(policy, mpc, schedule, spec=spec, seed=seed)
-        self.policy.steps.fill_(int(schedule_step))  # before the workers get their copies
-        self.policy.weights_version.fill_(int(weights_version))
+        if mpc is None:
+            self.policy = policy
+        else:
+            probe = create_env_fn[0] if several else create_env_fn
+            env = probe if isinstance(probe, EnvBase) else probe()
+            spec = mixture_spec(policy, mpc, env)
+            if env is not probe:
+                env.close()
+            self.policy = ChunkedMixturePolicy(policy, mpc, schedule, spec=spec, seed=seed)
+            self.policy.steps.fill_(int(schedule_step))  # before the workers get their copies
+            self.policy.weights_version.fill_(int(weights_version))
+        self.mixture = self.policy if mpc is not None else None
+        self._weights_version = int(weights_version)
         selector = {k: v for k, v in dict(backend=backend, num_collectors=num_collectors, sync=sync).items()
                     if v is not None}
         if backend == "process":
             collector_kwargs.setdefault("weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(atomic=True)})
+        self._create_env_fn, self._frames_per_batch = create_env_fn, frames_per_batch
+        self._collector_kwargs = dict(selector, **collector_kwargs)
         self.collector = Collector(create_env_fn, self.policy, frames_per_batch=frames_per_batch,
-                                   total_frames=total_frames, **selector, **collector_kwargs)
+                                   total_frames=total_frames, **self._collector_kwargs)
         self.controller_steps = torch.zeros(2, dtype=torch.int64)  # POLICY, MPC steps in the yielded batches
+
+    def restart(self, total_frames: int) -> None:
+        """Start over from a fresh episode for ``total_frames`` more steps, with the same mixture (its schedule
+        and chunk draws go on where they were): a lockstep runner's checkpoint is such a stop point. In-process
+        collectors only."""
+        if isinstance(self._create_env_fn, Sequence) or self._collector_kwargs.get("backend"):
+            raise RuntimeError("restart() is for an in-process collector; shut a worker-backed one down instead")
+        self.collector.shutdown()
+        self.collector = Collector(self._create_env_fn, self.policy, frames_per_batch=self._frames_per_batch,
+                                   total_frames=total_frames, **self._collector_kwargs)
 
     def __iter__(self):
         for batch in self.collector:
@@ -136,12 +166,12 @@ class ScaffoldedCollector:
         are refused before anything is sent, as is a version that is not newer than the last one.
         """
         version = int(version)
-        last = int(self.policy.weights_version)
+        last = self.weights_version
         if version <= last:
             raise ValueError(f"weights version {version} is not newer than the published version {last}: "
                              "refusing stale weights")
         if weights is not None:
-            own = TensorDict.from_module(self.policy.policy)
+            own = TensorDict.from_module(self.learned_policy)
             mine = {k: v.shape for k, v in own.items(True, True)}
             theirs = {k: v.shape for k, v in weights.items(True, True)}
             if mine != theirs:
@@ -150,12 +180,29 @@ class ScaffoldedCollector:
                 raise ValueError(f"refusing incompatible weights: they differ from the policy's at {diff[:5]}")
             with torch.no_grad():
                 own.update_(weights)
-        self.policy.weights_version.fill_(version)
+        self._weights_version = version
+        if self.mixture is not None:  # every step records the version it acted with
+            self.mixture.weights_version.fill_(version)
         self.collector.update_policy_weights_()
 
+    @property
+    def weights_version(self) -> int:
+        """The version of the last published weights (the constructor's ``weights_version`` before any)."""
+        return self._weights_version
+
+    @property
+    def learned_policy(self) -> TensorDictModuleBase:
+        """The learned policy (the mixture's policy side; the policy itself without an MPC)."""
+        return self.mixture.policy if self.mixture is not None else self.policy
+
     def count(self, batch: TensorDictBase) -> None:
-        """Add a batch's steps per controller to :attr:`controller_steps` (done by ``__iter__``)."""
-        self.controller_steps += torch.bincount(batch.get(CONTROLLER_KEY).reshape(-1).cpu(), minlength=2)[:2]
+        """Add a batch's steps per controller to :attr:`controller_steps` (done by ``__iter__``); a batch without
+        ``controller`` (the policy alone) counts as the policy's."""
+        controller = batch.get(CONTROLLER_KEY, None)
+        if controller is None:
+            self.controller_steps[POLICY] += batch.numel()
+            return
+        self.controller_steps += torch.bincount(controller.reshape(-1).cpu(), minlength=2)[:2]
 
     @property
     def mpc_fraction(self) -> float:
@@ -170,6 +217,8 @@ class ScaffoldedCollector:
         self.collector.shutdown(*args, **kwargs)
 
     def __getattr__(self, name: str):
-        if name in ("collector", "policy", "controller_steps"):  # not yet set: construction failed
+        if name in ("collector", "policy", "mixture", "controller_steps", "_create_env_fn", "_collector_kwargs",
+                    "_weights_version"):
+            # not yet set: construction failed
             raise AttributeError(name)
         return getattr(self.collector, name)

@@ -20,8 +20,6 @@ init_checkpoint: null         # start from this learner (another run's checkpoin
 optim:
   actor_lr: 3.0e-4            # Adam, after the warm-up (paper)
   actor_warmup_updates: 200000  # linear lr warm-up of the actor (paper: "over 200k updates")
-  actor_warmup_unit: actor_updates  # what those updates count: actor_updates (1 per actor_every critic updates)
-                              # or gradient_steps (every critic update: 8x faster at the paper's UTD 8)
   critic_lr: 3.0e-5           # Adam for the 10 critics (paper)
   alpha_lr: 1.0e-4            # Adam for the SAC temperature
 
@@ -29,15 +27,9 @@ online:
   total_steps: 27000          # online env steps (27,000 = 45 simulated online minutes)
   frames_per_batch: 50        # env steps per collection batch (updates follow each batch)
   utd: 8                      # critic updates per env step (paper: 8)
-  actor_delay_steps: 0        # online steps of critic-only updates before the actor learns (0: from the start, the
-                              # paper); a hypothesis test for the early drift of the pretrained policy
   actor_every: 8              # one actor + alpha update per this many critic updates (REDQ / RLPD:
                               # once per env step at UTD 8); 1 updates the actor with every critic step
   batch_size: 256             # transitions per minibatch (paper)
-  mpc_anchor_weight: 0.0      # > 0: the actor's loss also clones the MPC rows of each minibatch (TD3+BC-style, times
-                              # the batch's mean |Q|), annealed to 0 over mpc_anchor_steps (not in the paper: 0; at
-                              # 0.4 and 2 it did not stop the early collapse, docs/experiments/collapse)
-  mpc_anchor_steps: null      # online steps of that anneal (null: schedule.ramp_steps, the MPC guidance's ramp)
   # start_std (set by config/exploration): reset the starting learner's constant std to this before online learning
   # (null: keep the pretrained one, pretrain.bc_std = the paper's 0.3)
   offline_ratio: 0.3          # share of each minibatch from the MPC buffer (when R is on)

@@ -1,6 +1,6 @@
 # The MPC safety shield (torchrl_mpc.modules.SafetyShield): each step the policy is played forward on the twin;
 # when the object would leave the hand, the fallback (by default the MPC) takes over for a chunk.
-enabled: false                # train_online.py: collect behind the shield (its MPC steps are stored as the MPC's);
+enabled: false                # train_online.py, train_async.py: collect behind the shield (its MPC steps are stored as the MPC's);
                               # evaluate.py: run the consecutive-rotation test a second time behind it
 lookahead: 10                 # control steps the policy is played forward on the twin each step (1 s)
 chunk_length: 10              # steps the fallback keeps control once a drop is predicted (1 s)

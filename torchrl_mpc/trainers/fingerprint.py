@@ -1,0 +1,44 @@
+"""Which checkpoint a run may resume: the settings that define it must be the ones it was written with."""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+__all__ = ["check_fingerprint"]
+
+
+def check_fingerprint(saved: Mapping, mine: Mapping, source, *,
+                      retired: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    """Raise ``ValueError`` unless the checkpoint's settings ``saved`` match this run's ``mine`` on every key of ``mine``.
+
+    ``retired`` names settings a later version removed, with the value that reproduces today's behaviour
+    (``{"online": {"actor_delay_steps": 0}}``): a checkpoint written with that value loads as if the setting
+    had never existed; written with another value it is refused with a message naming the setting.
+
+    Examples:
+        >>> check_fingerprint({"online": {"utd": 8, "delay": 0}}, {"online": {"utd": 8}}, "ckpt",
+        ...                   retired={"online": {"delay": 0}})
+        >>> check_fingerprint({"online": {"utd": 8, "delay": 5}}, {"online": {"utd": 8}}, "ckpt",
+        ...                   retired={"online": {"delay": 0}})
+        Traceback (most recent call last):
+        ...
+        ValueError: ckpt was written with online.delay=5, a setting this version no longer has (it runs as delay=0): ...
+    """
+    saved = {key: dict(value) if isinstance(value, Mapping) else value for key, value in saved.items()}
+    for group, settings in (retired or {}).items():
+        section = saved.get(group)
+        if not isinstance(section, dict):
+            continue
+        for name, value in settings.items():
+            if name not in section:
+                continue
+            written = section.pop(name)
+            if written != value:
+                raise ValueError(
+                    f"{source} was written with {group}.{name}={written}, a setting this version no longer has "
+                    f"(it runs as {name}={value}): resume it with the version that wrote it, or start a fresh run_name")
+    for key in mine:
+        if saved.get(key) != mine[key]:
+            raise ValueError(f"checkpoint was written with {key}={saved.get(key)}, this run has {key}={mine[key]} "
+                             f"({source}): use a fresh run_dir or run_name, or the same settings")
+

@@ -1,0 +1,256 @@
+"""The learner side of the online stage: ensemble SAC from a mixed replay, with its counters and its checkpoint.
+
+:class:`OnlineLearner` is what the lockstep and the asynchronous drivers share: it labels each collected
+batch for the replay (episode ids, the recorded next action for Soft-SARSA rows, the controller tag),
+counts steps, drops and missed ticks per controller, runs SAC updates on the
+:class:`~torchrl_mpc.objectives.EnsembleSACLoss` (one critic update per call, the actor and temperature
+every ``actor_every`` calls, REDQ's schedule), keeps a CPU copy of the actor for the plants when it learns
+on another device, and commits itself (networks, optimisers, warm-up, counters, random states and the
+online replay's rows) as one :class:`~torchrl_mpc.persistence.CheckpointStore` generation.
+
+It knows nothing of the clock or of processes: the drivers (:class:`~torchrl_mpc.trainers.LockstepRunner`,
+:class:`~torchrl_mpc.trainers.AsyncRunner`) decide when it records, learns and saves.
+"""
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_mpc.data import MixedReplayBuffer, add_next_action
+from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, TRANSITION_KEYS
+from torchrl_mpc.persistence import (
+    LEARNER_FILE,
+    CheckpointError,
+    CheckpointStore,
+    Generation,
+    apply_learner_state,
+    buffer_payload,
+    learner_state,
+    restore_buffer,
+    save_learner_state,
+)
+from torchrl_mpc.trainers.fingerprint import check_fingerprint
+from torchrl_mpc.trainers.rng_state import rng_state, set_rng_state
+
+__all__ = ["ONLINE_EPISODE_OFFSET", "OnlineLearner"]
+
+ONLINE_EPISODE_OFFSET = 1_000_000  # online episode ids start here (offline ids are 0..N-1)
+REPLAY_PREFIX = "replay/online"    # the online buffer's chunk files inside a checkpoint generation
+# What every run counts; the drivers add their own keys (next evaluation, wall time, ...) to the same dict,
+# so that one checkpoint holds them all.
+COUNTERS = ("online_steps", "updates", "actor_updates", "drops", "mpc_drops", "episodes", "mpc_steps",
+            "misses_policy", "misses_mpc", "shield_interventions")
+
+
+class OnlineLearner:
+    """Ensemble SAC on a mixed replay, with the run's counters and a crash-safe checkpoint.
+
+    Args:
+        actor: the SAC actor (a ``ProbabilisticActor`` writing ``action``), e.g. from
+            :func:`~torchrl_mpc.modules.make_actor`; the one ``loss`` was built with.
+        loss: an :class:`~torchrl_mpc.objectives.EnsembleSACLoss` (it owns critics, targets and alpha).
+        replay: the :class:`~torchrl_mpc.data.MixedReplayBuffer` collected batches go to.
+
+    Keyword Args:
+        actor_lr, critic_lr, alpha_lr (float): Adam learning rates (paper: 3e-4, 3e-5, 1e-4).
+        actor_warmup_updates (int): actor updates over which its learning rate ramps linearly from ~0
+            (paper: 200,000). ``0`` turns the warm-up off. Defaults to ``0``.
+        actor_every (int): one actor + temperature update per this many critic updates (1: every one).
+            Defaults to ``1``.
+        utd (int): critic updates per collected step that :meth:`learn` runs. Defaults to ``8`` (paper).
+        device: where the networks, losses and sampled batches live. The plants act with
+            :attr:`plant_actor`, a CPU copy refreshed by :meth:`sync_plant_actor` (the actor itself on CPU).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_mpc.data import MixedReplayBuffer
+        >>> from torchrl_mpc.modules import make_actor, make_critic
+        >>> from torchrl_mpc.objectives import EnsembleSACLoss
+        >>> actor = make_actor(4, 2, num_cells=(16,))
+        >>> loss = EnsembleSACLoss(actor, make_critic(4, 2, num_cells=(16,), ensemble_size=4), target_entropy=-2.0)
+        >>> learner = OnlineLearner(actor, loss, MixedReplayBuffer(None, offline_ratio=0.0, batch_size=8),
+        ...                         actor_lr=3e-4, critic_lr=3e-4, alpha_lr=1e-4, utd=2)
+        >>> n = 16  # a collected batch: what a TorchRL collector yields, extra keys included
+        >>> batch = TensorDict({"observation": torch.randn(n, 4), "action": torch.rand(n, 2) * 2 - 1,
+        ...     "collector": {"traj_ids": torch.zeros(n, dtype=torch.int64)},
+        ...     "next": {"observation": torch.randn(n, 4), "reward": torch.randn(n, 1),
+        ...              "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool),
+        ...              "truncated": torch.zeros(n, 1, dtype=torch.bool), "dropped": torch.zeros(n, 1, dtype=torch.bool),
+        ...              "episode_reward": torch.zeros(n, 1)}}, [n])
+        >>> stored = learner.record(batch)
+        >>> losses = learner.learn(n)
+        >>> learner.counters["online_steps"], learner.counters["updates"], sorted(losses)
+        (16, 32, ['alpha', 'loss_actor', 'loss_alpha', 'loss_qvalue'])
+    """
+
+    def __init__(
+        self,
+        actor: TensorDictModuleBase,
+        loss,
+        replay: MixedReplayBuffer,
+        *,
+        actor_lr: float,
+        critic_lr: float,
+        alpha_lr: float,
+        actor_warmup_updates: int = 0,
+        actor_every: int = 1,
+        utd: int = 8,
+        device: torch.device | str = "cpu",
+    ):
+        for name, value in dict(actor_lr=actor_lr, critic_lr=critic_lr, alpha_lr=alpha_lr).items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(f"{name}={value!r} is not allowed: it must be a number > 0")
+        for name, value, low in (("actor_warmup_updates", actor_warmup_updates, 0), ("actor_every", actor_every, 1),
+                                 ("utd", utd, 0)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name}={value!r} is not allowed: it must be an integer >= {low}")
+        self.device = torch.device(device)
+        self.actor, self.loss, self.replay = actor.to(self.device), loss.to(self.device), replay
+        self.actor_every, self.utd = actor_every, utd
+        # The plants act with a CPU copy of the actor; on a CPU learner it is the actor itself.
+        self.plant_actor = self.actor if self.device.type == "cpu" else copy.deepcopy(self.actor).cpu()
+        self.optimizers = dict(
+            actor=torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=actor_lr),
+            critic=torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=critic_lr),
+            alpha=torch.optim.Adam([loss.log_alpha], lr=alpha_lr),
+        )
+        warmup = max(actor_warmup_updates, 1)
+        self.actor_warmup = torch.optim.lr_scheduler.LambdaLR(self.optimizers["actor"],
+                                                              lambda k: min(1.0, (k + 1) / warmup))
+        self.counters: dict[str, Any] = dict.fromkeys(COUNTERS, 0)
+        self.last_losses = dict(loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"),
+                                alpha=float("nan"))
+        self._traj_offset = 0
+
+    # -- collected data ---------------------------------------------------------------------------------
+    def new_collector(self) -> None:
+        """Call before the batches of a new collector: it numbers its trajectories from 0 again."""
+        self._traj_offset = self.counters["episodes"]
+
+    def record(self, batch: TensorDictBase) -> TensorDictBase:
+        """Label a collected batch, count it, and write its transitions to the replay; returns what was stored.
+
+        Labels: ``controller`` (:data:`~torchrl_mpc.keys.POLICY` on every step when no scaffold acted),
+        ``episode_id`` (the collector's trajectory ids, unique across collectors and offset from the
+        offline ids), ``episode_return`` and the recorded next action (Soft-SARSA's rows). Counts: steps,
+        drops (and those in MPC steps), MPC steps, the safety shield's interventions and missed ticks per
+        controller (a wall-clock plant's ``deadline_missed``; none in lockstep).
+        """
+        steps, counters = batch.numel(), self.counters
+        if CONTROLLER_KEY not in batch.keys():
+            batch.set(CONTROLLER_KEY, torch.full(batch.shape, POLICY, dtype=torch.int64))
+        traj = batch["collector", "traj_ids"] + self._traj_offset
+        counters["episodes"] = max(counters["episodes"], int(traj.max()) + 1)
+        batch.set("episode_id", traj + ONLINE_EPISODE_OFFSET)
+        batch.set("episode_return", batch["next", "episode_reward"].reshape(batch.shape))
+        add_next_action(batch)
+        counters["online_steps"] += steps
+        by_mpc = batch[CONTROLLER_KEY] != POLICY
+        dropped = batch["next", "dropped"].reshape(batch.shape)
+        counters["drops"] += int(dropped.sum())
+        counters["mpc_drops"] += int((dropped & by_mpc).sum())
+        counters["mpc_steps"] += int(by_mpc.sum())
+        if "shield_intervened" in batch.keys():  # MPC chunks the shield started (their steps are MPC steps too)
+            counters["shield_interventions"] += int(batch["shield_intervened"].sum())
+        missed = batch.get(("next", "deadline_missed"), None)
+        if missed is not None:
+            missed = missed.reshape(batch.shape)
+            counters["misses_policy"] += int((missed & ~by_mpc).sum())
+            counters["misses_mpc"] += int((missed & by_mpc).sum())
+        transitions = batch.select(*TRANSITION_KEYS, strict=True).reshape(-1)
+        self.replay.extend(transitions)
+        return transitions
+
+    # -- learning ---------------------------------------------------------------------------------------
+    def update(self, batch: TensorDictBase | None = None) -> dict[str, float]:
+        """One critic update (from ``batch``, or a fresh sample of the replay); every ``actor_every``-th
+        also updates the actor and the temperature. Returns the losses (kept in :attr:`last_losses`)."""
+        if batch is None:
+            batch = self.replay.sample()
+        batch = batch.to(self.device)
+        loss, optimizers = self.loss, self.optimizers
+        loss_q, _ = loss.qvalue_loss(batch)
+        optimizers["critic"].zero_grad(set_to_none=True)
+        loss_q.backward()
+        optimizers["critic"].step()
+        loss.update_target_params()
+        self.counters["updates"] += 1
+        out = dict(loss_qvalue=loss_q.item())
+        if self.counters["updates"] % self.actor_every == 0:
+            loss_pi, meta = loss.actor_loss(batch)
+            loss_alpha, _ = loss.alpha_loss(meta["log_prob"])
+            optimizers["actor"].zero_grad(set_to_none=True)
+            optimizers["alpha"].zero_grad(set_to_none=True)
+            (loss_pi + loss_alpha).backward()  # the two losses reach disjoint parameters (EnsembleSACLoss)
+            optimizers["actor"].step()
+            optimizers["alpha"].step()
+            self.actor_warmup.step()
+            self.counters["actor_updates"] += 1
+            out.update(loss_actor=loss_pi.item(), loss_alpha=loss_alpha.item(), alpha=loss.alpha.item())
+        self.last_losses.update(out)
+        return out
+
+    def learn(self, steps: int) -> dict[str, float]:
+        """``utd * steps`` updates once the replay can be sampled (none before), then refresh the plants' actor."""
+        if self.replay.can_sample():
+            for _ in range(self.utd * steps):
+                self.update()
+            self.sync_plant_actor()
+        return dict(self.last_losses)
+
+    def sync_plant_actor(self) -> None:
+        """Copy the learned weights into :attr:`plant_actor` (nothing to do on a CPU learner)."""
+        if self.plant_actor is not self.actor:
+            self.plant_actor.load_state_dict(self.actor.state_dict())
+
+    # -- state ------------------------------------------------------------------------------------------
+    def components(self) -> dict[str, Any]:
+        """Everything with a state that a checkpoint saves, by the names checkpoints have always used."""
+        return dict(actor=self.actor, sac_loss=self.loss, actor_warmup=self.actor_warmup,
+                    **{f"optim_{name}": opt for name, opt in self.optimizers.items()})
+
+    def save(self, store: CheckpointStore, *, fingerprint: Mapping, extra: Mapping[str, Any] | None = None,
+             meta: Mapping[str, Any] | None = None) -> Generation:
+        """Commit one checkpoint generation: the learner, ``extra`` components (e.g. the chunk schedule),
+        the counters, the random states and the online replay's rows. ``fingerprint`` (the settings that
+        define the run) is stored for :meth:`restore` to compare; ``meta`` goes to the manifest."""
+        files, replay_meta = buffer_payload(self.replay.online_buffer, REPLAY_PREFIX)
+        files[LEARNER_FILE] = learner_state(**self.components(), **(extra or {}), counters=dict(self.counters),
+                                            rng=rng_state(), config=dict(fingerprint))
+        return store.save(files, meta=dict(meta or {}, counters=dict(self.counters), replay=replay_meta))
+
+    def restore(self, generation: Generation, *, fingerprint: Mapping, extra: Mapping[str, Any] | None = None,
+                retired: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+        """Resume from a verified generation written by :meth:`save`.
+
+        Refuses (``ValueError``) a checkpoint whose fingerprint differs from ``fingerprint`` (settings
+        listed in ``retired`` are accepted at their retired value: see
+        :func:`~torchrl_mpc.trainers.check_fingerprint`), and (``CheckpointError``) one whose replay length
+        disagrees with its counters.
+        """
+        source = generation.path
+        state = generation.load(LEARNER_FILE)
+        check_fingerprint(state.get("config", {}), fingerprint, source, retired=retired)
+        rest = apply_learner_state(state, source=str(source), **self.components(), **(extra or {}))
+        self.counters.update(rest["counters"])
+        for key in COUNTERS:  # a checkpoint of an older run may lack a counter that is new
+            self.counters.setdefault(key, 0)
+        set_rng_state(rest["rng"])
+        restore_buffer(self.replay.online_buffer, generation, REPLAY_PREFIX, generation.meta["replay"])
+        capacity = self.replay.online_buffer.storage.max_size
+        if len(self.replay.online_buffer) != min(self.counters["online_steps"], capacity):
+            raise CheckpointError(f"{source}: the online replay holds {len(self.replay.online_buffer)} rows but the "
+                                  f"counters say {self.counters['online_steps']} online steps; the checkpoint is "
+                                  "inconsistent")
+        self.sync_plant_actor()
+
+    def save_snapshot(self, path, *, fingerprint: Mapping) -> None:
+        """The learner alone (actor, critics, targets, temperature) as one file, e.g. at 20 online minutes."""
+        save_learner_state(path, actor=self.actor, sac_loss=self.loss, config=dict(fingerprint),
+                           counters=dict(self.counters))
