@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
@@ -27,7 +28,8 @@ def read_json(path: Path) -> dict | None:
 
 def run_figures(run: Path) -> dict:
     rows = read_rows(run / "evaluations.csv")
-    first = next((r for r in rows if r["success_rate"] >= 1.0), None)
+    # The first 5/5 of online learning: minute 0 is the pretrained learner's evaluation, before any online step.
+    first = next((r for r in rows if r["online_minutes"] > 0 and r["success_rate"] >= 1.0), None)
     return dict(
         online_minutes=rows[-1]["online_minutes"],
         first_5of5_min=None if first is None else first["online_minutes"],
@@ -85,8 +87,8 @@ def ablation_order(figures: dict[str, dict]) -> tuple[list[str], list[str]]:
 def ablation_lines(figures: dict[str, dict]) -> list[str]:
     """Mean over seeds per ablation, the paper beside it, and the ordering by time to the first 5/5."""
     by_ablation = _by_ablation(figures)
-    lines = ["| ablation | seeds | online minutes | first 5/5 (min), mean of seeds reaching it | reached | paper | "
-             "drops until then (mean) | drops in the window (mean, per seed) | paper drops |",
+    lines = ["| ablation | seeds | online minutes | first 5/5 after minute 0 (min), mean of seeds reaching it | reached | "
+             "paper | drops until then (mean) | drops in the window (mean, per seed) | paper drops |",
              "|---|---|---|---|---|---|---|---|---|"]
     for ablation in [a for a in PAPER_ORDER if a in by_ablation] + sorted(set(by_ablation) - set(PAPER)):
         fs = by_ablation[ablation]
@@ -108,77 +110,152 @@ def ablation_lines(figures: dict[str, dict]) -> list[str]:
     return lines
 
 
-def targets_lines(windows: dict[str, tuple[str, dict[str, dict]]], ext: dict | None, other_seeds: dict[str, dict],
-                  consecutive: dict[str, dict], notes: dict[str, str] | None = None,
-                  safety: dict | None = None) -> list[str]:
-    """The targets, each with the measured figure and whether it is met (computed, never typed in).
+@dataclass(frozen=True)
+class Target:
+    """One row of the targets table, computed from result files: the claim, the paper's figure (or the project's bar
+    where the paper has none), ours in a few words, whether it is met, and every figure behind ``ours``."""
+
+    key: str  # its note in results.yaml's target_notes: first_5of5, drops, ... (<key>:<window> for one window's row)
+    claim: str
+    paper: str
+    ours: str
+    met: bool
+    detail: str = ""
+
+
+def targets(windows: dict[str, tuple[str, dict[str, dict]]], ext: dict | None, other_seeds: dict[str, dict],
+            consecutive: dict[str, dict], safety: dict | None = None, ext_run: str = "") -> list[Target]:
+    """The project's targets, each with the measured figure and whether it is met (computed, never typed in).
 
     ``windows`` maps an experiment to (label, its runs' :func:`run_figures`): the window targets are checked on each
     experiment's full-method runs, or on its ``<ablation>_seed<k>`` runs for a key ``<experiment>/<ablation>`` (the
-    label says what its runs changed; ``""`` for none), the ablation ordering on the first. ``notes`` maps a target
-    (first_5of5, drops, speed_ratio, consecutive, consecutive_5, shield, cylinder, reorientation, ordering;
-    ``drops:<window key>`` for one window's row) to what we think limits it; ``safety`` is :func:`safety_figures`."""
-    notes = notes or {}
-    lines = ["## Targets", "", "| target | measured | met | what we think limits it |", "|---|---|---|---|"]
-
-    def row(key, target, measured, met, experiment=None):
-        note = notes.get(f"{key}:{experiment}", notes.get(key, "")) if not met else ""
-        lines.append(f"| {target} | {measured} | {'yes' if met else 'no'} | {note} |")
-
+    label says what its runs changed; ``""`` for none), the ablation ordering on the first. ``ext`` and
+    ``other_seeds`` the extended evaluations (``ext`` of the run named ``ext_run``), ``consecutive`` the
+    1000-rotation tests by label, ``safety`` :func:`safety_figures`."""
+    rows = []
     for experiment, (label, figures) in windows.items():
         full = _by_ablation(figures).get(experiment.partition("/")[2] or "full", [])
         if not full:
             continue
-        name = f"full method ({label})" if label else "full method"
+        setting = f" ({label})" if label else ""
         first = [f["first_5of5_min"] for f in full]
         reached, mean_first = sum(x is not None for x in first), _mean(first)
         drops = [f["drops_total"] for f in full]
         paper = PAPER["full"]
-        row("first_5of5", f"{name}: first 5/5 within {paper['first_5of5_min']} online minutes (mean of seeds)",
-            f"{fmt(mean_first)} min ({reached}/{len(full)} seeds reach 5/5)",
-            reached == len(full) and mean_first <= paper["first_5of5_min"], experiment)
-        row("drops", f"{name}: at most {paper['drops']:g} drops in the window (mean of seeds)",
-            f"{_mean(drops):.1f} ({', '.join(f'{d:.0f}' for d in drops)})", _mean(drops) <= paper["drops"], experiment)
+        rows.append(Target(f"first_5of5:{experiment}", f"first 5/5 of online learning, minute 0 not counted{setting}",
+                           f"{paper['first_5of5_min']} min", f"{fmt(mean_first)} min ({reached}/{len(full)} seeds)",
+                           reached == len(full) and mean_first <= paper["first_5of5_min"]))
+        rows.append(Target(f"drops:{experiment}", f"training drops in the {WINDOW_MIN:g}-minute window, mean of seeds{setting}",
+                           f"{paper['drops']:g}", f"{_mean(drops):.1f} ({', '.join(f'{d:.0f}' for d in drops)})",
+                           _mean(drops) <= paper["drops"]))
     if ext and ext.get("mpc", {}).get("rotation_speed_deg_s"):
         ratios = speed_ratios(ext, other_seeds)
-        # Runs of another experiment (keys <experiment>/<run>) are named, so that no ratio is read as another setting's.
-        names = ["", *(f"{name} " if "/" in name else "" for name in other_seeds)]
-        row("speed_ratio", "learned policy at least 5x the MPC's speed over 20 rotations",
-            ", ".join(f"{name}{r:.2f}x" for name, r in zip(names, ratios))
-            + f" ({sum(r >= 5 for r in ratios)} of {len(ratios)} seeds)",
-            all(r >= 5 for r in ratios))
+        names = [ext_run or "first seed", *other_seeds]  # <experiment>/<run>: a run of another setting
+        p = PAPER_EXTENDED
+        rows.append(Target("speed_ratio", "learned policy at least 5x the MPC's speed over 20 rotations",
+                           f"{p['policy']['speed'] / p['mpc']['speed']:.1f}x",
+                           f"{min(ratios):.2f}x to {max(ratios):.2f}x "
+                           f"({sum(r >= 5 for r in ratios)} of {len(ratios)} seeds at 5x)",
+                           all(r >= 5 for r in ratios),
+                           ", ".join(f"{name} {r:.2f}x" for name, r in zip(names, ratios))))
     plain = {label: c for label, c in consecutive.items() if "shield" not in c}
     shielded = {label: c for label, c in consecutive.items() if "shield" in c}
+    paper_long = PAPER_EXTENDED["consecutive"]
     if plain:
-        row("consecutive", "1000 consecutive rotations without a drop",
-            "; ".join(f"{label}: {c['rotations']} rotations, {c['drops']} drops" for label, c in plain.items()),
-            any(c["rotations"] >= 1000 and c["drops"] == 0 for c in plain.values()))
+        fewest = min(plain.values(), key=lambda c: c["drops"])
+        rows.append(Target("consecutive", "1000 consecutive rotations without a drop", f"{paper_long['drops']} drops",
+                           f"fewest {fewest['drops']} drops ({_count(plain, 'learner')})",
+                           any(c["rotations"] >= 1000 and c["drops"] == 0 for c in plain.values()),
+                           "; ".join(f"{label}: {c['rotations']} rotations, {c['drops']} drops" for label, c in plain.items())))
         p = _FIGURES["targets"]["consecutive"]
-        row("consecutive_5", f"1000 consecutive rotations with at most {p['drops']} drops at {p['speed']} deg/s or more",
-            "; ".join(f"{label}: {c['drops']} drops at {_test_speed(c):.1f} deg/s" for label, c in plain.items()),
-            any(c["rotations"] >= 1000 and c["drops"] <= p["drops"] and _test_speed(c) >= p["speed"]
-                for c in plain.values()))
+        fast = [c for c in plain.values() if _test_speed(c) >= p["speed"]]
+        best = min(fast, key=lambda c: c["drops"]) if fast else None
+        rows.append(Target("consecutive_5",
+                           f"1000 consecutive rotations, at most {p['drops']} drops at {p['speed']:g} deg/s or more",
+                           f"{paper_long['drops']} drops at {paper_long['speed']} deg/s",
+                           f"fewest at {p['speed']:g} deg/s or more: {best['drops']} drops at {_test_speed(best):.1f} deg/s"
+                           if best else f"none at {p['speed']:g} deg/s or more",
+                           any(c["rotations"] >= 1000 and c["drops"] <= p["drops"] for c in fast),
+                           "; ".join(f"{label}: {c['drops']} drops at {_test_speed(c):.1f} deg/s" for label, c in plain.items())))
     if shielded:
-        row("shield", "1000 consecutive rotations behind the MPC safety shield without a drop",
-            "; ".join(f"{label}: {c['rotations']} rotations, {c['drops']} drops at {_test_speed(c):.1f} deg/s, "
-                      f"{100 * c['intervention_rate']:.1f} % of checks intervened" for label, c in shielded.items()),
-            any(c["rotations"] >= 1000 and c["drops"] == 0 for c in shielded.values()))
+        fewest = min(shielded.values(), key=lambda c: c["drops"])
+        rows.append(Target("shield", "1000 consecutive rotations behind the MPC safety shield without a drop",
+                           "- (no shield)",
+                           f"fewest {fewest['drops']} drops, at {_test_speed(fewest):.1f} deg/s ({_count(shielded, 'test')})",
+                           any(c["rotations"] >= 1000 and c["drops"] == 0 for c in shielded.values()),
+                           "; ".join(f"{label}: {c['rotations']} rotations, {c['drops']} drops at {_test_speed(c):.1f} deg/s, "
+                                     f"{100 * c['intervention_rate']:.1f} % of checks intervened"
+                                     for label, c in shielded.items())))
     safety = safety or {}
     if safety.get("cylinder"):
         runs, p = safety["cylinder"], _FIGURES["adaptation"]["cylinder55"]
-        row("cylinder", f"cylinder adaptation: at most {p['drops']} training drops and 20/20",
-            "; ".join(f"{name}: {c['drops']:.0f} drops, {c['successes']}/{c['trials']}" for name, c in runs.items()),
-            any(c["drops"] <= p["drops"] and c["successes"] >= 20 and c["trials"] == c["successes"] for c in runs.values()))
+        fewest = min(runs.values(), key=lambda c: c["drops"])
+        rows.append(Target("cylinder", f"cylinder adaptation: at most {p['drops']} training drops and 20/20",
+                           f"{p['drops']} drops, 20/20",
+                           f"fewest {fewest['drops']:.0f} drops, {fewest['successes']}/{fewest['trials']} "
+                           f"({_count(runs, 'run')})",
+                           any(c["drops"] <= p["drops"] and c["successes"] >= 20 and c["trials"] == c["successes"]
+                               for c in runs.values()),
+                           "; ".join(f"{name}: {c['drops']:.0f} drops, {c['successes']}/{c['trials']}"
+                                     for name, c in runs.items())))
     if safety.get("reorientation"):
         runs, p = safety["reorientation"], _FIGURES["targets"]["reorientation"]
-        row("reorientation", f"reorientation: at least {100 * p['success_rate']:.0f} % success",
-            "; ".join(f"{name}: {r['successes']}/{r['trials']} ({100 * r['success_rate']:.1f} %)" for name, r in runs.items()),
-            any(r["success_rate"] >= p["success_rate"] for r in runs.values()))
+        best = max(runs.values(), key=lambda r: r["success_rate"])
+        rows.append(Target("reorientation", f"reorientation: at least {100 * p['success_rate']:.0f} % success",
+                           f"{100 * PAPER_REORIENTATION['success_rate']:.1f} %",
+                           f"best {100 * best['success_rate']:.1f} % ({_count(runs, 'run')})",
+                           any(r["success_rate"] >= p["success_rate"] for r in runs.values()),
+                           "; ".join(f"{name}: {r['successes']}/{r['trials']} ({100 * r['success_rate']:.1f} %)"
+                                     for name, r in runs.items())))
     figures = next(iter(windows.values()))[1] if windows else {}
     if len(_by_ablation(figures)) > 1:
         ours, paper = ablation_order(figures)
-        row("ordering", "the ablation ordering holds", f"ours {' < '.join(ours)}; paper {' < '.join(paper)}", ours == paper)
-    return lines + [""]
+        same = sum(a == b for a, b in zip(ours, paper))
+        rows.append(Target("ordering", "the ablation ordering holds", f"{paper[0]} first, {paper[-1]} last",
+                           "the same" if ours == paper else f"{same} of {len(paper)} at the paper's rank", ours == paper,
+                           f"{' < '.join(ours)}; the paper's: {' < '.join(paper)}"))
+    return rows
+
+
+def _count(items, noun: str) -> str:
+    return f"{len(items)} {noun}{'' if len(items) == 1 else 's'}"
+
+
+MINUTE_0 = ("Minute 0 is the pretrained learner's evaluation, before any online step: it does not count as the first "
+            "5/5 of online learning, here or in the tables below.")
+
+
+def _note(notes: dict, key: str) -> dict:
+    """A target's note (``limit``: one line; ``why``: the reasoning), for one window's row or for the target."""
+    return notes.get(key) or notes.get(key.partition(":")[0]) or {}
+
+
+def targets_lines(rows: list[Target], notes: dict[str, dict] | None = None) -> list[str]:
+    """The targets table (short cells: the paper's figure, ours, met, what limits a miss in one line), then the
+    reasoning and every figure behind each missed target in its own section.
+
+    ``notes`` maps a target key (first_5of5, drops, speed_ratio, consecutive, consecutive_5, shield, cylinder,
+    reorientation, ordering; ``<key>:<window>`` for one window's row) to ``dict(limit=..., why=...)``: what we think
+    limits it, shown only while it is missed."""
+    notes = notes or {}
+    lines = ["## Targets", "", "| target | paper | ours | met | what limits it |", "|---|---|---|---|---|"]
+    for t in rows:
+        limit = "" if t.met else _note(notes, t.key).get("limit", "")
+        lines.append(f"| {t.claim} | {t.paper} | {t.ours} | {'yes' if t.met else 'no'} | {limit} |")
+    lines += ["", MINUTE_0, ""]
+    missed = [t for t in rows if not t.met]
+    if missed:
+        lines += ["### What limits each missed target", ""]
+        for t in missed:
+            why = _note(notes, t.key).get("why", "")
+            lines += [f"**{t.claim}.** {why}".rstrip(), "", f"Ours: {t.detail or t.ours}.", ""]
+    return lines
+
+
+def readme_targets_lines(rows: list[Target]) -> list[str]:
+    """The README's short results table: claim, paper, ours, met (the same rows as the targets table)."""
+    return ["| claim | paper | ours | met |", "|---|---|---|---|",
+            *(f"| {t.claim} | {t.paper} | {t.ours} | {'yes' if t.met else 'no'} |" for t in rows)]
 
 
 def _test_speed(c: dict) -> float:
@@ -367,7 +444,7 @@ def consecutive_lines(tests: dict[str, dict]) -> list[str]:
 def experiment_lines(exp: dict, figures: dict[str, dict]) -> list[str]:
     """One rotation experiment: a row per run, the per-ablation summary, the final evaluations."""
     lines = [f"## {exp['title']}", "", *([exp["note"], ""] if exp.get("note") else []),
-             "| run | online minutes | first 5/5 eval (min) | paper | drops until then | total drops | paper drops | "
+             "| run | online minutes | first 5/5 after minute 0 (min) | paper | drops until then | total drops | paper drops | "
              "last eval success | last eval speed (deg/s) | wall (h) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for run_name, f in figures.items():
         paper = PAPER.get(run_name.rsplit("_seed", 1)[0].removeprefix("async_"), {})
@@ -425,7 +502,8 @@ def adaptation_lines(root: Path, runs: list[Path]) -> list[str]:
     lines = ["## Geometry adaptation (MPC guidance only, no offline data)", "",
              "The full-method policy trained on the 45 mm prism, adapted per object; the MPC plans on a twin with the new "
              "geometry. Speeds over episodes until 20 successes (at most 40 trials).", "",
-             "| object | transferred policy | adaptation: minutes, training drops, first 5/5 (min) | after adaptation | "
+             "| object | transferred policy | adaptation: minutes, training drops, first 5/5 after minute 0 (min) | "
+             "after adaptation | "
              "100 consecutive: rotations, drops | paper: speed before -> after, drops |", "|---|---|---|---|---|---|"]
     for run in runs:
         obj, _, tag = run.name.removeprefix("adapt_").rsplit("_seed", 1)[0].partition("_")  # adapt_<obj>[_<tag>]_seed<k>

@@ -1,6 +1,8 @@
-# What docs/results.md reports (read by make_results.py). Each experiment is a run_dir whose online runs
-# are tabulated and plotted together (runs: only the runs named, where experiments share a run_dir); the commands
-# are printed in the doc as the way to regenerate it.
+# What docs/results.md reports (read by examples/results/make_results.py, which copies each run's small result
+# files beside this file: runs/, adaptation/, reorientation/, drop_hypotheses/, ppo/). Each experiment is a run_dir
+# whose online runs are tabulated and plotted together (runs: only the runs named, where experiments share a run_dir);
+# the commands are printed in the doc as the way to regenerate it.
+machine: x86_64, 2 CPU cores, no GPU   # where the committed runs ran (the doc names it, wherever it is rebuilt)
 experiments:
   paper_utd8:
     run_dir: runs/rotation
@@ -18,11 +20,11 @@ experiments:
       that dataset (pretrain_seed<k>); everything else is the paper's setting.
     commands:
       - mkdir -p runs/grid_utd2 && cp -r runs/rotation/mpc_data runs/rotation/pretrain runs/grid_utd2/
-      - bash scripts/grid_utd2.sh full:0 no_pretrain:0        # then, when they finish:
-      - bash scripts/grid_utd2.sh guidance_only:0 no_guidance:0
-      - bash scripts/grid_utd2.sh replay_only:0 rl_only:0
-      - bash scripts/grid_utd2.sh full:1 full:2                # seeds 1 and 2 pretrain their own learner first
-      - bash scripts/grid_utd2.sh no_guidance:1 no_pretrain:1
+      - bash experiments/grid_utd2/grid_utd2.sh full:0 no_pretrain:0        # then, when they finish:
+      - bash experiments/grid_utd2/grid_utd2.sh guidance_only:0 no_guidance:0
+      - bash experiments/grid_utd2/grid_utd2.sh replay_only:0 rl_only:0
+      - bash experiments/grid_utd2/grid_utd2.sh full:1 full:2                # seeds 1 and 2 pretrain their own learner first
+      - bash experiments/grid_utd2/grid_utd2.sh no_guidance:1 no_pretrain:1
   continuous:
     run_dir: runs/continuous
     title: Full method with continuous training episodes (UTD 2)
@@ -48,7 +50,7 @@ experiments:
       The evaluation at minute 0 is that pretrained learner's, before any online step.
     commands:
       - mkdir -p runs/safety && cp -r runs/paper/mpc_data runs/paper/pretrain runs/safety/
-      - SHARED_PRETRAIN=1 RUN_DIR=runs/safety OVERRIDES=exploration=low_noise bash scripts/grid_utd2.sh full:0 full:1 full:2
+      - SHARED_PRETRAIN=1 RUN_DIR=runs/safety OVERRIDES=exploration=low_noise bash experiments/grid_utd2/grid_utd2.sh full:0 full:1 full:2
   low_noise_variants:
     run_dir: runs/safety
     runs: [continuous_low_noise_seed0, shield_low_noise_seed0, shield_low_noise_seed1, shield_low_noise_seed2,
@@ -335,87 +337,108 @@ reorientation:                # goal-conditioned reorientation, full method
       command: >-
         python examples/reorientation/run_reorientation.py --run-dir runs/reorientation_low_noise --tag low_noise
         train:exploration=low_noise
-target_notes:                 # what we think limits a missed target (shown only while it is missed; no figures
-                              # here: every number in the doc comes from the result files)
-  drops: >-
-    Not the speed reward: capping it at 60 deg/s left the drops about where they were in 15 minutes (drop hypotheses
-    section), and most drops come while the object turns slowly or backwards over the second before them, not while it
-    spins fast. Not the plant's finger speed either (docs/experiments/plant_fidelity). Every run goes through a phase a
-    few minutes into the online stage where the policy stops rotating and re-learns (the curves); the drops climb once
-    it rotates fast again. A higher update budget helped once: the real-time run, whose learner reached a higher UTD on
-    the clock than these runs' 2, dropped less than any of them (the on-the-clock section; one seed). Training behind
-    the MPC safety shield dropped less than the baseline in 15 minutes, only in MPC chunks, but learned more slowly
-    (drop hypotheses section). The paper's exploration noise (std 0.3) is more than our plant takes: sampled at it, the
-    pretrained policy drops the prism in every episode (docs/experiments/exploration_noise). Collecting at std 0.05
-    instead shortened the early collapse and delayed the first drops, but they climbed once the temperature had raised
-    the noise back to SAC's target entropy; with the target lowered to that std's entropy as well
-    (exploration=low_noise), the drops fell most: the next row, three seeds over the window, and docs/experiments/collapse.
-  drops:low_noise_utd2: >-
-    The drops still climb through the window once the policy is fast, at about the same pace on every seed (the
-    low-noise section's curves). Almost all of them come from the policy in the first 50 steps of an episode and in
-    the last third of the rotation (each run's drops.md), while it turns faster than the paper's policy does. Not the
-    episode's end at the full rotation and its bonus: the same run with continuous episodes dropped more, not less
-    (continuous_low_noise, the low-noise variants section), as continuous episodes did with the paper's exploration
-    (the continuous section against the grid's full_seed0). Behind the MPC safety shield the same run dropped less
-    (shield_low_noise, the same section). Nor is it the speed reward: with rotation beyond 60 deg/s unpaid, the same
-    run turned slower in its evaluations (still faster than the cap: the discounted bonus at the full rotation pays
-    for reaching it sooner) and dropped no less (speedcap_low_noise, the same section). Not yet run: UTD 8 (here UTD 2).
-  drops:low_noise_variants/shield_low_noise: >-
-    On every seed, every one of these drops came with the MPC in charge (each run's drops.md); the policy never
-    dropped the prism while it acted. Most of them came after the schedule had stopped running the MPC, so in chunks
-    the shield handed over when the twin predicted a drop, and most of those near the end of the rotation, early in
-    the episode, while the object turned fast: the MPC could not save a grasp the plant had already begun to lose, or
-    lost it within its chunk. Handing over to the safer of the MPC and a held command instead (shield.fallback=safer,
-    seed 0: shield_safer_low_noise) repeated these drops step for step: the states the shield hands over are already
-    lost on the plant. When the shield is warned, not what it hands over, is what limits this row; the shield's own
-    limits in the long test are in its row below.
-  speed_ratio: >-
-    Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
-  consecutive: >-
-    The first rotation after a reset almost never fails (last column of the consecutive table): the long test's
-    drops come from the states after a full rotation, which episodic training never reaches. Continuous training
-    episodes cut these drops most (with the paper's exploration and with low noise, 1 seed each), at a lower speed,
-    while they raise the training drops (the low-noise variants section).
-  consecutive_5: >-
-    The learners that drop least in the long test are the ones trained on continuous episodes, and they are slower;
-    slowness itself does not buy it: the learner slowed by the capped speed reward dropped more than any other low-noise learner. The
-    low-noise learner with continuous episodes comes closest: above the speed, not near the drops. The learners
-    trained behind the MPC safety shield drop far more without it than the same seeds trained without it, on two of
-    the three seeds.
-  shield: >-
-    In every test that logged who was in charge, each drop came with the fallback in charge, never the policy (the
-    shield table's policy / MPC / hold column). The shield predicts with the nominal twin, and by the time its
-    look-ahead sees the object leave the hand the plant has often already lost it: most drops come within the chunk
-    that follows, with the prism sliding out along the knuckle line (the tests' drops.csv: object_dy). No
-    fallback saves most of those states. Holding the last command dropped more than the MPC's chunk and stalled more; the
-    safer of the two by the twin dropped less on the same learner and plant seed (two learners), and it intervened
-    no more often; training behind
-    the shield with the safer fallback repeated the MPC fallback's drops step for step (the low-noise variants
-    section). Intervening earlier, with a tighter drop radius in the look-ahead, handed over more often and dropped
-    more. A second look-ahead on a twin at the gap's edges did not help either (docs/experiments/shield_calibration).
-    An earlier warning learned from the plant's own rollouts (the drop predictor, warned by column) fires well ahead
-    of most held-out drops. With it the MPC's chunk kept control longer, and those tests dropped least of all and ran
-    faster than the others; the safer fallback gained less from the warning and lost it with a longer chunk. The
-    drops still came with the fallback in charge. Replaying plant drops from copies of the plant
-    (docs/experiments/fallback_oracle) bounds what a warning can buy with these fallbacks: warned ten steps ahead,
-    a ten-step MPC chunk saves well under half of the drops, because the policy loses the object again once handed
-    back, while the MPC kept in charge saves most. Two steps ahead, where the twin's look-ahead tends to warn, almost
-    nothing saves them. What limits this row: the warning's lead, a policy that steers back into the states it
-    dropped from once handed back, and the MPC's own drops from the states it is handed. The chunk lengths were
-    compared on the evaluation plant seed, not chosen on calibration seeds, so the best of them is an optimistic
-    figure. It helps most behind a learner that is already steady (the continuous low-noise learner).
-  cylinder: >-
-    Both learners rotate the cylinder before adapting (the adaptation table's transfer column; the low-noise one at
-    20/20 without a drop). The drops come while guidance-only adaptation learns on the new object, with no replay of
-    the prism's data; the low-noise run ended below its own transfer. Not yet tried: adapting with replay of the source
-    run's buffer, or a shorter adaptation.
-  reorientation: >-
-    The failures are episodes that end without holding the goal, not drops (the final evaluation's drops column).
-    Low-noise exploration raised the success rate and cut the training drops (the reorientation section: two runs of
-    the same pipeline, each with its own MPC data and pretraining); one seed each, UTD 2 instead of 8.
-  ordering: >-
-    No Guidance starts from a pretrained actor that already rotates, so it ranks second; Guidance Only learns from
-    scratch with a quarter of the paper's updates and never reaches 5/5 (1 seed).
+target_notes:                 # what we think limits a missed target, shown only while it is missed (no figures
+                              # here: every number in the doc comes from the result files). limit: one line, for
+                              # the targets table; why: the reasoning, in the section below it
+  drops:
+    limit: "the paper's exploration noise is more than the plant takes (the next rows: less noise)"
+    why: >-
+      Not the speed reward: capping it at 60 deg/s left the drops about where they were in 15 minutes (drop hypotheses
+      section), and most drops come while the object turns slowly or backwards over the second before them, not while it
+      spins fast. Not the plant's finger speed either (experiments/plant_fidelity). Every run goes through a phase a
+      few minutes into the online stage where the policy stops rotating and re-learns (the curves); the drops climb once
+      it rotates fast again. A higher update budget helped once: the real-time run, whose learner reached a higher UTD on
+      the clock than these runs' 2, dropped less than any of them (the on-the-clock section; one seed). Training behind
+      the MPC safety shield dropped less than the baseline in 15 minutes, only in MPC chunks, but learned more slowly
+      (drop hypotheses section). The paper's exploration noise (std 0.3) is more than our plant takes: sampled at it, the
+      pretrained policy drops the prism in every episode (experiments/exploration_noise). Collecting at std 0.05
+      instead shortened the early collapse and delayed the first drops, but they climbed once the temperature had raised
+      the noise back to SAC's target entropy; with the target lowered to that std's entropy as well
+      (exploration=low_noise), the drops fell most: the next row, three seeds over the window, and experiments/collapse.
+  drops:low_noise_utd2:
+    limit: "fast rotations dropped early in the episode, near the rotation's end; UTD 8 not yet run"
+    why: >-
+      The drops still climb through the window once the policy is fast, at about the same pace on every seed (the
+      low-noise section's curves). Almost all of them come from the policy in the first 50 steps of an episode and in
+      the last third of the rotation (each run's drops.md), while it turns faster than the paper's policy does. Not the
+      episode's end at the full rotation and its bonus: the same run with continuous episodes dropped more, not less
+      (continuous_low_noise, the low-noise variants section), as continuous episodes did with the paper's exploration
+      (the continuous section against the grid's full_seed0). Behind the MPC safety shield the same run dropped less
+      (shield_low_noise, the same section). Nor is it the speed reward: with rotation beyond 60 deg/s unpaid, the same
+      run turned slower in its evaluations (still faster than the cap: the discounted bonus at the full rotation pays
+      for reaching it sooner) and dropped no less (speedcap_low_noise, the same section). Not yet run: UTD 8 (here UTD 2).
+  drops:low_noise_variants/shield_low_noise:
+    limit: "every drop came with the MPC in charge: the shield hands over states already lost"
+    why: >-
+      On every seed, every one of these drops came with the MPC in charge (each run's drops.md); the policy never
+      dropped the prism while it acted. Most of them came after the schedule had stopped running the MPC, so in chunks
+      the shield handed over when the twin predicted a drop, and most of those near the end of the rotation, early in
+      the episode, while the object turned fast: the MPC could not save a grasp the plant had already begun to lose, or
+      lost it within its chunk. Handing over to the safer of the MPC and a held command instead (shield.fallback=safer,
+      seed 0: shield_safer_low_noise) repeated these drops step for step: the states the shield hands over are already
+      lost on the plant. When the shield is warned, not what it hands over, is what limits this row; the shield's own
+      limits in the long test are in its row below.
+  speed_ratio:
+    limit: "our MPC rotates faster than the paper's, so the same policy speed is a smaller multiple"
+    why: >-
+      Our MPC rotates faster than the paper's (extended evaluation), so the same policy speed is a smaller multiple.
+  consecutive:
+    limit: "episodic training never reaches the states after a full rotation"
+    why: >-
+      The first rotation after a reset almost never fails (last column of the consecutive table): the long test's
+      drops come from the states after a full rotation, which episodic training never reaches. Continuous training
+      episodes cut these drops most (with the paper's exploration and with low noise, 1 seed each), at a lower speed,
+      while they raise the training drops (the low-noise variants section).
+  consecutive_5:
+    limit: "the learners that drop least (continuous episodes) are the slower ones"
+    why: >-
+      The learners that drop least in the long test are the ones trained on continuous episodes, and they are slower;
+      slowness itself does not buy it: the learner slowed by the capped speed reward dropped more than any other low-noise learner. The
+      low-noise learner with continuous episodes comes closest: above the speed, not near the drops. The learners
+      trained behind the MPC safety shield drop far more without it than the same seeds trained without it, on two of
+      the three seeds.
+  shield:
+    limit: "the twin warns too late, and no fallback saves most of the states it hands over"
+    why: >-
+      In every test that logged who was in charge, each drop came with the fallback in charge, never the policy (the
+      shield table's policy / MPC / hold column). The shield predicts with the nominal twin, and by the time its
+      look-ahead sees the object leave the hand the plant has often already lost it: most drops come within the chunk
+      that follows, with the prism sliding out along the knuckle line (the tests' drops.csv: object_dy). No
+      fallback saves most of those states. Holding the last command dropped more than the MPC's chunk and stalled more; the
+      safer of the two by the twin dropped less on the same learner and plant seed (two learners), and it intervened
+      no more often; training behind
+      the shield with the safer fallback repeated the MPC fallback's drops step for step (the low-noise variants
+      section). Intervening earlier, with a tighter drop radius in the look-ahead, handed over more often and dropped
+      more. A second look-ahead on a twin at the gap's edges did not help either (experiments/shield_calibration).
+      An earlier warning learned from the plant's own rollouts (the drop predictor, warned by column) fires well ahead
+      of most held-out drops. With it the MPC's chunk kept control longer, and those tests dropped least of all and ran
+      faster than the others; the safer fallback gained less from the warning and lost it with a longer chunk. The
+      drops still came with the fallback in charge. Replaying plant drops from copies of the plant
+      (experiments/fallback_oracle) bounds what a warning can buy with these fallbacks: warned ten steps ahead,
+      a ten-step MPC chunk saves well under half of the drops, because the policy loses the object again once handed
+      back, while the MPC kept in charge saves most. Two steps ahead, where the twin's look-ahead tends to warn, almost
+      nothing saves them. What limits this row: the warning's lead, a policy that steers back into the states it
+      dropped from once handed back, and the MPC's own drops from the states it is handed. The chunk lengths were
+      compared on the evaluation plant seed, not chosen on calibration seeds, so the best of them is an optimistic
+      figure. It helps most behind a learner that is already steady (the continuous low-noise learner).
+  cylinder:
+    limit: "guidance-only adaptation drops while it learns the new object, with no replay of the prism's data"
+    why: >-
+      Both learners rotate the cylinder before adapting (the adaptation table's transfer column; the low-noise one at
+      20/20 without a drop). The drops come while guidance-only adaptation learns on the new object, with no replay of
+      the prism's data; the low-noise run ended below its own transfer. Not yet tried: adapting with replay of the source
+      run's buffer, or a shorter adaptation.
+  reorientation:
+    limit: "episodes that end without holding the goal (not drops); one seed each, UTD 2"
+    why: >-
+      The failures are episodes that end without holding the goal, not drops (the final evaluation's drops column).
+      Low-noise exploration raised the success rate and cut the training drops (the reorientation section: two runs of
+      the same pipeline, each with its own MPC data and pretraining); one seed each, UTD 2 instead of 8.
+  ordering:
+    limit: "No Guidance starts from a pretrained actor; Guidance Only never reaches 5/5 at UTD 2"
+    why: >-
+      No Guidance starts from a pretrained actor that already rotates, so it ranks second; Guidance Only learns from
+      scratch with a quarter of the paper's updates and never reaches 5/5 (1 seed).
 hypotheses:                   # the drop-gap hypothesis runs: the same start and seed, one setting changed each
   run_dir: runs/drop_hypotheses
   title: "Where the drops come from: one setting changed per run (full method, UTD 2, seed 0, 15 online minutes)"
@@ -432,12 +455,12 @@ hypotheses:                   # the drop-gap hypothesis runs: the same start and
       stored and counted as the MPC's
     std05: >-
       the policy collects at std 0.05 instead of the pretrained 0.3 (online.start_std=0.05): sampled at 0.3 the
-      pretrained policy drops the prism in every plant episode (docs/experiments/exploration_noise)
+      pretrained policy drops the prism in every plant episode (experiments/exploration_noise)
     std05_ent32: >-
       std 0.05 and SAC's target entropy at -32, the pretrained policy's entropy at that std (exploration=low_noise:
       online.start_std=0.05 sac.target_entropy=-32); at -16 the temperature raises the noise back to the entropy of std 0.135
   command: >-
-    MINUTES=15 bash scripts/drop_hypotheses.sh baseline speedcap warmupgrad;
-    MINUTES=15 THREADS=2 bash scripts/drop_hypotheses.sh shielded;
-    MINUTES=15 bash scripts/drop_hypotheses.sh std05;
-    MINUTES=15 bash scripts/drop_hypotheses.sh std05_ent32
+    MINUTES=15 bash experiments/drop_hypotheses/drop_hypotheses.sh baseline speedcap warmupgrad;
+    MINUTES=15 THREADS=2 bash experiments/drop_hypotheses/drop_hypotheses.sh shielded;
+    MINUTES=15 bash experiments/drop_hypotheses/drop_hypotheses.sh std05;
+    MINUTES=15 bash experiments/drop_hypotheses/drop_hypotheses.sh std05_ent32
