@@ -26,7 +26,9 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl_mpc.persistence import (
     CheckpointError,
     CheckpointStore,
+    DropLog,
     InsufficientDiskSpace,
+    MetricsTable,
     NonFiniteError,
     RunLock,
     buffer_payload,
@@ -406,6 +408,57 @@ def test_a_full_disk_is_a_clear_error_and_the_old_checkpoint_stays(tmp_path, mon
     with pytest.raises(InsufficientDiskSpace, match="nothing was written"):
         store.save({"a.pt": {"x": torch.zeros(2)}}, meta={"step": 2})
     assert store.load().meta["step"] == 1 and sorted(p.name for p in store.root.iterdir()) == ["CURRENT", "gen-00000001"]
+
+
+# -- curve and drop rows committed with the checkpoint ------------------------------------------------
+def _fsynced_paths(monkeypatch):
+    synced = []
+    real = os.fsync
+
+    def fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    return synced
+
+
+def test_curve_rows_are_fsynced_and_a_short_or_missing_file_is_refused_or_restored(tmp_path, monkeypatch):
+    path = tmp_path / "evaluations.csv"
+    table = MetricsTable(path)
+    for step in (0, 40, 80):
+        table.append(dict(online_steps=step, success_rate=step / 80))
+    synced = _fsynced_paths(monkeypatch)
+    table.sync()  # what the runner calls right before committing a checkpoint that counts 3 rows
+    assert str(path) in synced and len(table) == 3
+    saved = table.snapshot()
+    path.write_text("\n".join(path.read_text().splitlines()[:-1]) + "\n")  # the last row never reached the disk
+    with pytest.raises(CheckpointError, match="evaluations.csv holds 2 rows, but the checkpoint .* counted 3"):
+        MetricsTable(path, resume=True, keep_rows=3)
+    path.unlink()
+    with pytest.raises(CheckpointError, match="evaluations.csv is missing, but the checkpoint .* counted 3"):
+        MetricsTable(path, resume=True, keep_rows=3)
+    restored = MetricsTable(path, resume=True, keep_rows=3, saved=saved)  # rows held in the generation
+    assert path.read_bytes() == saved and len(restored) == 3
+    restored.append(dict(online_steps=120, success_rate=1.0))
+    assert [r["online_steps"] for r in csv.DictReader(path.open())] == ["0", "40", "80", "120"]
+    assert len(MetricsTable(path, resume=True, keep_rows=3)) == 3  # rows past the checkpoint still go
+
+
+def test_drop_rows_are_fsynced_and_a_short_file_is_refused_or_restored(tmp_path, monkeypatch):
+    path = tmp_path / "drops.csv"
+    log = DropLog(path)
+    batch = TensorDict({"next": {"dropped": torch.tensor([True, False, True])}}, [3])
+    assert log.add(batch, first_online_step=10) == 2 and len(log) == 2
+    synced = _fsynced_paths(monkeypatch)
+    log.sync()
+    assert str(path) in synced
+    saved = log.snapshot()
+    path.write_text("\n".join(path.read_text().splitlines()[:-1]) + "\n")
+    with pytest.raises(CheckpointError, match="drops.csv holds 1 rows, but the checkpoint .* counted 2"):
+        DropLog(path, resume=True, keep_until=12, keep_rows=2)
+    restored = DropLog(path, resume=True, keep_until=12, keep_rows=2, saved=saved)
+    assert [r["online_step"] for r in restored.rows()] == ["10", "12"] and len(restored) == 2
 
 
 # -- no silent restart, one process per run, the fingerprint --------------------------------------

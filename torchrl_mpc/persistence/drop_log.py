@@ -8,7 +8,8 @@ before the drop) and the episode's reality-gap draw (the plant's hidden paramete
 truth, read by no controller). ``examples/rotation/drop_report.py`` summarises the rows.
 
 The rows are appended and flushed one batch at a time, so a stopped run keeps what it logged; a
-resumed run first drops the rows past its checkpoint (``keep_until``).
+resumed run first drops the rows past its checkpoint (``keep_until``) and, given the checkpoint's row
+count (``keep_rows``), refuses a file that lost rows before it.
 """
 from __future__ import annotations
 
@@ -22,6 +23,8 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_mpc.keys import CONTROLLER_KEY, MPC, controller_label
+from torchrl_mpc.persistence.metrics_table import csv_bytes, missing_rows_error, read_csv_rows
+from torchrl_mpc.persistence.safe_io import CheckpointError, fsync_file, write_bytes_atomic
 
 __all__ = ["DropLog", "DROP_FIELDS"]
 
@@ -43,8 +46,18 @@ class DropLog:
         resume (bool): keep an existing file (appending), else start a new one. Defaults to ``False``.
         keep_until (int, optional): on resume, first drop the rows with ``online_step`` above this
             (those logged after the checkpoint the run resumes from).
+        keep_rows (int, optional): on resume, the rows the checkpoint counted (``len(log)`` when it was
+            written): the first ``keep_rows`` rows (after ``keep_until``) are kept, and a file that is
+            missing or holds fewer raises :class:`~torchrl_mpc.persistence.CheckpointError` (drop rows were
+            lost; the run is not resumed with a gap).
+        saved (bytes, optional): on resume, the log as a checkpoint holds it (:meth:`snapshot`): the file
+            is first rewritten from it, whatever is on disk; ``keep_until`` / ``keep_rows`` then apply.
         history (int): steps of ``psi`` kept per plant for the speed over the last second. Defaults
             to ``10`` (1 s at 10 Hz).
+
+    As with :class:`~torchrl_mpc.persistence.MetricsTable`, a runner commits the rows with its checkpoint
+    either by calling :meth:`sync` right before saving it and resuming with ``keep_rows=len(log)`` as
+    counted then, or by saving :meth:`snapshot` in the generation and resuming with ``saved=``.
 
     Examples:
         >>> import tempfile, torch
@@ -63,35 +76,68 @@ class DropLog:
         >>> row = log.rows()[0]
         >>> row["online_step"], row["controller"], row["steps_since_mpc"], row["speed_deg_s_1s"]
         ('103', 'policy', '2', '76.4')
+        >>> log.sync(); len(log)  # right before a checkpoint that records 1 drop row
+        1
+        >>> len(DropLog(log.path, resume=True, keep_until=103, keep_rows=1))
+        1
     """
 
     def __init__(self, path: str | os.PathLike, *, resume: bool = False, keep_until: int | None = None,
-                 history: int = 10):
+                 keep_rows: int | None = None, saved: bytes | None = None, history: int = 10):
+        if keep_rows is not None and keep_rows < 0:
+            raise ValueError(f"keep_rows must be >= 0 or None, got {keep_rows}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.history = int(history)
         self._psi: dict[int, deque] = {}
         self._since_mpc: dict[int, int] = {}
-        if resume and self.path.exists():
-            if keep_until is not None:
-                rows = [r for r in self.rows() if int(r["online_step"]) <= keep_until]
-                self._write(rows, mode="w")
-        else:
+        self._rows = 0
+        if resume and saved is not None:
+            read_csv_rows(self.path, saved)  # a readable table, before it replaces anything
+            write_bytes_atomic(self.path, saved)
+        if not resume or not self.path.exists() or not self.path.stat().st_size:
+            if resume and keep_rows:
+                raise missing_rows_error(self.path, None, keep_rows)
             self._write([], mode="w")
+            return
+        rows = kept = self.rows()
+        if keep_until is not None:
+            try:
+                kept = [r for r in kept if int(r["online_step"]) <= keep_until]
+            except (KeyError, TypeError, ValueError) as err:
+                raise CheckpointError(f"{self.path}: a row without an integer online_step ({err!r}); restore "
+                                      "the file, or start the run again (resume=false)") from err
+        if keep_rows is not None:
+            if len(kept) < keep_rows:
+                raise missing_rows_error(self.path, len(kept), keep_rows)
+            kept = kept[:keep_rows]
+        if len(kept) != len(rows):
+            self._write(kept, mode="w")
+        self._rows = len(kept)
+
+    def __len__(self) -> int:
+        """Drop rows in the file."""
+        return self._rows
 
     def _write(self, rows: list[dict], mode: str) -> None:
-        tmp = self.path.with_suffix(".tmp") if mode == "w" else self.path
-        with tmp.open(mode, newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=DROP_FIELDS, extrasaction="ignore")
-            if mode == "w":
-                writer.writeheader()
-            writer.writerows(rows)
-        if mode == "w":
-            os.replace(tmp, self.path)
+        if mode == "w":  # the whole file, atomically
+            write_bytes_atomic(self.path, csv_bytes(self.path, DROP_FIELDS,
+                                                    [{k: r.get(k, "") for k in DROP_FIELDS} for r in rows]))
+            return
+        with self.path.open(mode, newline="") as f:
+            csv.DictWriter(f, fieldnames=DROP_FIELDS, extrasaction="ignore").writerows(rows)
 
     def rows(self) -> list[dict]:
-        with self.path.open(newline="") as f:
-            return list(csv.DictReader(f))
+        return read_csv_rows(self.path)[1]
+
+    def sync(self) -> None:
+        """fsync the file (and its directory): call it right before committing a checkpoint that counts
+        its rows, so that a power cut cannot keep the checkpoint and lose the rows."""
+        fsync_file(self.path)
+
+    def snapshot(self) -> bytes:
+        """The log's bytes now: a file for the checkpoint's generation (see ``saved``)."""
+        return self.path.read_bytes()
 
     def add(self, batch: TensorDictBase, first_online_step: int, *, step_stride: int = 1) -> int:
         """Log the drops of a ``[T]`` batch (one plant's consecutive steps) whose first step is the run's
@@ -140,6 +186,7 @@ class DropLog:
             rows.append(row)
         if rows:
             self._write(rows, mode="a")
+            self._rows += len(rows)
         return len(rows)
 
 

@@ -46,7 +46,7 @@ from typing import Any
 
 import torch
 
-from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, load_tensors
+from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, fsync_dir, load_tensors
 
 __all__ = ["CheckpointStore", "Generation", "InsufficientDiskSpace"]
 
@@ -62,20 +62,6 @@ DISK_MARGIN_FRACTION = 0.25
 
 class InsufficientDiskSpace(CheckpointError, OSError):
     """Not enough free disk for the next generation; nothing was written (an older checkpoint stays as it was)."""
-
-
-def _fsync_dir(path: Path) -> None:
-    """fsync a directory, so a rename inside it survives a power cut (a no-op where unsupported)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _write_file(path: Path, data: bytes) -> None:
@@ -361,16 +347,16 @@ class CheckpointStore:
             raw = (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode()
             _write_file(tmp / "manifest.json", raw)
             for dirpath, _, _ in os.walk(tmp):
-                _fsync_dir(Path(dirpath))
+                fsync_dir(Path(dirpath))
             os.rename(tmp, self.root / name)
-            _fsync_dir(self.root)
+            fsync_dir(self.root)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         pointer = self.root / f".tmp-CURRENT-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         _write_file(pointer, json.dumps(dict(generation=name, manifest_sha256=_sha256(raw))).encode())
         os.replace(pointer, self.root / "CURRENT")  # the commit point
-        _fsync_dir(self.root)
+        fsync_dir(self.root)
         self._prune(name)
         return Generation(self.root / name, manifest, _sha256(raw))
 

@@ -19,8 +19,8 @@ from typing import Any
 
 import torch
 
-from torchrl_mpc.persistence.generations import CheckpointStore, _fsync_dir
-from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, load_tensors
+from torchrl_mpc.persistence.generations import CheckpointStore
+from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, fsync_dir, load_tensors
 
 __all__ = [
     "apply_learner_state",
@@ -50,7 +50,7 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return path
 
 
