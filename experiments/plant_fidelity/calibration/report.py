@@ -1,0 +1,69 @@
+"""Write the calibration's tables into README.md (between its ``<!-- tables:begin -->`` / ``<!-- tables:end -->`` lines).
+
+Reads only the result files the other scripts wrote (``results/*.md``, ``results/*.json``) and the MPC collection's
+``summary.json`` when one is given, so the README's tables are never typed by hand:
+
+    .venv/bin/python experiments/plant_fidelity/calibration/report.py [--collection RUN_DIR/mpc_data/summary.json ...]
+
+A collection summary is copied to ``results/collect_<gap>.json`` (its config included), so the README can be rebuilt
+without the run directory.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+BEGIN, END = "<!-- tables:begin -->", "<!-- tables:end -->"
+
+
+def section(title: str, path: Path, note: str = "") -> list[str]:
+    if not path.exists():
+        return [f"### {title}", "", f"(not run yet: `{path.relative_to(HERE)}` is missing)", ""]
+    return [f"### {title}", "", *([note, ""] if note else []), path.read_text().rstrip(), "",
+            f"(`{path.relative_to(HERE)}`)", ""]
+
+
+def collection_table() -> list[str]:
+    files = sorted(RESULTS.glob("collect_*.json"))
+    if not files:
+        return ["### MPC data collection (`collect_mpc_data.py`)", "", "(not run yet)", ""]
+    lines = ["### MPC data collection (`collect_mpc_data.py`, seed 0, 20 trajectories wanted)", "",
+             "| plant | kept / attempts | drops | speed of kept turns (deg/s) | simulated minutes | wall minutes (this run) |",
+             "|---|---|---|---|---|---|"]
+    for f in files:
+        s = json.loads(f.read_text())
+        lines.append(f"| `{s['config']['env']['gap']}` | {s['trajectories']}/{s['attempts']} | {s['drops']} | "
+                     f"{s['speed_deg_s']:.1f} | {s['online_minutes']:.1f} | {s['wall_s_this_run'] / 60:.0f} |")
+    return lines + ["", "(`results/collect_*.json`)", ""]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--collection", type=Path, nargs="*", default=[], help="collect_mpc_data.py summary.json files")
+    args = parser.parse_args()
+    for path in args.collection:
+        summary = json.loads(path.read_text())
+        (RESULTS / f"collect_{summary['config']['env']['gap']}.json").write_text(json.dumps(summary, indent=1) + "\n")
+    blocks = [
+        *section("The example MPC, one plant factor at a time (`mpc_sensitivity.py`)", RESULTS / "mpc_sensitivity.md",
+                 "Calibration seeds 70000 + 1000 k, the same gap draws in every row; the example MPC "
+                 "(`config/mpc/cem_gait.yaml`) on the nominal twin unless the row says the twin shares the change."),
+        *collection_table(),
+        *section("The MPC's prior gait alone, open loop, by frequency (`gait_speed.py`)", RESULTS / "gait_speed.md"),
+        *section("The prior gait alone (0.52 Hz) on every plant variant (`gait_speed.py --variants all`)",
+                 RESULTS / "gait_speed_variants.md"),
+    ]
+    for f in sorted(RESULTS.glob("pretrained_reach_*.md")):
+        blocks += section(f"Pretrained policy reach: {f.stem.removeprefix('pretrained_reach_')} (`pretrained_reach.py`)", f)
+    readme = HERE / "README.md"
+    text = readme.read_text()
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    readme.write_text(head + BEGIN + "\n" + "\n".join(blocks) + END + tail)
+
+
+if __name__ == "__main__":
+    main()
