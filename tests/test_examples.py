@@ -724,3 +724,28 @@ def test_the_drop_report_groups_scripted_drops(monkeypatch, tmp_path):
     assert "| < 0 | 1 | 33% |" in text.split("### Rotation speed")[1].split("###")[0]
     rotations = text.split("### Full rotations")[1].split("###")[0]
     assert rotations.index("| 2 | 2 | 67% |") < rotations.index("| 10 | 1 | 33% |")  # in numeric order
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["+chekpoint_every_steps=5"], "adds a key that config/train.yaml does not have: chekpoint_every_steps "
+                                   "(did you mean checkpoint_every_steps?)"),
+    (["+online.foo=1"], "adds a key that config/train.yaml does not have: online.foo"),
+    (["run_name=nan"], "run_name=nan is not allowed"),
+    (["env.task=foo"], "env.task='foo' is not allowed: it must be one of"),
+    (["env.gap=hardware"], "env.gap='hardware' is not allowed"),
+    (["online.total_steps=30", "online.frames_per_batch=20"], "online.total_steps (30) must be a multiple"),
+])
+def test_settings_a_user_mistypes_are_refused_before_any_file_is_written(tmp_path, overrides, message):
+    proc = run("train_online.py", f"run_dir={tmp_path}", *overrides, check=False)
+    assert proc.returncode != 0 and message in proc.stderr + proc.stdout
+    assert not (tmp_path / "online").exists()
+
+
+def test_a_total_below_the_checkpoint_is_refused_and_changes_nothing(tiny_run, tmp_path):
+    run_dir = _with_tiny_inputs(tiny_run, tmp_path)
+    run("train_online.py", f"run_dir={run_dir}", "online.total_steps=40", *TINY_TRAIN)
+    table = run_dir / "online" / "full_seed0" / "evaluations.csv"
+    before = table.read_text()
+    proc = run("train_online.py", f"run_dir={run_dir}", "online.total_steps=20", *TINY_TRAIN, check=False)
+    assert proc.returncode != 0 and "is at 40 online steps, past this run's total of 20" in proc.stderr + proc.stdout
+    assert table.read_text() == before

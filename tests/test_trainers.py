@@ -255,3 +255,11 @@ def test_the_async_driver_refuses_bad_settings(tmp_path):
         AsyncRunner(run, [], mpc=_tiny_mpc(), schedule=ChunkSchedule(), total_steps=10)
     with pytest.raises(ValueError, match="learner_nice=25 is not allowed"):
         AsyncRunner(run, plants, mpc=_tiny_mpc(), schedule=ChunkSchedule(), total_steps=10, learner_nice=25)
+
+
+def test_settings_introduced_since_a_checkpoint_resume_at_their_neutral_value():
+    saved = {"mpc": {"horizon": 8}}
+    check_fingerprint(saved, {"mpc": {"horizon": 8, "deadline_s": None}}, "old", introduced={"mpc": {"deadline_s": None}})
+    with pytest.raises(ValueError, match="checkpoint was written with mpc"):  # this run sets it: not the old behaviour
+        check_fingerprint(saved, {"mpc": {"horizon": 8, "deadline_s": 0.08}}, "old",
+                          introduced={"mpc": {"deadline_s": None}})

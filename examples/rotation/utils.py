@@ -155,6 +155,8 @@ RESUME_KEYS = ("seed", "network", "sac", "optim", "ablation", "online", "schedul
 # reproduces today's behaviour: a checkpoint written at that value still resumes.
 RETIRED = dict(online=dict(mpc_anchor_weight=0.0, mpc_anchor_steps=None, actor_delay_steps=0),
                optim=dict(actor_warmup_unit="actor_updates"))
+# Settings added since, with the value that behaves as before they existed: a checkpoint without them resumes.
+INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4))
 
 
 def resume_fingerprint(cfg, runner: str = "lockstep") -> dict:
@@ -184,10 +186,54 @@ def learner_device(cfg) -> torch.device:
     return device
 
 
+def refuse_added_keys(cfg) -> None:
+    """Refuse ``+key=value`` on the command line: hydra adds such a key silently, so a typo
+    (``+chekpoint_every_steps=5``) would run with the setting it meant to change left as it was."""
+    import difflib
+
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    if not HydraConfig.initialized():
+        return
+    known = list(_flat_keys(OmegaConf.to_container(cfg, resolve=False)))
+    for override in HydraConfig.get().overrides.task:
+        if override.startswith("+"):
+            key = override.lstrip("+").split("=", 1)[0]
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise ValueError(f"{override!r} adds a key that config/train.yaml does not have: {key}{hint}. "
+                             "Set existing keys without '+'")
+
+
+def _flat_keys(tree, prefix=""):
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        yield name
+        if isinstance(value, dict):
+            yield from _flat_keys(value, f"{name}.")
+
+
+def check_env_config(cfg) -> None:
+    """The task, object and plant preset exist (before any file is written)."""
+    from omegaconf import OmegaConf
+
+    from torchrl_mpc.envs import OBJECTS, PRESETS, TASKS
+
+    for key, allowed in (("env.task", TASKS), ("env.obj", OBJECTS), ("env.gap", PRESETS)):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, str) or value not in allowed:
+            raise ValueError(f"{key}={value!r} is not allowed: it must be one of {sorted(allowed)}")
+    require(cfg, "run_name", str, lambda v: bool(v) and "/" not in v,
+            "a folder name (a string without '/'; quote names hydra reads as numbers: run_name=\"'123'\")")
+
+
 def check_train_config(cfg, run_dir: Path) -> None:
-    """Fail before any long work: bad types, bad schedule, bad ratio, bad device, missing inputs."""
+    """Fail before any long work: added keys, bad types, bad schedule, bad ratio, bad device, missing inputs."""
     from torchrl_mpc.collectors import ChunkSchedule
 
+    refuse_added_keys(cfg)
+    check_env_config(cfg)
     learner_device(cfg)
     ChunkSchedule(p0=cfg.schedule.p0, ramp_steps=cfg.schedule.ramp_steps, chunk_length=cfg.schedule.chunk_length)
     o, a = cfg.online, cfg.ablation
@@ -208,6 +254,9 @@ def check_train_config(cfg, run_dir: Path) -> None:
     if cfg.checkpoint_every_steps % o.frames_per_batch:
         raise ValueError(f"checkpoint_every_steps ({cfg.checkpoint_every_steps}) must be a multiple of "
                          f"online.frames_per_batch ({o.frames_per_batch}): checkpoints are taken between batches")
+    if o.total_steps % o.frames_per_batch:
+        raise ValueError(f"online.total_steps ({o.total_steps}) must be a multiple of online.frames_per_batch "
+                         f"({o.frames_per_batch}): the run collects whole batches")
     if cfg.env.clock not in ("lockstep", "wall"):
         raise ValueError(f"env.clock={cfg.env.clock!r} is not allowed: it must be lockstep or wall")
     require(cfg, "env.time_scale", float, lambda v: v > 0, "a number > 0 (1 = real time)")
@@ -306,7 +355,7 @@ def make_online_run(cfg, out: Path, learner, *, generation, dataset_id, runner: 
 
     return OnlineRun(learner, out, evaluate=make_evaluation(cfg), eval_every=cfg.eval.every_steps,
                      checkpoint_every=cfg.checkpoint_every_steps, fingerprint=resume_fingerprint(cfg, runner),
-                     resume_from=generation, retired=RETIRED, meta=dict(mpc_dataset=dataset_id),
+                     resume_from=generation, retired=RETIRED, introduced=INTRODUCED, meta=dict(mpc_dataset=dataset_id),
                      snapshot_steps=list(cfg.snapshot_steps),
                      logger=make_logger(cfg, out, "online" if runner == "lockstep" else "online_async"),
                      total_steps=cfg.online.total_steps, desc=f"{runner} {cfg.ablation.name}",

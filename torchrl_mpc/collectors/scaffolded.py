@@ -149,7 +149,7 @@ class ScaffoldedCollector:
         collectors only."""
         if isinstance(self._create_env_fn, Sequence) or self._collector_kwargs.get("backend"):
             raise RuntimeError("restart() is for an in-process collector; shut a worker-backed one down instead")
-        self.collector.shutdown()
+        self.collector.shutdown(close_env=False)  # the env goes on with the next collector
         self.collector = Collector(self._create_env_fn, self.policy, frames_per_batch=self._frames_per_batch,
                                    total_frames=total_frames, **self._collector_kwargs)
 

@@ -8,12 +8,15 @@ __all__ = ["check_fingerprint"]
 
 
 def check_fingerprint(saved: Mapping, mine: Mapping, source, *,
-                      retired: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+                      retired: Mapping[str, Mapping[str, Any]] | None = None,
+                      introduced: Mapping[str, Mapping[str, Any]] | None = None) -> None:
     """Raise ``ValueError`` unless the checkpoint's settings ``saved`` match this run's ``mine`` on every key of ``mine``.
 
     ``retired`` names settings a later version removed, with the value that reproduces today's behaviour
     (``{"online": {"actor_delay_steps": 0}}``): a checkpoint written with that value loads as if the setting
     had never existed; written with another value it is refused with a message naming the setting.
+    ``introduced`` names settings a later version added, with the value that behaves as before they existed
+    (``{"mpc": {"deadline_s": None}}``): a checkpoint written without one resumes while this run keeps that value.
 
     Examples:
         >>> check_fingerprint({"online": {"utd": 8, "delay": 0}}, {"online": {"utd": 8}}, "ckpt",
@@ -37,6 +40,12 @@ def check_fingerprint(saved: Mapping, mine: Mapping, source, *,
                 raise ValueError(
                     f"{source} was written with {group}.{name}={written}, a setting this version no longer has "
                     f"(it runs as {name}={value}): resume it with the version that wrote it, or start a fresh run_name")
+    for group, settings in (introduced or {}).items():
+        section, own = saved.get(group), mine.get(group)
+        if isinstance(section, dict) and isinstance(own, Mapping):
+            for name, value in settings.items():
+                if name not in section and own.get(name) == value:
+                    section[name] = value
     for key in mine:
         if saved.get(key) != mine[key]:
             raise ValueError(f"checkpoint was written with {key}={saved.get(key)}, this run has {key}={mine[key]} "

@@ -226,17 +226,18 @@ class OnlineLearner:
         return store.save(files, meta=dict(meta or {}, counters=dict(self.counters), replay=replay_meta))
 
     def restore(self, generation: Generation, *, fingerprint: Mapping, extra: Mapping[str, Any] | None = None,
-                retired: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+                retired: Mapping[str, Mapping[str, Any]] | None = None,
+                introduced: Mapping[str, Mapping[str, Any]] | None = None) -> None:
         """Resume from a verified generation written by :meth:`save`.
 
         Refuses (``ValueError``) a checkpoint whose fingerprint differs from ``fingerprint`` (settings
-        listed in ``retired`` are accepted at their retired value: see
+        listed in ``retired`` are accepted at their retired value, those in ``introduced`` at their neutral one: see
         :func:`~torchrl_mpc.trainers.check_fingerprint`), and (``CheckpointError``) one whose replay length
         disagrees with its counters.
         """
         source = generation.path
         state = generation.load(LEARNER_FILE)
-        check_fingerprint(state.get("config", {}), fingerprint, source, retired=retired)
+        check_fingerprint(state.get("config", {}), fingerprint, source, retired=retired, introduced=introduced)
         rest = apply_learner_state(state, source=str(source), **self.components(), **(extra or {}))
         self.counters.update(rest["counters"])
         for key in COUNTERS:  # a checkpoint of an older run may lack a counter that is new

@@ -45,8 +45,9 @@ class OnlineRun:
         checkpoint_every (int): online steps between checkpoint generations.
         fingerprint (Mapping): the settings that define the run; a resume must match them.
         resume_from (Generation, optional): the verified generation to resume from (``None``: a fresh run).
-        retired (Mapping, optional): settings a later version removed, with the value that reproduces it
-            (see :func:`~torchrl_mpc.trainers.check_fingerprint`).
+        retired (Mapping, optional): settings a later version removed, with the value that reproduces it;
+        introduced (Mapping, optional): settings a later version added, with their neutral value
+            (both: see :func:`~torchrl_mpc.trainers.check_fingerprint`).
         extra (Mapping, optional): more components with a state to checkpoint (e.g. the chunk schedule).
         meta (Mapping, optional): more manifest metadata (e.g. the MPC dataset's id); a resume refuses a
             checkpoint whose metadata differs (the data changed under the run).
@@ -86,6 +87,7 @@ class OnlineRun:
         fingerprint: Mapping,
         resume_from: Generation | None = None,
         retired: Mapping | None = None,
+        introduced: Mapping | None = None,
         extra: Mapping[str, Any] | None = None,
         meta: Mapping[str, Any] | None = None,
         snapshot_steps: Sequence[int] = (),
@@ -106,7 +108,7 @@ class OnlineRun:
         for key, value in dict(next_eval=0, eval_rows=0, next_checkpoint=checkpoint_every, wall_s=0.0,
                                row_online_steps=0, row_mpc_steps=0).items():
             counters.setdefault(key, value)
-        self.resume_from, self.retired = resume_from, retired
+        self.resume_from, self.retired, self.introduced = resume_from, retired, introduced
         self.total_steps, self.desc, self.summary = total_steps, desc, dict(summary or {})
         self.table = self.drop_log = self.eval_drop_log = self.bar = None  # opened by begin()
         self._start = time.perf_counter()
@@ -135,7 +137,11 @@ class OnlineRun:
                     raise CheckpointError(f"{self.resume_from.path} was written with {key}="
                                           f"{self.resume_from.meta.get(key)}, this run has {key}={value}: the data "
                                           "changed under the run; restore it or start a fresh run")
-            learner.restore(self.resume_from, fingerprint=self.fingerprint, extra=self.extra, retired=self.retired)
+            learner.restore(self.resume_from, fingerprint=self.fingerprint, extra=self.extra, retired=self.retired,
+                            introduced=self.introduced)
+            if self.total_steps and counters["online_steps"] > self.total_steps:
+                raise ValueError(f"{self.resume_from.path} is at {counters['online_steps']} online steps, past this "
+                                 f"run's total of {self.total_steps}: raise the total to go on (nothing was changed)")
             print(f"resumed from {self.resume_from.path} at {counters['online_steps']} online steps, "
                   f"{counters['updates']} updates")
         self.table = MetricsTable(self.out / "evaluations.csv", resume=self.resuming, keep_rows=counters["eval_rows"])
