@@ -315,3 +315,22 @@ def test_check_env_specs_passes_on_hardware_v2():
     td = env.rollout(5)
     assert td["next", "observation"].shape == (5, 60) and not td["next", "dropped"].any()
     env.close()
+
+
+def test_torchrl_rollouts_and_collectors_reset_the_task_after_each_episode():
+    # The task refuses a step after truncation without a reset; TorchRL's own flow resets after done.
+    from torchrl.collectors import Collector
+
+    from torchrl_mpc.envs import make_env
+
+    env = make_env("rotation", gap="nominal", seed=0, max_episode_steps=3)
+    td = env.rollout(9, break_when_any_done=False)
+    assert td["next", "truncated"].squeeze(-1).tolist() == [False, False, True] * 3
+    assert td["is_init"].squeeze(-1).tolist() == [True, False, False] * 3
+    collector = Collector(make_env("rotation", gap="nominal", seed=0, max_episode_steps=3), policy=None,
+                                  frames_per_batch=7, total_frames=14)
+    batches = list(collector)
+    collector.shutdown()
+    assert sum(int(b["next", "done"].sum()) for b in batches) == 4
+    with pytest.raises(RuntimeError, match="truncated at max_episode_steps=3"):
+        env.base_env._env.step(np.zeros(16, np.float32))  # the bare task after the rollout's last truncation

@@ -230,3 +230,32 @@ def test_reorientation_times_out_after_10_s():
     env.goal = math.radians(15)  # unreachable with a static object
     flags = [env.step(HOLD)[2:4] for _ in range(100)]
     assert flags[-1] == (False, True) and not any(any(f) for f in flags[:-1])
+
+
+def test_no_step_after_the_episode_ended_until_reset():
+    env = rotation_env([0.0] * 10, max_episode_steps=2)
+    with pytest.raises(RuntimeError, match="no episode has started"):
+        env.step(HOLD)
+    env.reset()
+    assert env.step(HOLD)[2:4] == (False, False) and env.step(HOLD)[2:4] == (False, True)
+    with pytest.raises(RuntimeError, match="truncated at max_episode_steps=2; call reset"):
+        env.step(HOLD)
+    env.reset()
+    assert env.step(HOLD)[2:4] == (False, False)  # a reset starts the next episode as usual
+    fallen = PALM + np.array([0.0, 0.0, -0.005])
+    env = rotation_env([0.0, 0.1, 0.2], positions=[REST_POS, fallen, REST_POS])
+    env.reset()
+    assert env.step(HOLD)[2]  # terminated by the drop
+    with pytest.raises(RuntimeError, match="dropped at step 1"):
+        env.step(HOLD)
+
+
+def test_a_closed_env_takes_no_step_and_no_reset():
+    env = rotation_env([0.0] * 4)
+    env.reset()
+    env.step(HOLD)
+    env.close()
+    with pytest.raises(RuntimeError, match=r"RotationEnv.step\(\) after close\(\)"):
+        env.step(HOLD)
+    with pytest.raises(RuntimeError, match=r"RotationEnv.reset\(\) after close\(\)"):
+        env.reset()

@@ -12,6 +12,10 @@ Drop rule: the object counts as dropped when its measured centre falls below the
 A drop terminates the episode with reward -50 and is counted in ``drops`` (cumulative for the env's
 lifetime: on a rig each drop costs a manual reset).
 
+An ended episode (terminated or truncated) takes no further step until :meth:`~HandTaskEnv.reset`, and a
+closed env none at all: both raise ``RuntimeError`` (on a rig, commands after a drop or after shutdown
+would drive a hand nobody is watching). TorchRL's ``GymWrapper`` and collectors reset after ``done``.
+
 Examples:
     >>> slices = obs_slices()
     >>> slices["psi"], slices["prev_action"], ROTATION_OBS_DIM
@@ -114,6 +118,8 @@ class HandTaskEnv(gym.Env):
         self.drops = 0
         self._missed = 0  # ticks the last command missed (wall-clock plants)
         self._renderer = None
+        self._closed = False
+        self._ended: str | None = "no episode has started"  # why step() needs a reset first; None: running
 
     # -- action mapping -------------------------------------------------------------------------
     action_to_targets = staticmethod(action_to_targets)
@@ -179,7 +185,12 @@ class HandTaskEnv(gym.Env):
 
     # -- gymnasium API --------------------------------------------------------------------------
 
+    def _check_open(self, call: str) -> None:
+        if self._closed:
+            raise RuntimeError(f"{type(self).__name__}.{call}() after close(): the env is closed; make a new one")
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._check_open("reset")
         super().reset(seed=seed)
         if seed is not None and isinstance(self.hand, MujocoPlant):
             self.hand.seed(seed)
@@ -193,9 +204,14 @@ class HandTaskEnv(gym.Env):
         self._read(HOME_QPOS)
         self._reset_task()
         self._missed = 0
+        self._ended = None
         return self._task_observation(), self._info(dropped=False, success=False)
 
     def step(self, action):
+        self._check_open("step")
+        if self._ended is not None:
+            raise RuntimeError(f"{type(self).__name__}.step() without reset(): {self._ended}; call reset() to "
+                               "start the next episode")
         action = self._check_action(action)
         targets = self.action_to_targets(action)
         self.hand.send_joint_targets(targets)
@@ -210,6 +226,10 @@ class HandTaskEnv(gym.Env):
             reward, terminated = self.drop_penalty, True
             self.drops += 1
         truncated = not terminated and self.steps >= self.max_episode_steps
+        if terminated or truncated:
+            why = "dropped" if dropped else "succeeded" if success else "terminated"
+            self._ended = (f"the episode {why} at step {self.steps}" if terminated else
+                           f"the episode was truncated at max_episode_steps={self.max_episode_steps}")
         return (
             self._task_observation(),
             float(reward),
@@ -278,4 +298,5 @@ class HandTaskEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        self._closed = True
 
