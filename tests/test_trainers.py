@@ -263,3 +263,26 @@ def test_settings_introduced_since_a_checkpoint_resume_at_their_neutral_value():
     with pytest.raises(ValueError, match="checkpoint was written with mpc"):  # this run sets it: not the old behaviour
         check_fingerprint(saved, {"mpc": {"horizon": 8, "deadline_s": 0.08}}, "old",
                           introduced={"mpc": {"deadline_s": None}})
+
+
+def test_the_async_driver_says_when_the_learner_falls_behind_its_utd(tmp_path, capsys):
+    learner = _learner(utd=2)
+    learner.record(_batch(n=16))
+    run = OnlineRun(learner, tmp_path, evaluate=_evaluate, eval_every=20, checkpoint_every=20, fingerprint={})
+    runner = AsyncRunner(run, [functools.partial(_async_plant, 0)], mpc=_tiny_mpc(), schedule=ChunkSchedule(),
+                         total_steps=10, utd_warning=0.5)
+    runner._check_utd(100, 50)  # 0.5 updates per step against a target of 2: starved
+    assert "made 0.50 updates per collected step over online steps 0-100 (target 2" in capsys.readouterr().out
+    runner._check_utd(200, 300)  # 2.5 per step since: fine
+    assert capsys.readouterr().out == "" and learner.counters["utd_warnings"] == 1
+    with pytest.raises(ValueError, match="utd_warning=1.5 is not allowed"):
+        AsyncRunner(run, [functools.partial(_async_plant, 0)], mpc=_tiny_mpc(), schedule=ChunkSchedule(),
+                    total_steps=10, utd_warning=1.5)
+
+
+def test_introduced_settings_follow_nested_sections():
+    saved = {"async_learning": {"async_learning": {"plants": 1}}}
+    mine = {"async_learning": {"async_learning": {"plants": 1, "utd_warning": 0.5}}}
+    check_fingerprint(saved, mine, "old", introduced={"async_learning": {"async_learning": {"utd_warning": 0.5}}})
+    with pytest.raises(ValueError):
+        check_fingerprint(saved, mine, "old")

@@ -52,6 +52,7 @@ def check_async_config(cfg: DictConfig, run_dir: Path) -> None:
                 "async_learning.learner_threads", "async_learning.learner_threads_with_mpc"):
         require(cfg, key, int, lambda v: v >= 1, "an integer >= 1")
     require(cfg, "async_learning.learner_nice", int, lambda v: 0 <= v <= 19, "an integer in [0, 19]")
+    require(cfg, "async_learning.utd_warning", float, lambda v: 0 <= v <= 1, "a share in [0, 1]")
 
 
 def train(cfg: DictConfig) -> dict:
@@ -79,7 +80,7 @@ def train(cfg: DictConfig) -> dict:
             schedule=make_schedule(cfg), policy=policy, frames_per_batch=al.frames_per_batch,
             total_steps=cfg.online.total_steps, seed=cfg.seed, publish_every_updates=al.publish_every_updates,
             learner_threads=al.learner_threads, learner_threads_with_mpc=al.learner_threads_with_mpc,
-            learner_nice=al.learner_nice, tick_s=0.1 / cfg.env.time_scale,
+            learner_nice=al.learner_nice, tick_s=0.1 / cfg.env.time_scale, utd_warning=al.utd_warning,
             plants_table=MetricsTable(out / "plants.csv", resume=resuming))
         return runner.run()
 

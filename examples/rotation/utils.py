@@ -156,7 +156,7 @@ RESUME_KEYS = ("seed", "network", "sac", "optim", "ablation", "online", "schedul
 RETIRED = dict(online=dict(mpc_anchor_weight=0.0, mpc_anchor_steps=None, actor_delay_steps=0),
                optim=dict(actor_warmup_unit="actor_updates"))
 # Settings added since, with the value that behaves as before they existed: a checkpoint without them resumes.
-INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4))
+INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4), async_learning=dict(async_learning=dict(utd_warning=0.5)))
 
 
 def resume_fingerprint(cfg, runner: str = "lockstep") -> dict:

@@ -160,6 +160,8 @@ class AsyncRunner:
         learner_nice (int): lower the learner's scheduling priority by this once the plants run (0: not).
         tick_s (float): the plants' control period in wall seconds (0.1 at 10 Hz and real time).
         plants_table: a :class:`~torchrl_mpc.persistence.MetricsTable` for per-plant rows at every evaluation.
+        utd_warning (float): at every evaluation, warn when the updates per collected step since the last one
+            fell below this share of the learner's ``utd`` (a learner starved by a busy machine; 0: never).
 
     Examples:
         Wiring the driver to your own plants (a real rig's env factory works the same way)::
@@ -204,6 +206,7 @@ class AsyncRunner:
         learner_nice: int = 0,
         tick_s: float = 0.1,
         plants_table=None,
+        utd_warning: float = 0.5,
     ):
         if not plants:
             raise ValueError("AsyncRunner needs at least one plant (an env constructor per plant)")
@@ -223,6 +226,10 @@ class AsyncRunner:
         self.publish_every, self.tick_s = publish_every_updates, tick_s
         self.threads, self.threads_with_mpc, self.nice = learner_threads, learner_threads_with_mpc, learner_nice
         self.plants_table = plants_table
+        if not 0.0 <= utd_warning <= 1.0:
+            raise ValueError(f"utd_warning={utd_warning!r} is not allowed: it must be a share in [0, 1]")
+        self.utd_warning = utd_warning
+        self._last_eval = (0, 0)  # (online steps, updates) at the previous evaluation
         self.stats = PlantStats(len(self.plants))  # this process's lifetime (they restart with a resume)
         self._lock = threading.Lock()  # the replay and the counters: written by the feed thread, read by the learner
         self._failure: list[BaseException] = []
@@ -258,8 +265,23 @@ class AsyncRunner:
         t0 = time.perf_counter()
         with self._lock:
             steps = counters["online_steps"]
+        self._check_utd(steps, counters["updates"])
         self.run_.evaluate(self._row_extra, at=steps)
         counters["eval_s"] += time.perf_counter() - t0
+
+    def _check_utd(self, steps: int, updates: int) -> None:
+        """Say so when the learner fell behind its UTD since the last evaluation (it never blocks the plants,
+        so on a busy machine it learns less, silently otherwise)."""
+        (steps0, updates0), self._last_eval = self._last_eval, (steps, updates)
+        target = self.run_.learner.utd
+        if steps <= steps0 or not target or not self.utd_warning or not self.run_.learner.replay.can_sample():
+            return
+        achieved = (updates - updates0) / (steps - steps0)
+        if achieved < self.utd_warning * target:
+            self.run_.learner.counters["utd_warnings"] = self.run_.learner.counters.get("utd_warnings", 0) + 1
+            print(f"AsyncRunner: warning: the learner made {achieved:.2f} updates per collected step over online steps "
+                  f"{steps0}-{steps} (target {target}, warning below {self.utd_warning:.0%} of it): the machine is too "
+                  "busy for this UTD; expect slower learning, or lower online.utd, or free the cores")
 
     def run(self) -> dict:
         """Run to ``total_steps`` and return the summary (with a ``realtime`` section; also ``realtime.json``)."""
@@ -268,6 +290,7 @@ class AsyncRunner:
         for key in ("publishes", "learner_wait_s", "eval_s", "thread_switches"):
             counters.setdefault(key, 0)
         run.begin(self._row_extra)
+        self._last_eval = (counters["online_steps"], counters["updates"])
         remaining = max(self.total_steps - counters["online_steps"], self.frames_per_batch)
         collector = ScaffoldedCollector(
             self.plants, self.policy, self.mpc, self.schedule, frames_per_batch=self.frames_per_batch,
@@ -358,6 +381,7 @@ class AsyncRunner:
             staleness_updates_p50=float(np.nanpercentile(stale, 50)),
             staleness_updates_p95=float(np.nanpercentile(stale, 95)),
             learner_wait_s=counters["learner_wait_s"], eval_s=counters["eval_s"], cpu_share=cpu_share,
+            utd_warnings=counters.get("utd_warnings", 0), utd_warning_share=self.utd_warning,
             plants_table=stats.table(counters["online_steps"]), first_misses=stats.misses,
         )
 

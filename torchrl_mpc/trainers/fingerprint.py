@@ -40,14 +40,22 @@ def check_fingerprint(saved: Mapping, mine: Mapping, source, *,
                 raise ValueError(
                     f"{source} was written with {group}.{name}={written}, a setting this version no longer has "
                     f"(it runs as {name}={value}): resume it with the version that wrote it, or start a fresh run_name")
-    for group, settings in (introduced or {}).items():
-        section, own = saved.get(group), mine.get(group)
-        if isinstance(section, dict) and isinstance(own, Mapping):
-            for name, value in settings.items():
-                if name not in section and own.get(name) == value:
-                    section[name] = value
+    saved = _with_introduced(saved, mine, introduced or {})
     for key in mine:
         if saved.get(key) != mine[key]:
             raise ValueError(f"checkpoint was written with {key}={saved.get(key)}, this run has {key}={mine[key]} "
                              f"({source}): use a fresh run_dir or run_name, or the same settings")
 
+
+def _with_introduced(saved: Mapping, mine: Mapping, introduced: Mapping) -> dict:
+    """``saved`` with each ``introduced`` setting it lacks filled in, where this run has the neutral value
+    (nested mappings in ``introduced`` follow nested sections)."""
+    out = dict(saved)
+    for name, value in introduced.items():
+        own = mine.get(name) if isinstance(mine, Mapping) else None
+        if isinstance(value, Mapping):
+            if isinstance(out.get(name), Mapping) and isinstance(own, Mapping):
+                out[name] = _with_introduced(out[name], own, value)
+        elif name not in out and own == value:
+            out[name] = value
+    return out

@@ -56,6 +56,8 @@ async_learning:               # train_async.py only: plants on the clock in thei
                               # both cores for ~45 ms a tick, and a 2-thread learner beside it made it miss 3 % of them
   learner_nice: 10            # the learner lowers its own scheduling priority once the plants run: on shared
                               # cores the control loop comes first, as a rig's real-time thread would
+  utd_warning: 0.5            # warn at an evaluation when the updates per step since the last one fell below this
+                              # share of online.utd (a learner starved by a busy machine; 0: never)
 
 learner:
   device: cpu                 # cpu | cuda | cuda:N: networks, losses, optimisers and sampled batches live here;
