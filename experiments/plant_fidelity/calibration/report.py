@@ -40,6 +40,49 @@ def collection_table() -> list[str]:
     return lines + ["", "(`results/collect_*.json`)", ""]
 
 
+# The paper's hardware figures (shared/notes/paper-settings.md, "Observables"): the targets, not results.
+PAPER = dict(mpc="20/20 trajectories, 9.9 deg/s", reach="140 deg, 0/10 full rotations (sampling or mean: not stated)")
+
+
+def fidelity_table() -> list[str]:
+    """The observables measured so far, per plant, from the result files (a cell is '-' until its run exists)."""
+    sens = json.loads((RESULTS / "mpc_sensitivity.json").read_text()) if (RESULTS / "mpc_sensitivity.json").exists() else {}
+
+    def mpc(gap: str) -> str:
+        cells = []
+        if gap in sens and sens[gap].get("summary"):
+            r = sens[gap]["summary"]
+            cells.append(f"{r['successes']}/{r['episodes']} at {r['speed_deg_s']} deg/s (calibration seeds)")
+        f = RESULTS / f"collect_{gap}.json"
+        if f.exists():
+            c = json.loads(f.read_text())
+            cells.append(f"collection {c['trajectories']}/{c['attempts']}, {c['drops']} drops, {c['speed_deg_s']:.1f} deg/s, "
+                         f"{c['online_minutes']:.1f} simulated min")
+        bench = RESULTS.parents[3] / "benchmarks" / "results" / "mpc.json"  # benchmarks/mpc.py (20 attempts, seed 0)
+        if bench.exists() and json.loads(bench.read_text())["gap"] == gap:
+            b = json.loads(bench.read_text())
+            cells.append(f"benchmarks/mpc.py {b['successes']}/{b['attempts']}, {b['drops']} drops, "
+                         f"{b['speed_deg_s']:.1f} deg/s")
+        return "; ".join(cells) or "-"
+
+    def reach(name: str) -> str:
+        f = RESULTS / f"pretrained_reach_{name}.json"
+        if not f.exists():
+            return "-"
+        rows = json.loads(f.read_text())["rows"]
+        return "; ".join(f"{r['policy']}: {r['mean_reach_deg']} deg, {r['full_rotations']}/{r['episodes']}, "
+                         f"{r['drops']} drops" for r in rows)
+
+    return ["### Fidelity so far (the observables measured here)", "",
+            "| observable | paper (hardware) | `nominal` (plant = twin) | `hardware-like` | `hardware-v2` |",
+            "|---|---|---|---|---|",
+            f"| MPC success and speed | {PAPER['mpc']} | {mpc('nominal')} | {mpc('hardware-like')} | {mpc('hardware-v2')} |",
+            f"| pretrained policy, 10 policy-only episodes (plant seed 100) | {PAPER['reach']} | - | "
+            f"shipped learner: {reach('shipped_on_hardware-like')} | shipped learner (pretrained on hardware-like data): "
+            f"{reach('shipped_on_hardware-v2')}; learner pretrained on hardware-v2 data: "
+            f"{reach('hardware-v2_pretrained_on_hardware-v2')} |", ""]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--collection", type=Path, nargs="*", default=[], help="collect_mpc_data.py summary.json files")
@@ -48,6 +91,7 @@ def main() -> None:
         summary = json.loads(path.read_text())
         (RESULTS / f"collect_{summary['config']['env']['gap']}.json").write_text(json.dumps(summary, indent=1) + "\n")
     blocks = [
+        *fidelity_table(),
         *section("The example MPC, one plant factor at a time (`mpc_sensitivity.py`)", RESULTS / "mpc_sensitivity.md",
                  "Calibration seeds 70000 + 1000 k, the same gap draws in every row; the example MPC "
                  "(`config/mpc/cem_gait.yaml`) on the nominal twin unless the row says the twin shares the change."),
