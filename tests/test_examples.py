@@ -485,7 +485,7 @@ def test_the_main_job_is_the_small_scale_from_the_shipped_learner(monkeypatch, t
 
     scales = load_scales()
     assert build_parser(scales).get_default("scale") == "small" and "small" in scales
-    # The demo collects at a low std (the plant drops the object under the paper's 0.3: docs/experiments/collapse).
+    # The demo collects at a low std (the plant drops the object under the paper's 0.3: experiments/collapse).
     assert "online.start_std=0.05" in scales["small"]["train"] and "online.total_steps=3600" in scales["small"]["train"]
     meta = json.loads((PRETRAINED / f"{scales['small']['start_from']}.json").read_text())
     shipped = PRETRAINED / meta["file"]

@@ -58,7 +58,7 @@ def main() -> None:
     source = Path(args.source).absolute()
     if not source.exists():
         raise SystemExit(f"no source checkpoint at {source}: train the full method first "
-                         "(examples/rotation/run_all.py or scripts/grid_utd2.sh full:0)")
+                         "(examples/rotation/run_all.py or experiments/grid_utd2/grid_utd2.sh full:0)")
     run_dir = Path(args.run_dir).absolute()
     extra = {key: [o.split(":", 1)[1] for o in args.overrides if o.startswith(f"{key}:")] for key in ("train", "evaluate")}
     for obj in args.objects:

@@ -196,8 +196,10 @@ def refuse_added_keys(cfg) -> None:
 
     if not HydraConfig.initialized():
         return
-    known = list(_flat_keys(OmegaConf.to_container(cfg, resolve=False)))
-    for override in HydraConfig.get().overrides.task:
+    added = [o for o in HydraConfig.get().overrides.task if o.startswith("+")]
+    known = [k for k in _flat_keys(OmegaConf.to_container(cfg, resolve=False))
+             if k not in {o.lstrip("+").split("=", 1)[0] for o in added}]  # the added keys are in cfg too
+    for override in added:
         if override.startswith("+"):
             key = override.lstrip("+").split("=", 1)[0]
             close = difflib.get_close_matches(key, known, n=1)

@@ -143,10 +143,11 @@ class ScaffoldedCollector:
                                    total_frames=total_frames, **self._collector_kwargs)
         self.controller_steps = torch.zeros(2, dtype=torch.int64)  # POLICY, MPC steps in the yielded batches
 
-    def restart(self, total_frames: int) -> None:
-        """Start over from a fresh episode for ``total_frames`` more steps, with the same mixture (its schedule
-        and chunk draws go on where they were): a lockstep runner's checkpoint is such a stop point. In-process
-        collectors only."""
+    def restart(self, total_frames: int = -1) -> None:
+        """Start over from a fresh episode for ``total_frames`` more steps (``-1``: until the caller stops
+        iterating), with the same mixture (its schedule and chunk draws go on where they were): a lockstep
+        runner's checkpoint is such a stop point. In-process collectors only; keep ``total_frames=-1`` to go on
+        with the same env afterwards (TorchRL's collector closes its env once it has collected its total)."""
         if isinstance(self._create_env_fn, Sequence) or self._collector_kwargs.get("backend"):
             raise RuntimeError("restart() is for an in-process collector; shut a worker-backed one down instead")
         self.collector.shutdown(close_env=False)  # the env goes on with the next collector

@@ -82,9 +82,10 @@ class LockstepRunner:
         learner = run.learner
         # One collector for the run, restarted at every checkpoint; its mixture (schedule step, chunk draws)
         # carries on across the restarts and is checkpointed with the learner as "schedule".
+        # Unbounded (total_frames=-1): TorchRL closes the env of a collector that reaches its total, and the
+        # plant goes on after every restart; the runner stops iterating at each checkpoint instead.
         self.collector = ScaffoldedCollector(env, policy if policy is not None else learner.plant_actor, mpc, schedule,
-                                             frames_per_batch=frames_per_batch, total_frames=frames_per_batch,
-                                             seed=seed)
+                                             frames_per_batch=frames_per_batch, total_frames=-1, seed=seed)
         if self.collector.mixture is not None:
             run.extra.setdefault("schedule", self.collector.mixture)
 
@@ -103,13 +104,17 @@ class LockstepRunner:
                 until = min(counters["next_checkpoint"], self.total_steps)
                 frames = -(-(until - counters["online_steps"]) // self.frames_per_batch) * self.frames_per_batch
                 self.env.set_seed(self.seed + counters["online_steps"])  # the step count seeds the plant: resume-exact
-                self.collector.restart(frames)  # a fresh episode for every checkpoint interval
+                self.collector.restart()  # a fresh episode for every checkpoint interval
                 learner.new_collector()
+                collected = 0
                 for batch in self.collector:
                     previous = counters["online_steps"]
                     run.record(batch)
                     learner.learn(batch.numel())
                     run.after_steps(previous, self.row_extra)
+                    collected += batch.numel()
+                    if collected >= frames:
+                        break
                 run.checkpoint()
         finally:
             self.collector.shutdown()
