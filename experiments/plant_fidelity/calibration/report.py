@@ -97,6 +97,8 @@ def main() -> None:
                  "(`config/mpc/cem_gait.yaml`) on the nominal twin unless the row says the twin shares the change."),
         *collection_table(),
         *section("The MPC's prior gait alone, open loop, by frequency (`gait_speed.py`)", RESULTS / "gait_speed.md"),
+        *section("The prior gait alone on `hardware-v2`, by frequency (`gait_speed.py --variants hardware-v2`)",
+                 RESULTS / "gait_speed_hardware_v2.md"),
         *section("The prior gait alone (0.52 Hz) on every plant variant (`gait_speed.py --variants all`)",
                  RESULTS / "gait_speed_variants.md"),
     ]
