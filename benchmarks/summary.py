@@ -1,0 +1,99 @@
+"""Write docs/benchmarks.md: one row per ``benchmarks/results/*.json``, every figure read from that file.
+
+    python benchmarks/summary.py [--results benchmarks/results] [--out docs/benchmarks.md]
+
+A JSON file with no row rule below is an error (add its rule), so a new benchmark cannot go unlisted.
+Last line: the path written. ``tests/test_benchmark_summary.py`` fails when the committed doc is stale.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _shield(d):
+    s, ms = d["shield"], d["decision_ms"]
+    what = (f"`shield.py`: per-step decision time behind the safety shield, fallback `{s['fallback']}`"
+            + (", with the drop predictor" if s.get("drop_predictor") else "")
+            + f", learner `{Path(d['checkpoint']).parent.name}`, {d['steps']} steps")
+    head = (f"decision p50 {ms['p50']:.1f} / p95 {ms['p95']:.1f} / max {ms['p100']:.1f} ms; MPC steps p50 "
+            f"{d['mpc_steps_ms']['p50']:.1f} ms; {d['over_tick']} steps over the tick; {d['interventions']} interventions")
+    return what, head, f"every step within the {d['tick_ms']:g} ms tick"
+
+
+def _checkpoint(d):
+    rows = "; ".join(f"{r['rows']:,} rows: {r['steady_generation_mb']:.1f} MB generation, {r['steady_written_mb']:.1f} MB "
+                     f"written, {r['steady_write_s']:.2f} s" for r in d["results"])
+    return ("`checkpoint.py`: one training checkpoint (paper-size learner + the online replay's filled rows)",
+            f"{rows}; TorchRL's dump at the full capacity: {d['results'][-1]['baseline_mb']:.0f} MB", "-")
+
+
+RULES = {
+    "env_throughput": lambda d: (
+        f"`env_throughput.py`: plant control steps per second, one core, {d['steps']} steps",
+        f"{d['realtime_factor']:.0f}x real time ({d['ms_per_step']:.2f} ms per 10 Hz control step)",
+        f">= {d['target_realtime_factor']:g}x real time"),
+    "mpc": lambda d: (
+        f"`mpc.py`: the MPC on the {d['gap']} plant, {d['attempts']} attempts at a full rotation",
+        f"{d['successes']}/{d['attempts']} rotations, {d['drops']} drops, {d['speed_deg_s']:.1f} deg/s, plan p50 "
+        f"{d['plan_ms_p50']:.0f} / p95 {d['plan_ms_p95']:.0f} ms, efficiency {d['efficiency']:.2f}",
+        "{successes}/{n}, {drops} drops, >= {speed_deg_s:g} deg/s, plan p95 <= {plan_ms_p95:g} ms, efficiency >= "
+        "{efficiency:g}".format(n=d["attempts"], **d["targets"])),
+    "checkpoint": _checkpoint,
+    "realtime": lambda d: (
+        f"`realtime.py`: the online stage (`train_async.py`) on the wall clock (plants: {d['plants']}), the learner "
+        f"beside them, {d['online_minutes']:g} online minutes at time scale {d['time_scale']:g} (a miss: a tick whose "
+        "command came late)",
+        f"{d['deadline_miss_pct']:g} % of ticks missed ({d['misses_policy']} by the policy, {d['misses_mpc']} by the "
+        f"MPC in {d['mpc_steps']} steps), MPC plan p50 {d['mpc_p50_ms']:.0f} / p95 {d['mpc_p95_ms']:.0f} ms, achieved "
+        f"UTD {d['achieved_utd']:.2f} of {d['target_utd']}, weight staleness p50 {d['staleness_updates_p50']:g} updates",
+        "misses {deadline_miss_pct} % of ticks, policy misses {policy_misses}, achieved UTD {achieved_utd}".format(
+            **d["targets"])),
+    "learner": lambda d: (
+        f"`learner.py`: {d['what']}, batch {d['batch_size']}",
+        f"{d['update_ms']:.1f} ms vs {d['stock_ms']:.1f} ms for stock `REDQLoss` ({d['speedup']:.2f}x); bf16 "
+        f"{d['bf16_update_ms']:.1f} ms ({d['bf16_speedup']:.2f}x); critic-only {d['critic_only_update_ms']:.1f} ms; "
+        f"roofline fraction {d['roofline_fraction']:.2f}" + (
+            "" if d["compiled_update_ms"] is None else f"; `torch.compile` {d['compiled_update_ms']:.1f} ms"),
+        f"<= {d['realtime_budget_ms']:g} ms per update (real time at the paper's UTD)"),
+    "stock_parts": lambda d: (
+        "`stock_parts.py`: our learner parts against the stock TorchRL parts that could replace them (x: stock / ours)",
+        "; ".join(f"{k.replace('_', ' ')} {v['ours_ms']:.2f} vs stock {v['stock_ms']:.2f} ms ({v['stock_over_ours']:.2f}x)"
+                  for k, v in d.items() if isinstance(v, dict)), "-"),
+    **dict.fromkeys(("shield", "shield_hold", "shield_safer", "shield_predictor"), _shield),
+}
+
+
+def machine(d):
+    """What the JSON records about where and when it ran (nothing is guessed)."""
+    fields = [(("machine", "cpu"), "{}"), (("cpu_count", "cpus"), "{} cores"), (("threads", "torch_threads"), "torch threads {}"),
+              (("torch",), "torch {}"), (("python",), "Python {}"), (("date",), "{}")]
+    found = [(next((d[k] for k in keys if d.get(k) is not None), None), form) for keys, form in fields]
+    return ", ".join(form.format(value) for value, form in found if value is not None) or "-"
+
+
+def summary(results: Path) -> str:
+    lines = ["# Benchmarks", "",
+             "<!-- generated by `python benchmarks/summary.py` from benchmarks/results/*.json; do not edit -->", "",
+             "| results file | what it measures | measured | target (as the file states it) | recorded on |",
+             "|---|---|---|---|---|"]
+    for path in sorted(results.glob("*.json")):
+        if path.stem not in RULES:
+            raise ValueError(f"{path}: no row rule in benchmarks/summary.py RULES (known: {sorted(RULES)}); add one")
+        data = json.loads(path.read_text())
+        row = [f"[`{path.name}`](../benchmarks/results/{path.name})", *RULES[path.stem](data), machine(data)]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Each row is what its file holds; where a file records no date, `git log <file>` says when it was committed."]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md")
+    args = parser.parse_args()
+    args.out.write_text(summary(args.results))
+    print(args.out)
