@@ -1,10 +1,10 @@
 """Process-level CPU settings that make the learner fast on a small CPU (call once, at the start of a script).
 
-Measured on this project's 2-core machine with ``benchmarks/learner.py`` (one full SAC update, paper sizes):
+Why each setting (``benchmarks/learner.py`` times the update with them, ``--no-tune`` without):
 
 - glibc ``malloc`` returns large freed blocks (the critics' ``[10, 256, 256]`` activations are 2.6 MB each)
-  to the OS, so every update page-faults them back in: about 6,000 minor page faults per update, and
-  20-30 % of its time. Raising the mmap and trim thresholds keeps them in the heap: about 0 faults.
+  to the OS, so every update page-faults them back in. Raising the mmap and trim thresholds keeps them in
+  the heap.
 - Denormal floats are slow on x86 and can appear in saturated tanh gradients; flushing them to zero is
   numerically irrelevant for training.
 

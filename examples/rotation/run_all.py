@@ -1,7 +1,7 @@
 """Run every stage of the rotation pipeline: collect MPC data, pretrain, train online, evaluate, report.
 
 Each stage is its own script with its own config (``config/*.yaml``); this runs them in order with
-the overrides of a scale (``config/scales.yaml``: ``small`` for a ~10-minute demo, ``paper`` for the
+the overrides of a scale (``config/scales.yaml``: ``small`` for a short demo, ``paper`` for the
 paper's settings) plus your own, prints the headline metrics and writes ``<run_dir>/report.md``
 (headline table, the curves with the MPC's level, a video of the final policy). Stages whose outputs
 exist are resumed or skipped by the stages themselves (the collection keeps its trajectories, training
@@ -9,7 +9,7 @@ its checkpoint).
 
 A scale may start from a shipped pretrained learner (``start_from``: ``pretrained/<name>.pt``, checked
 against the sha256 in ``pretrained/<name>.json`` and loaded with ``weights_only``): the small demo does,
-since the paper-scale pretraining takes half an hour here. ``--from-scratch`` pretrains on the run's own
+since the paper-scale pretraining is slow on a small CPU. ``--from-scratch`` pretrains on the run's own
 MPC data instead.
 
     python examples/rotation/run_all.py --scale small --ablation full --seed 0 --run-dir runs/demo

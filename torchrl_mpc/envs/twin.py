@@ -25,7 +25,7 @@ class DigitalTwin:
         obj: object name or :class:`ObjectSpec` (the adaptation experiment swaps it).
 
     Keyword Args:
-        timestep: twin physics step (s); 5 ms trades a little fidelity for 2.5x speed over the plant's 2 ms.
+        timestep: twin physics step (s); 5 ms trades a little fidelity for 2.5x fewer physics steps than the plant's 2 ms.
         params: overrides of the nominal parameters (keys of :data:`NOMINAL_PARAMS` but ``size_scale``), e.g.
             a pessimistic twin at the edges of the reality gap for a safety check
             (``dict(object_friction=0.3, object_mass=0.2, gain_scale=0.6)``). Default: the nominal twin.

@@ -4,7 +4,8 @@ The paper's critic is an ensemble of 10 Q-networks, each ``(obs + act) -> 256 ->
 and tanh (RLPD-style critics), with 2 members drawn at random for each target (REDQ). Ten separate
 ``nn.Sequential`` critics cost ten small matmuls per layer; :class:`EnsembleMLP` stores the members'
 weights stacked (``[E, in, out]``) and runs every layer for all members in one ``torch.baddbmm``, which
-is what lets the learner keep pace with a 10 Hz robot on two CPU cores (see ``benchmarks/learner.py``).
+is what makes the learner's update fast on a small CPU (``benchmarks/learner.py`` times it against the
+real-time budget of a 10 Hz robot).
 
 Used by :class:`~torchrl_mpc.objectives.EnsembleSACLoss` (online SAC) and
 :class:`~torchrl_mpc.objectives.SoftSARSALoss` (critic pretraining), which share one critic and one set

@@ -20,8 +20,8 @@ instantiate).
 
 Why not TorchRL's ``MPCPlannerBase`` (``CEMPlanner``, ``MPPIPlanner``): those plan by rolling out a TorchRL
 ``EnvBase`` world model, one TensorDict per imagined step, and score candidates by the env's reward. Ours
-plans on MuJoCo itself through ``mujoco.rollout`` (threads, the GIL released, 24 candidates x 6 steps in
-about 45 ms) and scores with its own shaped cost, not the RL reward; a TensorDict per candidate step would
+plans on MuJoCo itself through ``mujoco.rollout`` (threads, the GIL released; ``benchmarks/mpc.py`` times
+a plan) and scores with its own shaped cost, not the RL reward; a TensorDict per candidate step would
 cost more than the physics.
 """
 from __future__ import annotations

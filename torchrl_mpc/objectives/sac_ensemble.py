@@ -3,8 +3,8 @@
 This is the learner of the online phase: each update trains the actor, the 10 critics and the
 temperature from one minibatch of the 30/70 mixed replay. It computes what TorchRL's
 ``REDQLoss(num_qvalue_nets=10, sub_sample_len=2)`` computes, but evaluates all members with one batched
-matmul per layer instead of a vmap over 10 functional copies, which makes a full update about 1.5 times
-as fast on CPU (``benchmarks/learner.py``). It owns the critic's parameters and target parameters;
+matmul per layer instead of a vmap over 10 functional copies, which makes a full update faster on CPU
+(``benchmarks/learner.py`` measures by how much: ``docs/benchmarks.md``). It owns the critic's parameters and target parameters;
 :class:`~torchrl_mpc.objectives.SoftSARSALoss` (critic pretraining) trains the very same tensors.
 """
 from __future__ import annotations
@@ -89,10 +89,10 @@ class EnsembleSACLoss(EnsembleCriticLoss):
             ensemble members), ``"sum"`` their sum, ``"mean"`` their mean. Defaults to ``"mean"``.
         matmul_dtype (torch.dtype, optional): ``torch.bfloat16`` runs the critics' hidden-layer matmuls
             in bfloat16 (fp32 parameters, LayerNorm, activations, output layer and losses; see
-            :meth:`~torchrl_mpc.modules.EnsembleMLP.forward_members`). Opt-in speed/precision trade:
-            15-20 % faster per update on this project's 2-core CPU (``benchmarks/learner.py``: 21.3 vs
-            26.5 ms), with about 3 significant digits in the hidden pre-activations. Defaults to ``None``
-            (fp32, as in the paper).
+            :meth:`~torchrl_mpc.modules.EnsembleMLP.forward_members`). Opt-in speed/precision trade: a
+            faster update on CPUs with fast bfloat16 matmuls (``benchmarks/learner.py`` times it:
+            ``bf16_update_ms``), with bfloat16's 8-bit mantissa (2 to 3 significant digits) in the hidden
+            pre-activations. Defaults to ``None`` (fp32, as in the paper).
 
     Update schedule: :meth:`forward` computes all three terms (one "full update"). REDQ's Algorithm 1
     and RLPD instead update the critics UTD times per env step and the actor and temperature once; for
@@ -100,8 +100,9 @@ class EnsembleSACLoss(EnsembleCriticLoss):
     once, which skips the actor-side ensemble evaluation in the other UTD - 1 updates.
 
     Speed: the learner is CPU-bound on small machines; call
-    :func:`torchrl_mpc.runtime.configure_cpu_learner` once per process (it removes thousands of page
-    faults per update). ``benchmarks/learner.py`` compares this loss with ``REDQLoss``.
+    :func:`torchrl_mpc.runtime.configure_cpu_learner` once per process (it keeps the freed activations
+    in the heap instead of page-faulting them back every update). ``benchmarks/learner.py`` compares this
+    loss with ``REDQLoss``.
 
     Not in the loss (optimiser and loop settings of the paper, kept in the training config): Adam with
     lr 3e-4 for the actor (linear warm-up over 200k updates), 3e-5 for the critics, 1e-4 for the

@@ -1,14 +1,15 @@
 # Hydra overrides per stage for run_all.py --scale NAME.
-small:                        # the README's main job: about 10 minutes on 2 CPU cores
+small:                        # the README's main job (its outcome on 3 seeds: experiments/demo_seeds/results.md)
   start_from: hex45_seed0     # pretrained/<name>.pt: the paper-scale BC + Soft-SARSA learner (--from-scratch: pretrain here)
   collect: [collect.num_trajectories=5]
   pretrain: [pretrain.bc_steps=2000, pretrain.sarsa_steps=3000, pretrain.log_every=250]
-  # std 0.05: the plant drops the object under the paper's exploration noise (std 0.3) in 10 of 10 episodes and
-  # the policy's online data then teach the critic to stop rotating (experiments/collapse)
+  # std 0.05: the plant drops the object far more often under the paper's exploration noise (std 0.3;
+  # experiments/exploration_noise) and the policy's online data then teach the critic to stop rotating
+  # (experiments/collapse)
   train: [online.total_steps=3600, online.utd=4, online.actor_every=4, online.start_std=0.05, eval.every_steps=600,
           eval.episodes=3, schedule.ramp_steps=1200, checkpoint_every_steps=600]
   evaluate: [evaluate.episodes=5, evaluate.mpc_episodes=2, evaluate.video=final_policy.mp4]
-paper:                        # the paper's settings (hours on this machine: the learner dominates)
+paper:                        # the paper's settings (long on a small CPU: the learner dominates)
   collect: []
   pretrain: []
   train: []

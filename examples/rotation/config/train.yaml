@@ -53,7 +53,7 @@ async_learning:               # train_async.py only: plants on the clock in thei
                               # (the learner caps itself at online.utd critic updates per collected step)
   learner_threads: 2          # torch intra-op threads of the learner process while no MPC plans
   learner_threads_with_mpc: 1 # ... while some plant's MPC plans (it ran in the last two ticks): its CEM rollouts use
-                              # both cores for ~45 ms a tick, and a 2-thread learner beside it made it miss 3 % of them
+                              # both cores while it plans, and a 2-thread learner beside it made it miss ticks
   learner_nice: 10            # the learner lowers its own scheduling priority once the plants run: on shared
                               # cores the control loop comes first, as a rig's real-time thread would
   utd_warning: 0.5            # warn at an evaluation when the updates per step since the last one fell below this

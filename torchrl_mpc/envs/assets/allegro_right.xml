@@ -20,8 +20,8 @@
       <joint damping="0.15" armature="0.0005" frictionloss="0.005"/>
       <!-- forcerange: the driver's joint torque limit, "maxTorque = 0.7 N.m" (simlabrobotics/allegro_hand_ros,
            allegro_hand_controllers/src/allegro_node_velsat.cpp). No joint speed limit is modelled: that driver caps
-           speed at 10 rad/s, and under our fastest learned policy the fastest joint exceeds 10 rad/s in no tick and
-           6 rad/s in 1.2 % of ticks (scripts/plant_fidelity.py, docs/experiments/plant_fidelity). -->
+           speed at 10 rad/s, and under our fastest learned policy the fastest joint's speed stays below it (measured
+           by experiments/plant_fidelity/plant_fidelity.py: experiments/plant_fidelity/joint_speeds.json). -->
       <position kp="3.0" forcerange="-0.7 0.7"/>
       <geom type="box" contype="1" conaffinity="0" friction="0.2 0.005 0.0001" condim="3"
             rgba="0.15 0.15 0.15 1" solref="0.004 1"/>

@@ -1,9 +1,9 @@
 # @package _global_
 # Exploration the plant takes (not in the paper; experiments/exploration_noise, docs/results.md drop hypotheses):
-# sampled at the paper's std 0.3 the pretrained policy drops the prism in 10 of 10 plant episodes, at 0.05 in 4 of 10.
-# Online collection therefore starts at std 0.05, and SAC's entropy target is that policy's entropy (-31.96 on the
-# MPC data's states, same file), so that the temperature does not raise the noise back to the paper's target's
-# (-16: std 0.135, where the sampled pretrained policy dropped in 6 of 10 episodes).
+# sampled at the paper's std 0.3 the pretrained policy drops the prism on the plant far more often than at 0.05
+# (the drops per std: experiments/exploration_noise/pretrained_hex45_seed0.md). Online collection therefore starts at
+# std 0.05, and SAC's entropy target is that policy's entropy on the MPC data's states (same file), so that the
+# temperature does not raise the noise back to the paper's target's (-16; the std it corresponds to: same file).
 online:
   start_std: 0.05
 sac:

@@ -1,7 +1,7 @@
 # The MPC: CEM over finger-gait primitives plus joint residuals on the nominal twin
 # (torchrl_mpc.modules.make_allegro_mpc; the scripts pass the object, the task and the seed).
 _target_: torchrl_mpc.modules.make_allegro_mpc
-twin_timestep: 0.005          # twin physics step (s): 5 ms trades a little fidelity for 2.5x the plant's speed
+twin_timestep: 0.005          # twin physics step (s): 5 ms, 2.5x fewer steps than the plant's 2 ms for a little fidelity
 horizon: 6                    # control steps planned (0.6 s)
 num_samples: 24               # CEM candidates per iteration
 num_elites: 4                 # candidates kept per iteration
