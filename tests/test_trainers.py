@@ -286,3 +286,18 @@ def test_introduced_settings_follow_nested_sections():
     check_fingerprint(saved, mine, "old", introduced={"async_learning": {"async_learning": {"utd_warning": 0.5}}})
     with pytest.raises(ValueError):
         check_fingerprint(saved, mine, "old")
+
+
+def test_the_records_are_committed_with_the_checkpoint_and_restored_from_it(tmp_path):
+    # A power cut after a checkpoint can leave the curve file shorter than the checkpoint counted (its rows never
+    # reached the disk): the resume restores the rows from the generation instead of going on with a gap.
+    _lockstep(tmp_path, 20)
+    table = tmp_path / "evaluations.csv"
+    full = table.read_text()
+    generation = CheckpointStore(tmp_path / "checkpoint").load()
+    assert generation.read_bytes("records/evaluations.csv") == table.read_bytes()
+    table.write_bytes(table.read_bytes().splitlines(keepends=True)[0])  # the rows are lost
+    _lockstep(tmp_path, 40)
+    rows = table.read_text().splitlines()
+    assert rows[: len(full.splitlines())] == full.splitlines()
+    assert [int(r.split(",")[0]) for r in rows[1:]] == [0, 20, 40]

@@ -216,11 +216,13 @@ class OnlineLearner:
                     **{f"optim_{name}": opt for name, opt in self.optimizers.items()})
 
     def save(self, store: CheckpointStore, *, fingerprint: Mapping, extra: Mapping[str, Any] | None = None,
-             meta: Mapping[str, Any] | None = None) -> Generation:
+             meta: Mapping[str, Any] | None = None, files: Mapping[str, bytes] | None = None) -> Generation:
         """Commit one checkpoint generation: the learner, ``extra`` components (e.g. the chunk schedule),
         the counters, the random states and the online replay's rows. ``fingerprint`` (the settings that
-        define the run) is stored for :meth:`restore` to compare; ``meta`` goes to the manifest."""
-        files, replay_meta = buffer_payload(self.replay.online_buffer, REPLAY_PREFIX)
+        define the run) is stored for :meth:`restore` to compare; ``meta`` goes to the manifest; ``files``
+        (name -> bytes, e.g. the run's CSV records) are committed in the same generation."""
+        replay_files, replay_meta = buffer_payload(self.replay.online_buffer, REPLAY_PREFIX)
+        files = {**(files or {}), **replay_files}
         files[LEARNER_FILE] = learner_state(**self.components(), **(extra or {}), counters=dict(self.counters),
                                             rng=rng_state(), config=dict(fingerprint))
         return store.save(files, meta=dict(meta or {}, counters=dict(self.counters), replay=replay_meta))

@@ -26,6 +26,8 @@ from torchrl_mpc.trainers.online_learner import OnlineLearner
 
 __all__ = ["Evaluate", "OnlineRun"]
 
+RECORDS = "records/"  # the run's CSV records inside a checkpoint generation, as they were when it was committed
+
 #: ``evaluate(policy, online_step=..., drop_log=...) -> metrics``: policy-only episodes on an evaluation plant,
 #: each drop a row of ``drop_log``; the metrics are scalars (``success_rate``, ``rotation_speed_deg_s``, ...).
 Evaluate = Callable[..., Mapping[str, Any]]
@@ -144,11 +146,19 @@ class OnlineRun:
                                  f"run's total of {self.total_steps}: raise the total to go on (nothing was changed)")
             print(f"resumed from {self.resume_from.path} at {counters['online_steps']} online steps, "
                   f"{counters['updates']} updates")
-        self.table = MetricsTable(self.out / "evaluations.csv", resume=self.resuming, keep_rows=counters["eval_rows"])
-        self.drop_log = DropLog(self.out / "drops.csv", resume=self.resuming, keep_until=counters["online_steps"])
+        # The records are restored as the checkpoint holds them (rows appended since are dropped, rows lost
+        # since, e.g. never flushed to disk before a power cut, come back); a checkpoint of an older version
+        # without them keeps what the files hold up to the checkpoint, and refuses a file cut short.
+        saved = {name: self.resume_from.read_bytes(RECORDS + name)
+                 for name in ("evaluations.csv", "drops.csv", "eval_drops.csv")
+                 if self.resuming and RECORDS + name in self.resume_from.files}
+        self.table = MetricsTable(self.out / "evaluations.csv", resume=self.resuming, keep_rows=counters["eval_rows"],
+                                  saved=saved.get("evaluations.csv"))
+        self.drop_log = DropLog(self.out / "drops.csv", resume=self.resuming, keep_until=counters["online_steps"],
+                                saved=saved.get("drops.csv"))
         # A resume reruns the evaluations from next_eval on, so their drop rows go.
         self.eval_drop_log = DropLog(self.out / "eval_drops.csv", resume=self.resuming,
-                                     keep_until=counters["next_eval"] - 1)
+                                     keep_until=counters["next_eval"] - 1, saved=saved.get("eval_drops.csv"))
         self.bar = tqdm(total=self.total_steps, initial=counters["online_steps"], desc=self.desc, unit="step",
                         mininterval=2.0)
         self._start = time.perf_counter() - counters["wall_s"]
@@ -188,7 +198,12 @@ class OnlineRun:
         counters["wall_s"] = self.wall_s
         while counters["next_checkpoint"] <= counters["online_steps"]:
             counters["next_checkpoint"] += self.checkpoint_every
-        self.learner.save(self.store, fingerprint=self.fingerprint, extra=self.extra, meta=self.meta)
+        records = {}
+        for name, log in (("evaluations.csv", self.table), ("drops.csv", self.drop_log),
+                          ("eval_drops.csv", self.eval_drop_log)):
+            log.sync()  # on disk before the generation that counts its rows
+            records[RECORDS + name] = log.snapshot()
+        self.learner.save(self.store, fingerprint=self.fingerprint, extra=self.extra, meta=self.meta, files=records)
 
     def evaluate(self, row_extra: Callable[[], Mapping[str, Any]] | None = None, *, at: int | None = None) -> dict:
         """Evaluate the plants' actor now and append the row; returns it."""
