@@ -14,6 +14,10 @@ Needs a run directory with the MPC dataset and a pretrained learner: the README'
 
     python benchmarks/realtime.py                      # 10 online minutes = 10 wall minutes
     python benchmarks/realtime.py --run-dir runs/paper --minutes 10
+    python benchmarks/realtime.py --load 1             # with one CPU-bound process beside it (a busy machine)
+
+Every result names the machine's speed: the raw real-time factor of the plant (its MuJoCo model stepped
+alone, one core, for 2 s before the run), so results from faster and slower machines can be told apart.
 
 Last line: ``deadline_miss_pct: X achieved_utd: Y mpc_p95_ms: Z``; writes ``benchmarks/results/realtime.json``.
 """
@@ -43,14 +47,16 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "realtime.json")
     parser.add_argument("--override", action="append", default=[], help="extra hydra override for train_async.py")
+    parser.add_argument("--load", type=int, default=0, help="CPU-bound processes to run beside it (0: none)")
     args = parser.parse_args(argv)
     run_dir = args.run_dir.resolve()
     missing = [p for p in ("mpc_data/dataset", "pretrain/learner.pt") if not (run_dir / p).exists()]
     if missing:
         sys.exit(f"{run_dir} lacks {', '.join(missing)}: run the main job first (python examples/rotation/run_all.py "
                  f"makes runs/demo) or pass --run-dir")
-    if args.minutes <= 0 or args.time_scale <= 0 or args.plants < 1:
-        sys.exit("--minutes and --time-scale must be > 0 and --plants >= 1")
+    if args.minutes <= 0 or args.time_scale <= 0 or args.plants < 1 or args.load < 0:
+        sys.exit("--minutes and --time-scale must be > 0, --plants >= 1 and --load >= 0")
+    raw_factor = raw_realtime_factor()
     steps = int(round(args.minutes * 600))
     steps -= steps % 10
     run_name = "realtime_benchmark"
@@ -63,10 +69,17 @@ def main(argv=None) -> dict:
         f"online.total_steps={steps}", f"eval.every_steps={steps}", "eval.episodes=3",
         f"checkpoint_every_steps={max(600, steps // 2 // 50 * 50)}", *args.override,
     ]
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, str(EXAMPLES / "train_async.py"), *overrides], cwd=EXAMPLES,
-                          capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    # The load: busy loops, one core's worth each, for as long as the run lasts.
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
+    try:
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, str(EXAMPLES / "train_async.py"), *overrides], cwd=EXAMPLES,
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+    finally:
+        for burner in burners:
+            burner.kill()
+            burner.wait()
     if proc.returncode != 0:
         sys.exit(f"train_async.py failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     realtime = json.loads((out_dir / "realtime.json").read_text())
@@ -83,6 +96,8 @@ def main(argv=None) -> dict:
         cpu_share=realtime["cpu_share"], online_minutes=realtime["online_minutes"], wall_s=round(wall, 1),
         drops=summary["drops"], mpc_steps=summary["mpc_steps"], updates=summary["updates"],
         target_utd=realtime["target_utd"], time_scale=args.time_scale, plants=args.plants, run_dir=str(args.run_dir),
+        load_processes=args.load, raw_mujoco_realtime_factor=round(raw_factor, 1),
+        utd_warnings=realtime.get("utd_warnings", 0),
         targets=dict(deadline_miss_pct="< 1", policy_misses="0", achieved_utd=">= 4 (aim 8)"),
         overrides=overrides, cpu_count=os.cpu_count(), cpu=platform.processor() or platform.machine(),
         what="train_async.py on a wall-clock plant; misses are ticks whose command came late",
@@ -93,8 +108,28 @@ def main(argv=None) -> dict:
     os.replace(tmp, args.out)
     print(json.dumps(result, indent=2))
     print(f"deadline_miss_pct: {result['deadline_miss_pct']} achieved_utd: {result['achieved_utd']} "
-          f"mpc_p95_ms: {result['mpc_p95_ms']}")
+          f"mpc_p95_ms: {result['mpc_p95_ms']} load: {args.load} raw_mujoco_x: {result['raw_mujoco_realtime_factor']}")
     return result
+
+
+def raw_realtime_factor(seconds: float = 2.0) -> float:
+    """Simulated seconds per wall second of the plant's MuJoCo model stepped alone (one core): the machine's speed."""
+    import mujoco
+
+    from torchrl_mpc.envs import RotationEnv
+
+    env = RotationEnv(gap="hardware-like")
+    env.reset(seed=0)
+    model, data = env.hand.model, env.hand.data
+    mujoco.mj_step(model, data)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(100):
+            mujoco.mj_step(model, data)
+        steps += 100
+    elapsed = time.perf_counter() - start
+    env.close()
+    return steps * model.opt.timestep / elapsed
 
 
 if __name__ == "__main__":
