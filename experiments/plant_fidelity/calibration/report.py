@@ -95,7 +95,13 @@ def main() -> None:
         *section("The example MPC, one plant factor at a time (`mpc_sensitivity.py`)", RESULTS / "mpc_sensitivity.md",
                  "Calibration seeds 70000 + 1000 k, the same gap draws in every row; the example MPC "
                  "(`config/mpc/cem_gait.yaml`) on the nominal twin unless the row says the twin shares the change."),
+        *section("The example MPC on `hardware-v2` with a twin sharing its hand model "
+                 "(`mpc_sensitivity.py --variants hardware-v2-twin --out results/mpc_twin_shared.json`; "
+                 "the nominal-twin row is in the sweep above)",
+                 RESULTS / "mpc_twin_shared.md"),
         *collection_table(),
+        *section("Our MPC with its prior gait slowed to 0.15 Hz (`slow_gait_mpc.py`: an MPC change, not a plant one)",
+                 RESULTS / "slow_gait_mpc_0.15Hz.md"),
         *section("The MPC's prior gait alone, open loop, by frequency (`gait_speed.py`)", RESULTS / "gait_speed.md"),
         *section("The prior gait alone on `hardware-v2`, by frequency (`gait_speed.py --variants hardware-v2`)",
                  RESULTS / "gait_speed_hardware_v2.md"),

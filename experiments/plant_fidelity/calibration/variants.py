@@ -84,4 +84,6 @@ def variants() -> list[Variant]:
     calibrated = getattr(reality_gap, "CALIBRATED_PRESET", None)  # the preset this experiment chose, once it exists
     if calibrated is not None:
         out.append(Variant(calibrated, "the new preset (all of its changes)", calibrated, source="reality_gap.py"))
+        out.append(Variant(f"{calibrated}-twin", "the new preset, its hand model shared by the twin", calibrated,
+                           twin_model=get_preset(calibrated).model, source="a twin identified on that hand"))
     return out
