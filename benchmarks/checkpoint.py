@@ -2,9 +2,10 @@
 
 A checkpoint is one :class:`torchrl_mpc.persistence.CheckpointStore` generation: the learner (actor, 10 critics,
 targets, temperature, three Adam states; paper sizes) and the online replay's filled rows in 8192-row
-chunks. The first checkpoint at a given size writes every chunk; every later one (measured after one
-checkpoint interval of new rows, ``--interval``, 600 by default as in ``config/train.yaml``) writes the
-learner and the chunks that changed and hard-links the rest from the previous generation.
+chunks. The first checkpoint at a given size and every later one (measured after one checkpoint
+interval of new rows, ``--interval``, 600 by default as in ``config/train.yaml``) write every file: a
+generation shares no inode with the previous one, its fallback (a damaged file would damage both). A
+steady checkpoint also verifies the previous generation's hashes before pruning the one before it.
 
 The baseline, measured in the same run on the same disk, is what the runner did before: TorchRL's
 ``ReplayBuffer.dumps`` of the online buffer at its configured capacity (1M rows, the paper's) plus a
@@ -14,7 +15,8 @@ The baseline, measured in the same run on the same disk, is what the runner did 
     python benchmarks/checkpoint.py --quick    # small sizes, for smoke tests
 
 Last line: ``checkpoint_mb: X write_s: Y`` (100k rows, steady state: the generation's size and the time
-to commit it).
+to commit it). ``steady_cpu_s`` is the process's CPU time for the same commit (less sensitive than the wall
+time to other work on the machine; ``load_average_1min`` says how busy it was).
 """
 from __future__ import annotations
 
@@ -76,28 +78,37 @@ def tree_mb(path: Path, only_new: bool = False) -> float:
     return sum(p.stat().st_size for p in files if not only_new or p.stat().st_nlink == 1) / 2**20
 
 
+def disk_mb(path: Path) -> float:
+    """MB the files under ``path`` take on disk, each inode counted once (the store's footprint)."""
+    inodes = {p.stat().st_ino: p.stat().st_size for p in path.rglob("*") if p.is_file()}
+    return sum(inodes.values()) / 2**20
+
+
 def measure(rows: int, interval: int, repeats: int, root: Path, components: dict) -> dict:
     rb = ReplayBuffer(storage=LazyTensorStorage(1_000_000))
     rb.extend(transitions(rows))
     store = CheckpointStore(root / f"ckpt_{rows}")
 
-    def commit() -> tuple[float, Path]:
-        t0 = time.perf_counter()
+    def commit() -> tuple[float, float, Path]:
+        t0, c0 = time.perf_counter(), time.process_time()
         files, meta = buffer_payload(rb, "replay/online")
         files["learner.pt"] = learner_state(**components, counters=dict(online_steps=len(rb)))
         gen = store.save(files, meta=dict(replay=meta))
-        return time.perf_counter() - t0, gen.path
+        return time.perf_counter() - t0, time.process_time() - c0, gen.path
 
-    first_s, first = commit()
+    first_s, _, first = commit()
     result = dict(rows=rows, first_write_s=first_s, generation_mb=tree_mb(first))
     steady = []
     for k in range(repeats):
         rb.extend(transitions(interval, start=rows + k * interval))
-        seconds, gen = commit()
-        steady.append(dict(write_s=seconds, generation_mb=tree_mb(gen), written_mb=tree_mb(gen, only_new=True)))
+        seconds, cpu_seconds, gen = commit()
+        steady.append(dict(write_s=seconds, cpu_s=cpu_seconds, generation_mb=tree_mb(gen),
+                           written_mb=tree_mb(gen, only_new=True), store_mb=disk_mb(store.root)))
     result.update(steady_write_s=statistics.median(s["write_s"] for s in steady),
+                  steady_cpu_s=statistics.median(s["cpu_s"] for s in steady),
                   steady_generation_mb=statistics.median(s["generation_mb"] for s in steady),
-                  steady_written_mb=statistics.median(s["written_mb"] for s in steady))
+                  steady_written_mb=statistics.median(s["written_mb"] for s in steady),
+                  steady_store_mb=statistics.median(s["store_mb"] for s in steady))
 
     # Before: TorchRL's dump of the online buffer at its capacity, plus the learner file.
     t0 = time.perf_counter()
@@ -125,11 +136,13 @@ def main() -> None:
         results = [measure(n, args.interval, repeats, Path(tmp), components) for n in sizes]
     for r in results:
         print(f"{r['rows']:>7} rows: generation {r['steady_generation_mb']:.1f} MB, {r['steady_written_mb']:.1f} MB "
-              f"written, {r['steady_write_s']:.3f} s per checkpoint (first {r['first_write_s']:.3f} s); before: "
+              f"written, {r['steady_store_mb']:.1f} MB on disk with the fallback, {r['steady_write_s']:.3f} s per "
+              f"checkpoint ({r['steady_cpu_s']:.3f} s CPU; first {r['first_write_s']:.3f} s); before: "
               f"{r['baseline_mb']:.0f} MB, {r['baseline_write_s']:.2f} s")
     if not args.quick:
-        payload = dict(results=results, interval_rows=args.interval, machine=platform.platform(),
-                       cpus=os.cpu_count(), torch=torch.__version__, python=sys.version.split()[0])
+        payload = dict(results=results, interval_rows=args.interval, repeats=repeats, machine=platform.platform(),
+                       cpus=os.cpu_count(), load_average_1min=os.getloadavg()[0], torch=torch.__version__,
+                       python=sys.version.split()[0])
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(payload, indent=2) + "\n")
     last = results[-1]
