@@ -384,6 +384,20 @@ def test_a_current_rewound_without_its_hash_is_not_followed(tmp_path):
     assert store.clean() == [] and store.generations() == ["gen-00000001", "gen-00000002"]  # nothing deleted
 
 
+@pytest.mark.parametrize("files", [{"learner.pt": "x"}, {"../../outside.pt": {"bytes": 1, "sha256": "0" * 64}}, []])
+def test_a_forged_manifest_is_a_checkpoint_error_naming_it(tmp_path, files):
+    store = CheckpointStore(tmp_path / "ckpt")
+    store.save({"learner.pt": {"w": torch.ones(2)}}, meta={"step": 1})
+    manifest_path = store.root / "gen-00000001" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["files"] = files
+    raw = json.dumps(manifest).encode()
+    manifest_path.write_bytes(raw)
+    (store.root / "CURRENT").write_text(json.dumps(dict(generation="gen-00000001", manifest_sha256=_sha256(raw))))
+    with pytest.raises(CheckpointError, match="manifest.json does not list its files"):
+        store.load()
+
+
 def test_the_first_checkpoint_on_a_full_disk_says_there_is_none_and_the_margin_scales(tmp_path, monkeypatch):
     store = CheckpointStore(tmp_path / "ckpt")
     usage = shutil.disk_usage(tmp_path)

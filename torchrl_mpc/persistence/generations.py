@@ -223,6 +223,12 @@ class CheckpointStore:
             raise CheckpointError(f"{path} is not a {FORMAT} manifest")
         if manifest.get("generation") != name:  # a directory renamed or copied over another one
             raise CheckpointError(f"{path} is the manifest of {manifest.get('generation')!r}, not of {name}")
+        files, meta = manifest.get("files"), manifest.get("meta")
+        if not isinstance(files, dict) or not isinstance(meta, dict) or not all(
+                _safe_name(f) and isinstance(e, dict) and isinstance(e.get("bytes"), int)
+                and _SHA256.match(str(e.get("sha256"))) for f, e in files.items()):
+            raise CheckpointError(f"{path} does not list its files as {{name: {{bytes, sha256}}}} with names "
+                                  "inside the generation, or has no meta dict: it was edited or damaged")
         return manifest, _sha256(raw)
 
     def _open(self, name: str, sha256: str | None = None) -> Generation:
@@ -314,8 +320,9 @@ class CheckpointStore:
         json.dumps(meta)  # fail before writing anything if it is not JSON
         blobs: dict[str, bytes] = {}
         for name, obj in payloads.items():
-            if name == "manifest.json" or name.startswith("/") or ".." in Path(name).parts:
-                raise ValueError(f"invalid file name {name!r} in a generation")
+            if not _safe_name(name):
+                raise ValueError(f"invalid file name {name!r} in a generation: a relative path without '..', "
+                                 "other than manifest.json")
             if not isinstance(obj, bytes):
                 if check:
                     check_finite(obj, where=f"{name} (about to be saved)")
@@ -393,6 +400,12 @@ class CheckpointStore:
                 kept += 1
             elif verdict is False:
                 shutil.rmtree(self.root / name, ignore_errors=True)
+
+
+def _safe_name(name: str) -> bool:
+    """A file name a generation may hold: relative, inside it, not its manifest."""
+    return (isinstance(name, str) and bool(name) and name != "manifest.json" and not name.startswith("/")
+            and ".." not in Path(name).parts)
 
 
 def _number(name: str) -> int:
