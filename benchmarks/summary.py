@@ -31,7 +31,16 @@ def _checkpoint(d):
             f"{rows}; TorchRL's dump at the full capacity: {d['results'][-1]['baseline_mb']:.0f} MB", "-")
 
 
+def _fresh_clone(d):
+    times = "; ".join(f"{name.replace('_', ' ')} {c['minutes']:.1f} min (rc {c['returncode']})"
+                      for name, c in d["commands"].items())
+    return ("`fresh_clone.py`: the README's two set-up commands on a fresh clone, install included",
+            f"{times}; the machine: raw MuJoCo {d['raw_mujoco_realtime_factor']:g}x real time, load average "
+            f"{d['load_average_before'][0]:g} before", "-")
+
+
 RULES = {
+    "fresh_clone": _fresh_clone,
     "env_throughput": lambda d: (
         f"`env_throughput.py`: plant control steps per second, one core, {d['steps']} steps",
         f"{d['realtime_factor']:.0f}x real time ({d['ms_per_step']:.2f} ms per 10 Hz control step)",

@@ -286,7 +286,8 @@ def test_results_doc_reports_adaptation_and_reorientation(tiny_run, tiny_adaptat
     assert (copied / "full_seed0" / "final.json").exists() and (copied / "full_other_seed0" / "mpc_summary.json").exists()
     assert "MPC data of `full_other_seed0` (its own run_dir)" in doc and "reorient other" in doc
     target = next(line for line in doc.splitlines() if line.startswith("| reorientation: at least 97 % success"))
-    assert re.search(r"\| full_other_seed0: \d/1 \([\d.]+ %\); full_seed0: \d/1 \(", target)  # one entry per run
+    assert re.search(r"\| best [\d.]+ % \(2 runs\) \|", target)  # the short cell counts both runs ...
+    assert re.search(r"full_other_seed0: \d/1 \([\d.]+ %\); full_seed0: \d/1 \(", doc)  # ... the section names each
     for png in ("curves_adaptation.png", "curves_reorientation.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 0
 

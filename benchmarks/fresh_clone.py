@@ -1,0 +1,76 @@
+"""The README's two set-up commands on a fresh clone, timed as a new user would meet them.
+
+Clones the repository (its committed ``HEAD``) into a temporary folder, reads the README's two ``bash``
+blocks (the main job and the tests), runs each there with ``bash -c`` and times it, install included (the
+second command's install reuses the ``.venv`` the first one built, as a user running both would). Beside
+the times it records the machine's speed (the plant's MuJoCo model stepped alone, one core, as
+``benchmarks/realtime.py`` does) and the load average, so figures from other machines can be compared.
+
+    python benchmarks/fresh_clone.py                 # both commands (about half an hour on a small machine)
+    python benchmarks/fresh_clone.py --only tests
+
+Last line: ``main_job_min: X tests_min: Y raw_mujoco_x: Z``; writes ``benchmarks/results/fresh_clone.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+NAMES = ("main_job", "tests")
+
+
+def readme_commands(readme: str) -> list[str]:
+    """The README's ``bash`` blocks: exactly two, the main job's and the tests' (anything else is an error)."""
+    blocks = [b.strip() for b in re.findall(r"```bash\n(.*?)```", readme, flags=re.S)]
+    if len(blocks) != 2:
+        raise SystemExit(f"README.md holds {len(blocks)} bash blocks; it must hold exactly two set-up commands")
+    return blocks
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", choices=NAMES, default=None, help="run one of the two commands")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "fresh_clone.json")
+    args = parser.parse_args(argv)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from realtime import raw_realtime_factor
+
+    raw = raw_realtime_factor()
+    load = os.getloadavg()
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    result = dict(commit=commit, raw_mujoco_realtime_factor=round(raw, 1), load_average_before=[round(x, 2) for x in load],
+                  cpu=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), commands={})
+    with tempfile.TemporaryDirectory(prefix="fresh_clone_") as tmp:
+        clone = Path(tmp) / "torchrl_mpc"
+        subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
+        for name, command in zip(NAMES, readme_commands((clone / "README.md").read_text())):
+            if args.only and name != args.only:
+                continue
+            t0 = time.perf_counter()
+            proc = subprocess.run(["bash", "-c", command], cwd=clone, capture_output=True, text=True)
+            minutes = (time.perf_counter() - t0) / 60
+            tail = (proc.stdout + proc.stderr).strip().splitlines()[-3:]
+            result["commands"][name] = dict(command=command, minutes=round(minutes, 2), returncode=proc.returncode,
+                                            last_lines=tail)
+            print(f"{name}: {minutes:.1f} min, rc {proc.returncode}: {tail[-1] if tail else ''}")
+    result["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    times = {name: result["commands"].get(name, {}).get("minutes") for name in NAMES}
+    print(f"main_job_min: {times['main_job']} tests_min: {times['tests']} raw_mujoco_x: {result['raw_mujoco_realtime_factor']}")
+    if any(c["returncode"] for c in result["commands"].values()):
+        raise SystemExit("a README command failed on the fresh clone: see " + str(args.out))
+    return result
+
+
+if __name__ == "__main__":
+    main()
