@@ -70,6 +70,8 @@ def summarise(variant: Variant, eps: list[dict]) -> dict:
                 speed_min=round(min(speeds), 1) if speeds else None,
                 speed_max=round(max(speeds), 1) if speeds else None,
                 rate_deg_s=round(float(np.mean([e["rate_deg_s"] for e in eps])), 1),
+                # the paper's kind of figure (20 turns in about 12 minutes): all rotation over all time
+                aggregate_deg_s=round(sum(e["psi_deg"] for e in eps) / (sum(e["steps"] for e in eps) / 10), 1),
                 sim_s=round(sum(e["steps"] for e in eps) / 10, 1))
 
 
@@ -80,12 +82,12 @@ def write_tables(store: dict, names: list[str], path: Path) -> None:
         writer.writeheader()
         writer.writerows(rows)
     lines = ["| variant | factor (one at a time against hardware-like) | successes | drops | timeouts | "
-             "speed of full turns (deg/s, mean [min, max]) | mean rate incl. failures (deg/s) | source |",
+             "speed of full turns (deg/s, mean [min, max]) | all rotation / all time (deg/s) | source |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         speed = "-" if r["speed_deg_s"] is None else f"{r['speed_deg_s']} [{r['speed_min']}, {r['speed_max']}]"
         lines.append(f"| `{r['variant']}` | {r['factor']} | {r['successes']}/{r['episodes']} | {r['drops']} | "
-                     f"{r['timeouts']} | {speed} | {r['rate_deg_s']} | {r['source']} |")
+                     f"{r['timeouts']} | {speed} | {r['aggregate_deg_s']} | {r['source']} |")
     path.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
 

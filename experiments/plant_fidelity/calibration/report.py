@@ -31,12 +31,14 @@ def collection_table() -> list[str]:
     if not files:
         return ["### MPC data collection (`collect_mpc_data.py`)", "", "(not run yet)", ""]
     lines = ["### MPC data collection (`collect_mpc_data.py`, seed 0, 20 trajectories wanted)", "",
-             "| plant | kept / attempts | drops | speed of kept turns (deg/s) | simulated minutes | wall minutes (this run) |",
-             "|---|---|---|---|---|---|"]
+             "| plant | kept / attempts | drops | speed of kept turns (deg/s, mean) | kept turns x 360 deg / all simulated "
+             "time (deg/s) | simulated minutes | wall minutes (this run) |",
+             "|---|---|---|---|---|---|---|"]
     for f in files:
         s = json.loads(f.read_text())
         lines.append(f"| `{s['config']['env']['gap']}` | {s['trajectories']}/{s['attempts']} | {s['drops']} | "
-                     f"{s['speed_deg_s']:.1f} | {s['online_minutes']:.1f} | {s['wall_s_this_run'] / 60:.0f} |")
+                     f"{s['speed_deg_s']:.1f} | {s['trajectories'] * 360 / (s['online_minutes'] * 60):.1f} | "
+                     f"{s['online_minutes']:.1f} | {s['wall_s_this_run'] / 60:.0f} |")
     return lines + ["", "(`results/collect_*.json`)", ""]
 
 
@@ -50,14 +52,18 @@ def fidelity_table() -> list[str]:
 
     def mpc(gap: str) -> str:
         cells = []
-        if gap in sens and sens[gap].get("summary"):
-            r = sens[gap]["summary"]
-            cells.append(f"{r['successes']}/{r['episodes']} at {r['speed_deg_s']} deg/s (calibration seeds)")
+        if gap in sens and sens[gap]["episodes"]:
+            import mpc_sensitivity
+            from variants import variants
+
+            r = mpc_sensitivity.summarise({v.name: v for v in variants()}[gap], sens[gap]["episodes"])
+            cells.append(f"{r['successes']}/{r['episodes']} at {r['speed_deg_s']} deg/s mean, {r['aggregate_deg_s']} "
+                         "all rotation / all time (calibration seeds)")
         f = RESULTS / f"collect_{gap}.json"
         if f.exists():
             c = json.loads(f.read_text())
             cells.append(f"collection {c['trajectories']}/{c['attempts']}, {c['drops']} drops, {c['speed_deg_s']:.1f} deg/s, "
-                         f"{c['online_minutes']:.1f} simulated min")
+                         f"{c['online_minutes']:.1f} simulated min for {c['trajectories']} turns")
         bench = RESULTS.parents[3] / "benchmarks" / "results" / "mpc.json"  # benchmarks/mpc.py (20 attempts, seed 0)
         if bench.exists() and json.loads(bench.read_text())["gap"] == gap:
             b = json.loads(bench.read_text())
@@ -87,6 +93,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--collection", type=Path, nargs="*", default=[], help="collect_mpc_data.py summary.json files")
     args = parser.parse_args()
+    # The MPC tables are rebuilt from their JSON with the current summary (a sweep still running may have written
+    # its tables with an older one).
+    import mpc_sensitivity
+    from variants import variants
+
+    names = [v.name for v in variants()]
+    for stem in ("mpc_sensitivity", "mpc_twin_shared", "slow_gait_mpc_0.15Hz"):
+        path = RESULTS / f"{stem}.json"
+        if path.exists():
+            store = json.loads(path.read_text())
+            table = {v.name: v for v in variants()}
+            for name, entry in store.items():
+                entry["summary"] = mpc_sensitivity.summarise(table[name], entry["episodes"])
+            mpc_sensitivity.write_tables(store, [n for n in names if n in store], path)
     for path in args.collection:
         summary = json.loads(path.read_text())
         (RESULTS / f"collect_{summary['config']['env']['gap']}.json").write_text(json.dumps(summary, indent=1) + "\n")
