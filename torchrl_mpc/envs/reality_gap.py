@@ -32,6 +32,11 @@ must cross). Its observation and action noise are the paper's per-entry sigmas, 
 observation by :class:`~torchrl_mpc.envs.wrappers.ObservationNoise` rather than to the sensors here.
 
 The ``nominal`` preset has every range collapsed to the twin's value and no noise or latency.
+
+The ``hardware-v2`` preset draws as ``hardware-like`` does, on a hand model (:class:`~torchrl_mpc.envs.scene.HandModel`:
+friction cone, impratio, armature, joint friction, per-joint torque caps) moved to public figures for an Allegro
+hand; each value's source is beside it below. Presets are versioned: a new calibration is a new preset, and the
+earlier ones keep the MJCF as written, so results measured on them stay comparable.
 """
 from __future__ import annotations
 
