@@ -51,6 +51,14 @@ RULES = {
         f"{d['plan_ms_p50']:.0f} / p95 {d['plan_ms_p95']:.0f} ms, efficiency {d['efficiency']:.2f}",
         "{successes}/{n}, {drops} drops, >= {speed_deg_s:g} deg/s, plan p95 <= {plan_ms_p95:g} ms, efficiency >= "
         "{efficiency:g}".format(n=d["attempts"], **d["targets"])),
+    "mpc_deadline": lambda d: (
+        f"`mpc.py --deadline-ms {d['deadline_ms']:g}`: the anytime MPC against a per-tick deadline on the {d['gap']} "
+        f"plant, {d['attempts']} attempts (load average {d['load_avg_1min_at_end']:.1f} at the end)",
+        f"{d['successes']}/{d['attempts']} rotations, {d['drops']} drops, {d['speed_deg_s']:.1f} deg/s, plan p50 "
+        f"{d['plan_ms_p50']:.0f} / p95 {d['plan_ms_p95']:.0f} ms, {d['samples_mean']:.1f} candidates per plan, "
+        f"{d['over_deadline_pct']:.1f} % of plans over the deadline",
+        "{successes}/{n}, {drops} drops, >= {speed_deg_s:g} deg/s, plan p95 <= {plan_ms_p95:g} ms".format(
+            n=d["attempts"], **d["targets"])),
     "checkpoint": _checkpoint,
     "realtime": lambda d: (
         f"`realtime.py`: the online stage (`train_async.py`) on the wall clock (plants: {d['plants']}), the learner "
