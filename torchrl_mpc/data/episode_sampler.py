@@ -16,6 +16,8 @@ from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
+from torchrl_mpc.persistence.safe_io import read_json
+
 __all__ = ["ReturnWeightedEpisodeSampler"]
 
 _REDUCTIONS = ("last", "sum", "max", "mean")
@@ -197,7 +199,7 @@ class ReturnWeightedEpisodeSampler(Sampler):
         (path / "sampler_metadata.json").write_text(json.dumps(state))
 
     def loads(self, path) -> None:
-        state = json.loads((Path(path) / "sampler_metadata.json").read_text())
+        state = read_json(Path(path) / "sampler_metadata.json", what="sampler state")  # errors name the file
         state["episode_key"] = _key_from_json(state["episode_key"])
         state["return_key"] = _key_from_json(state["return_key"])
         self.load_state_dict(state)
