@@ -106,6 +106,9 @@ def main() -> None:
     torch.set_num_threads(1)
     settings = mpc_settings()
     store = json.loads(args.out.read_text()) if args.out.exists() else {}
+    for name, entry in store.items():  # summaries written by an older version of summarise: rebuilt from the episodes
+        if name in by_name and entry["episodes"]:
+            entry["summary"] = summarise(by_name[name], entry["episodes"])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for name in names:
         variant = by_name[name]
