@@ -37,6 +37,7 @@ def info_spec(task: str) -> Composite:
         "deadline_missed": Binary(shape=(), dtype=torch.bool),
         "missed_ticks": Bounded(0, 2**62, shape=(), dtype=torch.int64),
         "control_period": Unbounded((), dtype=torch.float32),
+        "tick_start": Unbounded((), dtype=torch.float64),
         "episode_step": Bounded(0, 2**62, shape=(), dtype=torch.int64),
         "gap_draw": Unbounded((len(GAP_FIELDS),), dtype=torch.float32),
         "object_contacts": Bounded(0, 2**62, shape=(2,), dtype=torch.int64),

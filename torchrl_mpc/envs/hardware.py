@@ -44,7 +44,9 @@ class HandInterface(abc.ABC):
     Plus :attr:`palm_center` (the palm's inner-face centre in the rig frame, from calibration) and
     :attr:`time` (seconds since reset, from the rig clock). A driver whose ticks run on their own clock
     also reports :attr:`missed_ticks`: how many ticks passed, with the previous targets held, before the
-    last command arrived (0 for a command on time).
+    last command arrived (0 for a command on time), and :attr:`tick_start`: when the current reading was
+    taken, on ``time.monotonic()``, from which the next command's tick runs (a deadline-aware controller
+    counts its budget from there).
     """
 
     control_dt: float = CONTROL_DT
@@ -53,6 +55,11 @@ class HandInterface(abc.ABC):
     def missed_ticks(self) -> int:
         """Ticks the last command missed (its targets applied that many ticks late); 0 in lockstep."""
         return 0
+
+    @property
+    def tick_start(self) -> float:
+        """``time.monotonic()`` when the current reading was taken (default: now, for a driver that does not say)."""
+        return time.monotonic()
 
     @abc.abstractmethod
     def reset(self, home: np.ndarray) -> None: ...
@@ -185,6 +192,7 @@ class MujocoPlant(HandInterface):
         # (and the object rests) until the controller starts, so the time a run takes to start its
         # control loop after a reset (spawning workers, a first evaluation) is no missed tick.
         self._boundary = None
+        self._read_at = time.monotonic()
 
     def send_joint_targets(self, targets: np.ndarray) -> None:
         if self.clock == "wall" and self._boundary is None:
@@ -212,10 +220,17 @@ class MujocoPlant(HandInterface):
             delay = self._boundary - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+        self._read_at = time.monotonic() if self._boundary is None else self._boundary
 
     @property
     def missed_ticks(self) -> int:
         return self._missed
+
+    @property
+    def tick_start(self) -> float:
+        """When the current reading was taken: the tick's boundary on the wall clock, the reading's return in
+        lockstep (where no tick runs on a clock, the budget counts from the reading)."""
+        return self._read_at
 
     def object_contacts(self) -> tuple[int, int]:
         """(fingertips, other hand geoms) touching the object now: simulation ground truth for analysis

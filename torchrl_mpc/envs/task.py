@@ -73,8 +73,10 @@ class HandTaskEnv(gym.Env):
             twin's 0.005 for a simulator used to train sim-to-real policies.
         clock, time_scale: the default plant's clock (``"lockstep"`` or ``"wall"``) and, on the wall clock,
             how much faster than real time it runs (see :class:`MujocoPlant`). Every step reports
-            ``deadline_missed`` (the command came after its tick), ``missed_ticks`` and ``control_period``
-            (simulated seconds the command's step covered: ``control_dt`` when on time) in its info.
+            ``deadline_missed`` (the command came after its tick), ``missed_ticks``, ``control_period``
+            (simulated seconds the command's step covered: ``control_dt`` when on time) and ``tick_start``
+            (when the reading was taken, float64 ``time.monotonic()``: a deadline-aware MPC's budget starts
+            there) in its info.
         max_episode_steps: truncation horizon in control steps.
         drop_radius: see the drop rule.
         render_mode: ``None`` or ``"rgb_array"``.
@@ -249,6 +251,9 @@ class HandTaskEnv(gym.Env):
             "deadline_missed": np.array(self._missed > 0),
             "missed_ticks": np.array(self._missed, dtype=np.int64),
             "control_period": np.array((self._missed + 1) * self.hand.control_dt, dtype=np.float32),
+            # When this reading was taken (time.monotonic(), float64): the next command's tick runs from here,
+            # so a deadline-aware MPC (MPCPolicy(deadline_s=...)) counts its budget from it.
+            "tick_start": np.array(self.hand.tick_start, dtype=np.float64),
             "episode_step": np.array(self.steps, dtype=np.int64),
             # Simulation ground truth for drop analysis (the episode's reality-gap draw, contacts with the
             # object); no controller reads them: the MPC sees the measured state, the policy its observation.
