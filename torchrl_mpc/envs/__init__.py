@@ -15,9 +15,10 @@ from torchrl_mpc.envs.measured_state import (
 )
 from torchrl_mpc.envs.plant_tag import PLANT_ID_KEY, PlantTag
 from torchrl_mpc.envs.objects import OBJECTS, ObjectSpec, get_object
-from torchrl_mpc.envs.reality_gap import PRESETS, GapSample, RealityGap, get_preset
+from torchrl_mpc.envs.reality_gap import CALIBRATED_PRESET, PRESETS, GapSample, RealityGap, get_preset
 from torchrl_mpc.envs.reorientation import ReorientationEnv
 from torchrl_mpc.envs.rotation import RotationEnv
+from torchrl_mpc.envs.scene import HandModel
 from torchrl_mpc.envs.twin import DigitalTwin
 from torchrl_mpc.envs.video import write_video
 from torchrl_mpc.envs.wrappers import PAPER_OBS_NOISE, ActionEMA, ActionNoise, ObservationNoise
@@ -34,33 +35,35 @@ for _id, _entry in ((ROTATION_ID, "torchrl_mpc.envs.rotation:RotationEnv"),
 __all__ = [
     "ActionEMA",
     "ActionNoise",
-    "ObservationNoise",
-    "PAPER_OBS_NOISE",
-    "PLANT_ID_KEY",
-    "PlantTag",
+    "CALIBRATED_PRESET",
     "CONTROL_DT",
     "DigitalTwin",
     "GapSample",
+    "get_object",
+    "get_preset",
     "HandInterface",
+    "HandModel",
+    "info_spec",
+    "make_env",
+    "make_gym_env",
     "MEASURED_STATE_DIM",
     "MEASURED_STATE_KEY",
     "MEASURED_STATE_LAYOUT",
     "MujocoPlant",
     "OBJECTS",
     "ObjectSpec",
+    "ObservationNoise",
+    "pack_measured_state",
+    "PAPER_OBS_NOISE",
+    "PLANT_ID_KEY",
+    "PlantTag",
     "PRESETS",
-    "REORIENTATION_ID",
-    "ROTATION_ID",
     "RealityGap",
+    "REORIENTATION_ID",
     "ReorientationEnv",
+    "ROTATION_ID",
     "RotationEnv",
     "TASKS",
-    "get_object",
-    "get_preset",
-    "info_spec",
-    "make_env",
-    "make_gym_env",
-    "pack_measured_state",
     "unpack_measured_state",
     "write_video",
 ]
