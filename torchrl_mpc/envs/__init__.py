@@ -6,6 +6,7 @@ import gymnasium as gym
 
 from torchrl_mpc.envs.factory import TASKS, info_spec, make_env, make_gym_env
 from torchrl_mpc.envs.hardware import CONTROL_DT, HandInterface, MujocoPlant
+from torchrl_mpc.envs.identification import identify
 from torchrl_mpc.envs.measured_state import (
     MEASURED_STATE_DIM,
     MEASURED_STATE_KEY,
@@ -15,6 +16,7 @@ from torchrl_mpc.envs.measured_state import (
 )
 from torchrl_mpc.envs.plant_tag import PLANT_ID_KEY, PlantTag
 from torchrl_mpc.envs.objects import OBJECTS, ObjectSpec, get_object
+from torchrl_mpc.envs.recording import HandRecorder, HandRecording
 from torchrl_mpc.envs.reality_gap import CALIBRATED_PRESET, PRESETS, GapSample, RealityGap, get_preset
 from torchrl_mpc.envs.reorientation import ReorientationEnv
 from torchrl_mpc.envs.rotation import RotationEnv
@@ -43,6 +45,9 @@ __all__ = [
     "get_preset",
     "HandInterface",
     "HandModel",
+    "HandRecorder",
+    "HandRecording",
+    "identify",
     "info_spec",
     "make_env",
     "make_gym_env",
