@@ -361,7 +361,8 @@ def identify(
     error_initial = replay.rms(start)
     u, err = _nelder_mead(cost, u0, step=0.2, max_evals=max_evals // 2)
     # A restart from the best point with a fresh, smaller simplex: Nelder-Mead can stall on a collapsed one.
-    u, err = _nelder_mead(cost, u, step=0.05, max_evals=max_evals - len(cache))
+    if max_evals - len(cache) >= len(params) + 2:
+        u, err = _nelder_mead(cost, u, step=0.05, max_evals=max_evals - len(cache))
     fitted = values_at(u)
 
     sensitivity = {}

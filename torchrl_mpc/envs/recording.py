@@ -161,6 +161,14 @@ class HandRecording:
             if os.path.exists(tmp):
                 os.unlink(tmp)
             raise
+        try:  # the rename itself survives a power cut once the folder is synced (a no-op where unsupported)
+            fd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError:
+            pass
         return path
 
     @classmethod
