@@ -13,7 +13,7 @@ import pytest
 
 PACKAGE = Path(__file__).parents[1] / "torchrl_mpc"
 FLOORS = {
-    "keys": 0, "runtime": 0, "envs": 0,
+    "keys": 0, "runtime": 0, "atomic_files": 0, "envs": 0,
     "persistence": 1,
     "data": 2,
     "modules": 3,

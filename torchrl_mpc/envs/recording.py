@@ -29,13 +29,13 @@ import io
 import json
 import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from torchrl_mpc.atomic_files import write_bytes_atomic
 from torchrl_mpc.envs.hardware import HandInterface, MujocoPlant
 from torchrl_mpc.envs.scene import JOINT_NAMES
 
@@ -147,29 +147,7 @@ class HandRecording:
         }
         buffer = io.BytesIO()
         torch.save(payload, buffer)
-        # Written here rather than with torchrl_mpc.persistence's atomic_torch_save: persistence is a higher floor.
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(buffer.getvalue())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        try:  # the rename itself survives a power cut once the folder is synced (a no-op where unsupported)
-            fd = os.open(path.parent, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        except OSError:
-            pass
-        return path
+        return write_bytes_atomic(path, buffer.getvalue())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "HandRecording":

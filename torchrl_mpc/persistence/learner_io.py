@@ -11,16 +11,17 @@ checked for NaN/inf before saving and after loading.
 """
 from __future__ import annotations
 
+import io
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from torchrl_mpc.atomic_files import write_bytes_atomic
 from torchrl_mpc.persistence.generations import CheckpointStore
-from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, fsync_dir, load_tensors
+from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, load_tensors
 
 __all__ = [
     "apply_learner_state",
@@ -36,22 +37,10 @@ LEARNER_FILE = "learner.pt"
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save(obj, path)`` via a temp file in the same directory, fsync and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    fsync_dir(path.parent)
-    return path
+    """``torch.save(obj, path)``, replacing ``path`` all at once (:func:`~torchrl_mpc.atomic_files.write_bytes_atomic`)."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return write_bytes_atomic(path, buffer.getvalue())
 
 
 def learner_state(**components: Any) -> dict[str, Any]:

@@ -18,6 +18,8 @@ from typing import Any
 
 import torch
 
+from torchrl_mpc.atomic_files import fsync_dir, fsync_file, write_bytes_atomic  # noqa: F401  (re-exported)
+
 __all__ = [
     "CheckpointError",
     "NonFiniteError",
@@ -111,43 +113,6 @@ def read_json(path: str | os.PathLike, *, what: str = "JSON file") -> Any:
 def write_json(path: str | os.PathLike, payload: Any) -> None:
     """Crash-safe JSON write: a temporary file in the same folder, then an atomic rename over ``path``."""
     write_bytes_atomic(path, (json.dumps(payload, indent=2) + "\n").encode())
-
-
-def fsync_dir(path: str | os.PathLike) -> None:
-    """fsync a directory, so a rename or a new file inside it survives a power cut (a no-op where unsupported)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def fsync_file(path: str | os.PathLike) -> None:
-    """Make what was written to ``path`` (through any handle) durable: fsync the file and its directory."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    fsync_dir(Path(path).parent)
-
-
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Replace ``path`` by ``data`` all at once: a temporary sibling, fsynced, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
 
 
 def _tensors(obj: Any, prefix: str):
