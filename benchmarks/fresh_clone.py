@@ -58,9 +58,10 @@ def main(argv=None) -> dict:
             t0 = time.perf_counter()
             proc = subprocess.run(["bash", "-c", command], cwd=clone, capture_output=True, text=True)
             minutes = (time.perf_counter() - t0) / 60
-            tail = (proc.stdout + proc.stderr).strip().splitlines()[-3:]
+            # stdout's last lines hold the outcome (pytest's summary, the main job's headline); stderr's the warnings
+            tail = proc.stdout.strip().splitlines()[-3:]
             result["commands"][name] = dict(command=command, minutes=round(minutes, 2), returncode=proc.returncode,
-                                            last_lines=tail)
+                                            last_lines=tail, stderr_last_lines=proc.stderr.strip().splitlines()[-3:])
             print(f"{name}: {minutes:.1f} min, rc {proc.returncode}: {tail[-1] if tail else ''}")
     result["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
     args.out.parent.mkdir(parents=True, exist_ok=True)
