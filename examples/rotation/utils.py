@@ -200,12 +200,11 @@ def refuse_added_keys(cfg) -> None:
     known = [k for k in _flat_keys(OmegaConf.to_container(cfg, resolve=False))
              if k not in {o.lstrip("+").split("=", 1)[0] for o in added}]  # the added keys are in cfg too
     for override in added:
-        if override.startswith("+"):
-            key = override.lstrip("+").split("=", 1)[0]
-            close = difflib.get_close_matches(key, known, n=1)
-            hint = f" (did you mean {close[0]}?)" if close else ""
-            raise ValueError(f"{override!r} adds a key that config/train.yaml does not have: {key}{hint}. "
-                             "Set existing keys without '+'")
+        key = override.lstrip("+").split("=", 1)[0]
+        close = difflib.get_close_matches(key, known, n=1)
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise ValueError(f"{override!r} adds a key that config/train.yaml does not have: {key}{hint}. "
+                         "Set existing keys without '+'")
 
 
 def _flat_keys(tree, prefix=""):
