@@ -255,6 +255,11 @@ def test_the_async_driver_refuses_bad_settings(tmp_path):
         AsyncRunner(run, [], mpc=_tiny_mpc(), schedule=ChunkSchedule(), total_steps=10)
     with pytest.raises(ValueError, match="learner_nice=25 is not allowed"):
         AsyncRunner(run, plants, mpc=_tiny_mpc(), schedule=ChunkSchedule(), total_steps=10, learner_nice=25)
+    with pytest.raises(ValueError, match="backend='threads' is not allowed"):
+        AsyncRunner(run, plants, mpc=_tiny_mpc(), schedule=ChunkSchedule(), total_steps=10, backend="threads")
+    with pytest.raises(ValueError, match="for backend='ray'"):  # Ray settings on process plants: a mistake, said so
+        AsyncRunner(run, plants, mpc=_tiny_mpc(), schedule=ChunkSchedule(), total_steps=10,
+                    ray_plant_resources={"num_cpus": 1})
 
 
 def test_settings_introduced_since_a_checkpoint_resume_at_their_neutral_value():

@@ -13,6 +13,12 @@ worker acts with one complete version of the learned weights and sees a new one 
 learned policy's parameters travel, with a version number that every step records
 (``weights_version``); the schedule's counters stay each worker's own.
 
+With ``backend="ray"`` each plant is a Ray actor (on any node of the cluster) and weights travel by TorchRL's
+``RayWeightSyncScheme``: an actor applies a publish between two of its batches (its tasks run one at a time),
+so a batch is acted with one whole version of the weights too. A publish waits until every plant took it
+(up to one batch); :meth:`snapshot` and :meth:`send` let a driver publish from another thread. Each actor is
+named ``plant<i>`` in Ray's logs.
+
 With several plants (a list of env constructors and a process or Ray backend) each worker holds its
 own copy of the mixture, so each plant's schedule ramps over its own steps.
 """
@@ -27,13 +33,13 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
-from torchrl.weight_update import SharedMemWeightSyncScheme
+from torchrl.weight_update import RayWeightSyncScheme, SharedMemWeightSyncScheme
 
 from torchrl_mpc.collectors.chunked_policy import ChunkedMixturePolicy
 from torchrl_mpc.collectors.schedule import ChunkSchedule, mpc_share
-from torchrl_mpc.keys import CONTROLLER_KEY, POLICY
+from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, WEIGHTS_VERSION_KEY
 
-__all__ = ["ScaffoldedCollector", "mixture_spec"]
+__all__ = ["PlantCollector", "ScaffoldedCollector", "mixture_spec"]
 
 
 def _output_leaves(module: TensorDictModuleBase, env: EnvBase) -> dict:
@@ -63,6 +69,38 @@ def mixture_spec(policy: TensorDictModuleBase, mpc: TensorDictModuleBase, env: E
     return Composite(specs)
 
 
+class PlantCollector(Collector):
+    """TorchRL's ``Collector`` as one plant's Ray actor, named ``plant<i>`` in Ray's logs.
+
+    Ray prefixes an actor's output with its ``repr``; the stock collector's spans dozens of lines.
+    """
+
+    def __repr__(self) -> str:
+        return f"plant{getattr(self, 'worker_idx', '?')}"
+
+
+class _WeightsOnly(TensorDictModuleBase):
+    """The acting policy as TorchRL's Ray weight sync sees it: its parameters and buffers, no extra state.
+
+    The Ray scheme sends a module's ``get_extra_state()`` with its weights and applies it on the worker; for a
+    :class:`ChunkedMixturePolicy` that is the schedule (step counter, chunks, random generator), so every
+    publish would reset each plant's schedule to the learner's unused copy. The scheme looks at the top module
+    only: behind this wrapper the mixture's schedule stays each plant's own.
+    """
+
+    def __init__(self, module: TensorDictModuleBase):
+        super().__init__()
+        self.module = module
+        self.in_keys, self.out_keys = list(module.in_keys), list(module.out_keys)
+
+    @property
+    def spec(self):
+        return getattr(self.module, "spec", None)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.module(tensordict)
+
+
 class ScaffoldedCollector:
     """A TorchRL collector whose policy is the learned ``policy`` and the ``mpc`` alternating by chunks.
 
@@ -80,7 +118,10 @@ class ScaffoldedCollector:
         schedule_step (int): steps each plant's schedule has already run (a resumed run). Defaults to ``0``.
         weights_version (int): version number of the policy's current weights. Defaults to ``0``.
         backend, num_collectors, sync: TorchRL's ``Collector`` backend selection (``None``: in-process).
-        **collector_kwargs: passed on to ``torchrl.collectors.Collector``.
+        **collector_kwargs: passed on to ``torchrl.collectors.Collector``; with ``backend="ray"``,
+            ``backend_options`` go to TorchRL's ``RayCollector`` (``remote_configs``: each plant's Ray resources,
+            ``{"num_cpus": 1}`` unless given; ``ray_init_config``: ``ray.init``'s arguments when no Ray runtime
+            is up yet, ``{}`` unless given: ``RAY_ADDRESS`` or the cluster this node joined, else a local one).
 
     Examples:
         >>> from torchrl_mpc.envs import make_env
@@ -137,11 +178,24 @@ class ScaffoldedCollector:
                     if v is not None}
         if backend == "process":
             collector_kwargs.setdefault("weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(atomic=True)})
+        if backend == "ray":
+            collector_kwargs.setdefault("weight_sync_schemes", {"policy": RayWeightSyncScheme()})
+            options = dict(collector_kwargs.pop("backend_options", None) or {})
+            options.setdefault("collector_class", PlantCollector)
+            # TorchRL's default asks each actor for 2 GiB and a fifth of a GPU: a plant needs a core.
+            options.setdefault("remote_configs", {"num_cpus": 1})
+            options.setdefault("ray_init_config", {})
+            collector_kwargs["backend_options"] = options
         self._create_env_fn, self._frames_per_batch = create_env_fn, frames_per_batch
         self._collector_kwargs = dict(selector, **collector_kwargs)
-        self.collector = Collector(create_env_fn, self.policy, frames_per_batch=frames_per_batch,
+        self._acting = _WeightsOnly(self.policy) if backend == "ray" else self.policy  # what TorchRL runs
+        self.collector = Collector(create_env_fn, self._acting, frames_per_batch=frames_per_batch,
                                    total_frames=total_frames, **self._collector_kwargs)
         self.controller_steps = torch.zeros(2, dtype=torch.int64)  # POLICY, MPC steps in the yielded batches
+        if backend == "ray":
+            # TorchRL connects a Ray scheme on the first publish; doing it now sends the initial weights before
+            # any plant acts (and the plants start from the learner's weights, not their pickled copy's).
+            self.collector.update_policy_weights_()
 
     def restart(self, total_frames: int = -1) -> None:
         """Start over from a fresh episode for ``total_frames`` more steps (``-1``: until the caller stops
@@ -186,6 +240,25 @@ class ScaffoldedCollector:
             self.mixture.weights_version.fill_(version)
         self.collector.update_policy_weights_()
 
+    def snapshot(self, version: int) -> TensorDictBase:
+        """A copy of what :meth:`publish` would send now (the acting policy's parameters and buffers), stamped
+        with ``version``: take it between two learner updates, :meth:`send` it from another thread."""
+        weights = TensorDict.from_module(self._acting).data.clone()
+        if self.mixture is not None:
+            key = ("module", WEIGHTS_VERSION_KEY) if self._acting is not self.policy else WEIGHTS_VERSION_KEY
+            weights.set(key, torch.tensor(int(version), dtype=torch.int64))
+        return weights
+
+    def send(self, version: int, snapshot: TensorDictBase) -> None:
+        """Publish a :meth:`snapshot` (it blocks until every plant took it, up to one batch with Ray): the
+        policy itself may be changing meanwhile. A version that is not newer than the last one is refused."""
+        version = int(version)
+        if version <= self.weights_version:
+            raise ValueError(f"weights version {version} is not newer than the published version "
+                             f"{self.weights_version}: refusing stale weights")
+        self._weights_version = version
+        self.collector.update_policy_weights_(snapshot)
+
     @property
     def weights_version(self) -> int:
         """The version of the last published weights (the constructor's ``weights_version`` before any)."""
@@ -219,7 +292,7 @@ class ScaffoldedCollector:
 
     def __getattr__(self, name: str):
         if name in ("collector", "policy", "mixture", "controller_steps", "_create_env_fn", "_collector_kwargs",
-                    "_weights_version"):
+                    "_weights_version", "_acting"):
             # not yet set: construction failed
             raise AttributeError(name)
         return getattr(self.collector, name)

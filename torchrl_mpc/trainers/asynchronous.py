@@ -18,15 +18,28 @@ shared replay buffer): every batch is post-processed by the learner (episode ids
 action for Soft-SARSA rows, drops and missed ticks per controller and per plant), and the learner must own
 the replay to commit it, with itself, as one checkpoint generation.
 
+Plants on a Ray cluster (``backend="ray"``): each plant is a Ray actor (TorchRL's ``RayCollector``, one
+:class:`~torchrl_mpc.collectors.PlantCollector` per plant) on whichever node has the resources it asks for,
+and the weights travel by TorchRL's ``RayWeightSyncScheme``. An actor takes a publish between two of its
+batches, so a publish waits up to one batch: a thread of its own sends the newest weights (an offer that
+finds one in flight waits, and a newer one replaces it), and the learner never waits on the plants. The
+learner cannot see the plants' MPC stamps there (they may run on other machines): it runs on
+``learner_threads`` throughout. Per-plant rows and logs are those of the process backend (``plants.csv``,
+``realtime.json``; Ray prefixes each plant's output with ``plant<i>``); ``cpu_share`` covers the plants on
+the learner's node. See ``docs/ray.md`` for a multi-node setup.
+
 Faults: a learner that fails stops the plants (each holds its last joint targets, as the on-board PD does
 once commands stop), commits a checkpoint when its state is finite (else saves the replay alone to
-``replay_at_failure/``) and re-raises; a plant process that dies stops the run the same way. A resumed run
+``replay_at_failure/``) and re-raises; a plant process that dies stops the run the same way, on either
+backend (a Ray plant whose actor or node is lost stops the run: the other plants are stopped, the checkpoint
+is committed from the batches received, and a rerun resumes; the run does not go on with fewer plants). A resumed run
 restores learner, optimisers, replay and counters, and starts fresh episodes (wall-clock runs are not
 bit-exact). The collector and its weight-sync scheme are shut down explicitly, so the process exits.
 """
 from __future__ import annotations
 
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -45,6 +58,8 @@ from torchrl_mpc.persistence import CheckpointError, NonFiniteError, save_buffer
 from torchrl_mpc.trainers.online_run import OnlineRun
 
 __all__ = ["AsyncRunner", "MPCActivity", "PlantStats"]
+
+BACKENDS = ("process", "ray")
 
 
 class MPCActivity(TensorDictModuleBase):
@@ -128,6 +143,62 @@ class PlantStats:
                      mpc_fraction=row["mpc_steps"] / max(row["steps"], 1)) for i, row in enumerate(self.rows)]
 
 
+class _Publisher:
+    """Publishes the newest offered weights from a thread of its own (a Ray publish waits for every plant to
+    finish its batch). An offer replaces an older one still waiting; only the newest weights are worth sending."""
+
+    def __init__(self, collector: ScaffoldedCollector, on_sent: Callable[[int], None]):
+        self.collector, self.on_sent = collector, on_sent
+        self.failure: list[BaseException] = []
+        self._pending: tuple[int, TensorDictBase] | None = None
+        self._closed = False
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._loop, name="weights-publish", daemon=True)
+        self._thread.start()
+
+    def offer(self, version: int, snapshot: TensorDictBase) -> None:
+        with self._cond:
+            self._pending = (version, snapshot)
+            self._cond.notify()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                if self._pending is None:  # closed, nothing left to send
+                    return
+                (version, snapshot), self._pending = self._pending, None
+            try:
+                self.collector.send(version, snapshot)
+            except BaseException as err:  # a plant lost mid-publish: the run stops
+                self.failure.append(err)
+                return
+            self.on_sent(version)
+
+    def close(self, timeout: float) -> None:
+        """Send what is pending, then stop (waits up to ``timeout`` seconds for the last publish)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout=timeout)
+
+
+def _host_and_pid(actor) -> tuple[str, int]:  # run inside a Ray actor (through __ray_call__)
+    return socket.gethostname(), os.getpid()
+
+
+def _worker_pids(collector: ScaffoldedCollector, backend: str) -> list[int | None]:
+    """Each plant's process id, where this process can read its CPU time (``None`` for one on another node)."""
+    if backend == "process":
+        return [p.pid for p in getattr(collector.collector, "procs", [])]
+    import ray
+
+    actors = collector.collector.remote_collectors
+    where = ray.get([actor.__ray_call__.remote(_host_and_pid) for actor in actors], timeout=60)
+    return [pid if host == socket.gethostname() else None for host, pid in where]
+
+
 def _cpu_seconds(pid: int) -> float | None:
     try:
         with open(f"/proc/{pid}/stat") as f:
@@ -162,6 +233,14 @@ class AsyncRunner:
         plants_table: a :class:`~torchrl_mpc.persistence.MetricsTable` for per-plant rows at every evaluation.
         utd_warning (float): at every evaluation, warn when the updates per collected step since the last one
             fell below this share of the learner's ``utd`` (a learner starved by a busy machine; 0: never).
+        backend (str): where the plants run: ``"process"`` (one worker process each, on this machine) or
+            ``"ray"`` (one Ray actor each, on a Ray cluster; needs ``pip install torchrl_mpc[ray]``).
+        ray_plant_resources (dict, optional): with ``backend="ray"``, the Ray resources each plant's actor asks
+            for (``ray.remote`` options; ``{"num_cpus": 1}`` when ``None``), e.g.
+            ``{"num_cpus": 1, "resources": {"rig": 1}}`` to place each plant on a node started with a ``rig``.
+        ray_init_config (dict, optional): with ``backend="ray"``, ``ray.init``'s arguments when no Ray runtime is
+            up in this process (``None``: ``ray.init()``, which joins ``RAY_ADDRESS`` or the cluster this node
+            joined with ``ray start``, else starts a local one).
 
     Examples:
         Wiring the driver to your own plants (a real rig's env factory works the same way)::
@@ -207,6 +286,9 @@ class AsyncRunner:
         tick_s: float = 0.1,
         plants_table=None,
         utd_warning: float = 0.5,
+        backend: str = "process",
+        ray_plant_resources: dict | None = None,
+        ray_init_config: dict | None = None,
     ):
         if not plants:
             raise ValueError("AsyncRunner needs at least one plant (an env constructor per plant)")
@@ -217,6 +299,18 @@ class AsyncRunner:
                                  ("learner_nice", learner_nice, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"{name}={value!r} is not allowed: it must be an integer >= {low}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend={backend!r} is not allowed: use one of {BACKENDS}")
+        if backend != "ray" and (ray_plant_resources is not None or ray_init_config is not None):
+            raise ValueError(f"ray_plant_resources and ray_init_config are for backend='ray', not {backend!r}")
+        if backend == "ray":
+            try:
+                import ray  # noqa: F401
+            except ImportError as err:
+                raise ImportError("backend='ray' needs Ray: pip install 'torchrl_mpc[ray]' (or pip install ray)") from err
+        self.backend = backend
+        self.ray_options = dict(remote_configs=dict(ray_plant_resources or {"num_cpus": 1}),
+                                ray_init_config=dict(ray_init_config or {}))
         if learner_nice > 19:
             raise ValueError(f"learner_nice={learner_nice} is not allowed: it must be in [0, 19]")
         self.run_, self.plants, self.schedule = run, list(plants), schedule
@@ -234,6 +328,7 @@ class AsyncRunner:
         self._lock = threading.Lock()  # the replay and the counters: written by the feed thread, read by the learner
         self._failure: list[BaseException] = []
         self._arrived = threading.Event()
+        self._stopping = threading.Event()  # set before the runner stops the plants itself: their errors are expected
 
     def _row_extra(self) -> dict:
         steps = self.run_.learner.counters["online_steps"]
@@ -252,7 +347,8 @@ class AsyncRunner:
                     self.stats.add(batch, learner.counters["updates"])
                 self._arrived.set()
         except BaseException as err:  # a plant process died, or a batch could not be stored
-            self._failure.append(err)
+            if not self._stopping.is_set():
+                self._failure.append(err)
         finally:
             self._arrived.set()
 
@@ -292,33 +388,41 @@ class AsyncRunner:
         run.begin(self._row_extra)
         self._last_eval = (counters["online_steps"], counters["updates"])
         remaining = max(self.total_steps - counters["online_steps"], self.frames_per_batch)
+        on_ray = self.backend == "ray"
         collector = ScaffoldedCollector(
             self.plants, self.policy, self.mpc, self.schedule, frames_per_batch=self.frames_per_batch,
-            total_frames=-(-remaining // self.frames_per_batch) * self.frames_per_batch,
-            seed=self.seed + counters["online_steps"], backend="process", sync=False,
+            # Ray's plants run until this runner stops them (after the last publish reached them): a Ray
+            # collector that has its frames stops its actors at once, a publish in flight or not.
+            total_frames=2**62 if on_ray else -(-remaining // self.frames_per_batch) * self.frames_per_batch,
+            seed=self.seed + counters["online_steps"], backend=self.backend, sync=False,
             # A resumed run goes on where the schedule was: each plant has run its share of the steps.
             schedule_step=counters["online_steps"] // len(self.plants), weights_version=counters["updates"],
+            **(dict(backend_options=dict(self.ray_options)) if on_ray else {}),
         )
         learner.new_collector()
-        worker_pids = [p.pid for p in getattr(collector.collector, "procs", [])]
-        threads = self.threads_with_mpc
+        publisher = _Publisher(collector, self._published) if on_ray else None
+        processes = [("learner", os.getpid())] + [(f"plant{i}", pid) for i, pid in
+                                                  enumerate(_worker_pids(collector, self.backend))]
+        threads = self.threads if on_ray else self.threads_with_mpc
         torch.set_num_threads(threads)
         if self.nice:
             os.nice(self.nice)  # after the workers started (they inherit the priority at spawn)
-        cpu0 = {pid: _cpu_seconds(pid) for pid in [os.getpid(), *worker_pids]}
+        cpu0 = {name: None if pid is None else _cpu_seconds(pid) for name, pid in processes}
         wall0 = time.perf_counter()
         feeder = threading.Thread(target=self._feed, args=(collector,), name="plant-feed", daemon=True)
         feeder.start()
         seen = counters["online_steps"]
         try:
             while True:
-                if self._failure:
-                    raise RuntimeError(f"a plant stopped: {self._failure[0]}") from self._failure[0]
+                failure = self._failure or (publisher.failure if publisher is not None else [])
+                if failure:
+                    raise RuntimeError(f"a plant stopped: {failure[0]}") from failure[0]
                 with self._lock:
                     steps = counters["online_steps"]
                 if steps >= self.total_steps or not feeder.is_alive():
                     break
-                wanted = self.threads_with_mpc if self.mpc.planning(within_s=2 * self.tick_s) else self.threads
+                planning = not on_ray and self.mpc.planning(within_s=2 * self.tick_s)
+                wanted = self.threads_with_mpc if planning else self.threads
                 if wanted != threads:  # fewer threads while an MPC plans, all once none has for two ticks
                     threads = wanted
                     torch.set_num_threads(threads)
@@ -340,19 +444,25 @@ class AsyncRunner:
                 learner.update(batch)
                 if counters["updates"] % self.publish_every == 0:
                     learner.sync_plant_actor()
-                    collector.publish(counters["updates"])
-                    counters["publishes"] += 1
+                    if publisher is not None:  # sent by its thread: the learner goes on meanwhile
+                        publisher.offer(counters["updates"], collector.snapshot(counters["updates"]))
+                    else:
+                        collector.publish(counters["updates"])
+                        counters["publishes"] += 1
+            wall = time.perf_counter() - wall0
+            cpu1 = {name: None if pid is None else _cpu_seconds(pid) for name, pid in processes}
+            if publisher is not None:
+                publisher.close(timeout=60)  # the last weights reach the plants, then they stop
+                self._stopping.set()
+                _stop_after_batches_in_flight(collector)
             feeder.join(timeout=30)
             if self._failure:
                 raise RuntimeError(f"a plant stopped: {self._failure[0]}") from self._failure[0]
         except BaseException as err:
-            self._stop_safely(collector, feeder, err)
+            self._stop_safely(collector, feeder, err, publisher)
             raise
-        wall = time.perf_counter() - wall0
-        cpu1 = {pid: _cpu_seconds(pid) for pid in cpu0}
-        cpu_share = {("learner" if pid == os.getpid() else f"plant{worker_pids.index(pid)}"):
-                     (None if cpu0[pid] is None or cpu1[pid] is None else round((cpu1[pid] - cpu0[pid]) / wall, 3))
-                     for pid in cpu0}
+        cpu_share = {name: (None if cpu0[name] is None or cpu1[name] is None
+                            else round((cpu1[name] - cpu0[name]) / wall, 3)) for name in cpu0}
         _shutdown(collector)
         feeder.join(timeout=10)
         if counters["online_steps"] >= counters["next_eval"]:
@@ -369,7 +479,7 @@ class AsyncRunner:
         plan = np.asarray(stats.plan_ms) if stats.plan_ms else np.asarray([np.nan])
         stale = np.asarray(stats.staleness) if stats.staleness else np.asarray([np.nan])
         return dict(
-            time_scale=0.1 / self.tick_s, plants=len(self.plants),
+            time_scale=0.1 / self.tick_s, plants=len(self.plants), backend=self.backend,
             online_steps=counters["online_steps"], online_minutes=counters["online_steps"] / 600.0, wall_s=wall_s,
             deadline_miss_pct=100.0 * misses / steps,
             policy_miss_pct=100.0 * counters["misses_policy"] / max(steps - counters["mpc_steps"], 1),
@@ -385,9 +495,18 @@ class AsyncRunner:
             plants_table=stats.table(counters["online_steps"]), first_misses=stats.misses,
         )
 
-    def _stop_safely(self, collector: ScaffoldedCollector, feeder: threading.Thread, err: BaseException) -> None:
-        """The learner failed: stop the plants (they hold their last targets), keep what was learned and collected."""
+    def _published(self, version: int) -> None:
+        with self._lock:
+            self.run_.learner.counters["publishes"] += 1
+
+    def _stop_safely(self, collector: ScaffoldedCollector, feeder: threading.Thread, err: BaseException,
+                     publisher: _Publisher | None = None) -> None:
+        """The learner failed or a plant was lost: stop the plants (they hold their last targets), keep what was
+        learned and collected."""
         print(f"AsyncRunner: stopping the plants after {type(err).__name__}: {err}")
+        if publisher is not None:
+            publisher.close(timeout=10)  # a lost plant never takes its publish: do not wait long for it
+        self._stopping.set()
         _shutdown(collector)
         feeder.join(timeout=10)
         try:
@@ -397,6 +516,16 @@ class AsyncRunner:
             path = Path(self.run_.out) / "replay_at_failure"
             save_buffer(self.run_.learner.replay.online_buffer, path)
             print(f"AsyncRunner: the learner could not be checkpointed ({save_err}); the online replay is in {path}")
+
+
+def _stop_after_batches_in_flight(collector: ScaffoldedCollector) -> None:
+    """Ask TorchRL's Ray collector to stop once the batches in flight are in: its iterator (the feed thread) then
+    shuts its actors down itself, instead of racing a shutdown from here."""
+    stop = getattr(collector.collector, "_stop_event", None)
+    if stop is None:
+        _shutdown(collector)
+    else:
+        stop.set()
 
 
 def _shutdown(collector: ScaffoldedCollector) -> None:
