@@ -11,12 +11,19 @@ Examples:
 """
 from __future__ import annotations
 
-__all__ = ["CONTROLLER_KEY", "MPC", "POLICY", "TRANSITION_KEYS", "WEIGHTS_VERSION_KEY", "controller_label"]
+__all__ = ["CONTROLLER_KEY", "MPC", "POLICY", "PREDICTED_OBSERVATION_KEY", "REFUSED_ACTION_KEY", "RISK_KEY",
+           "SHIELD_INTERVENED_KEY", "TRANSITION_KEYS", "WEIGHTS_VERSION_KEY", "controller_label"]
 
 CONTROLLER_KEY = "controller"  # on every transition: who acted
 POLICY = 0  # the learned policy
 MPC = 1  # the scaffold controller (the MPC, or a fallback acting on its behalf)
 WEIGHTS_VERSION_KEY = "weights_version"  # per step: the version of the learned weights the step acted with
+
+# What the safety shield writes beside the action, per step, for the learner to read.
+SHIELD_INTERVENED_KEY = "shield_intervened"  # a drop was predicted: this step started a fallback chunk
+REFUSED_ACTION_KEY = "shield_refused_action"  # the policy's action the shield did not send (zeros elsewhere)
+PREDICTED_OBSERVATION_KEY = "shield_predicted_observation"  # the twin's observation one step after that action
+RISK_KEY = "shield_risk"  # the risk critic's drop probability for the policy's proposed action
 
 # The keys every stored transition has, in the offline (MPC) and the online replay alike: a merged
 # minibatch keeps only the keys both sources hold, so both store exactly these.

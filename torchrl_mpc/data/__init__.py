@@ -1,10 +1,12 @@
 """Replay for the learning pipeline: the mixed offline/online buffer, the return-weighted episode sampler,
-and the next-action transform that Soft-SARSA's targets need.
+the next-action transform that Soft-SARSA's targets need, and the safety shield's refusals as failure rows.
 
 Saving and loading buffers and checkpoints is :mod:`torchrl_mpc.persistence`.
 """
 from torchrl_mpc.data.episode_sampler import ReturnWeightedEpisodeSampler
 from torchrl_mpc.data.mixed_replay import OFFLINE, ONLINE, MixedReplayBuffer
 from torchrl_mpc.data.next_action import AddNextAction, add_next_action
+from torchrl_mpc.data.refused import refused_transitions
 
-__all__ = ["AddNextAction", "MixedReplayBuffer", "OFFLINE", "ONLINE", "ReturnWeightedEpisodeSampler", "add_next_action"]
+__all__ = ["AddNextAction", "MixedReplayBuffer", "OFFLINE", "ONLINE", "ReturnWeightedEpisodeSampler", "add_next_action",
+           "refused_transitions"]

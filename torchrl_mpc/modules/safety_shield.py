@@ -26,7 +26,17 @@ The twin's prediction is nominal (no latency, nominal friction and masses): it m
 reality gap causes, and it flags some that would not happen. ``drop_radius`` trades the two. A
 ``drop_predictor`` (:class:`~torchrl_mpc.modules.DropPredictor`, fitted on the plant's own rollouts) is a
 second, earlier warning: when it warns on the measured state and the proposed action, the fallback takes
-over without the look-ahead (counted in ``stats["predictor_interventions"]``).
+over without the look-ahead (counted in ``stats["predictor_interventions"]``). A ``risk_critic`` (the network of
+a :class:`~torchrl_mpc.objectives.RiskCriticLoss`, learned from the replay's drops) is a third: where its drop
+probability for the proposed action is above ``risk_threshold``, the fallback takes over, again without the
+look-ahead (``stats["risk_interventions"]``); every step then carries that probability as ``shield_risk``.
+
+The blocked action is data: with ``record_refused=True`` every step also carries ``shield_refused_action`` (the
+policy's action the shield did not send, on the steps that started a chunk; zeros elsewhere) and
+``shield_predicted_observation`` (the observation the twin predicts one step after that action). The learner
+(:class:`~torchrl_mpc.trainers.OnlineLearner` with ``learn_from_refusals``, through
+:func:`~torchrl_mpc.data.refused_transitions`) turns them into failure transitions for the policy; the step
+itself, acted by the fallback, stays the MPC's.
 """
 from __future__ import annotations
 
@@ -47,7 +57,15 @@ from torchrl_mpc.envs.rotations import twist_angle
 from torchrl_mpc.envs.scene import action_to_targets, targets_to_action
 from torchrl_mpc.envs.task import DROP_RADIUS, ROTATION_OBS_DIM, obs_slices
 from torchrl_mpc.envs.twin import DigitalTwin
-from torchrl_mpc.keys import CONTROLLER_KEY, MPC, POLICY
+from torchrl_mpc.keys import (
+    CONTROLLER_KEY,
+    MPC,
+    POLICY,
+    PREDICTED_OBSERVATION_KEY,
+    REFUSED_ACTION_KEY,
+    RISK_KEY,
+    SHIELD_INTERVENED_KEY,
+)
 from torchrl_mpc.modules.costs import drop_margin
 from torchrl_mpc.modules.drop_predictor import DropPredictor
 from torchrl_mpc.modules.mpc import MPCPolicy
@@ -55,7 +73,7 @@ from torchrl_mpc.modules.mpc import MPCPolicy
 __all__ = ["SafetyShield", "FALLBACKS"]
 
 _OBS = obs_slices()
-_SHIELD_KEYS = ("shield_intervened", "shield_hold", "shield_ms")
+_SHIELD_KEYS = (SHIELD_INTERVENED_KEY, "shield_hold", "shield_ms")
 FALLBACKS = ("mpc", "hold", "safer")
 
 
@@ -91,6 +109,17 @@ class SafetyShield(TensorDictModuleBase):
             centre, or below the palm (default: the task's rule, 0.10 m).
         drop_predictor: a :class:`~torchrl_mpc.modules.DropPredictor` (or the path of one it saved): where it
             warns, the fallback takes over without asking the twin; ``None``: the twin's look-ahead alone.
+        risk_critic: a TensorDict module reading the observation and the action and writing the logit of the
+            drop probability at ``risk_logit_key`` (trailing entries, e.g. ensemble members, are averaged), such
+            as :class:`~torchrl_mpc.objectives.RiskCriticLoss`'s ``risk_network``; where the probability of the
+            proposed action is above ``risk_threshold`` the fallback takes over without asking the twin.
+            ``None``: no risk warning.
+        risk_threshold: the drop probability above which the risk critic warns, in ``(0, 1)``.
+        risk_logit_key: where the risk critic writes its logit.
+        record_refused: write ``shield_refused_action`` and ``shield_predicted_observation`` on every step
+            (the learner's failure transitions); ``False`` (default) keeps the outputs as they were.
+        observation_dim: the policy's observation size (the predicted observation's; 60 for rotation, 61 with
+            the reorientation goal, which the prediction carries over).
         observation_key, action_key, is_init_key, measured_state_key: tensordict keys.
 
     Examples:
@@ -118,6 +147,11 @@ class SafetyShield(TensorDictModuleBase):
         fallback: str = "mpc",
         drop_radius: float | None = None,
         drop_predictor: DropPredictor | str | None = None,
+        risk_critic: TensorDictModuleBase | None = None,
+        risk_threshold: float = 0.5,
+        risk_logit_key="risk_logit",
+        record_refused: bool = False,
+        observation_dim: int = ROTATION_OBS_DIM,
         observation_key="observation",
         action_key="action",
         is_init_key="is_init",
@@ -153,8 +187,13 @@ class SafetyShield(TensorDictModuleBase):
         if drop_predictor is not None and not isinstance(drop_predictor, DropPredictor):
             raise TypeError(f"drop_predictor must be a DropPredictor or the path of one, "
                             f"got {type(drop_predictor).__name__}")
+        if isinstance(risk_threshold, bool) or not isinstance(risk_threshold, (int, float)) \
+                or not 0.0 < risk_threshold < 1.0:
+            raise ValueError(f"risk_threshold must be a probability in (0, 1), got {risk_threshold!r}")
         self.policy, self.mpc, self.twins = policy, mpc, twins
         self.drop_predictor = drop_predictor
+        self.risk_critic, self.risk_threshold, self.risk_logit_key = risk_critic, float(risk_threshold), risk_logit_key
+        self.record_refused, self.observation_dim = bool(record_refused), int(observation_dim)
         self.lookahead, self.chunk_length, self.fallback = lookahead, chunk_length, fallback
         self.drop_radius = DROP_RADIUS if drop_radius is None else float(drop_radius)
         self.observation_key, self.action_key, self.is_init_key = observation_key, action_key, is_init_key
@@ -162,13 +201,15 @@ class SafetyShield(TensorDictModuleBase):
         self.in_keys = list(dict.fromkeys([observation_key, measured_state_key, is_init_key]
                                           + list(policy.in_keys) + list(mpc.in_keys)))
         self.out_keys = list(dict.fromkeys(list(policy.out_keys) + list(mpc.out_keys)
-                                           + [CONTROLLER_KEY, *_SHIELD_KEYS]))
+                                           + [CONTROLLER_KEY, *_SHIELD_KEYS] + self._extra_keys()))
         self._datas = [twin.make_data() for twin in twins]
         self._substeps = [int(round(CONTROL_DT / twin.model.opt.timestep)) for twin in twins]
         self._palm = self._datas[0].site_xpos[twins[0].index.palm_site].copy()
         self._remaining: dict[int, int] = {}  # per env row: MPC steps left in the current intervention
         self.stats = dict(checks=0, interventions=0, predictor_interventions=0, policy_steps=0, mpc_steps=0,
                           hold_steps=0)
+        if risk_critic is not None:
+            self.stats["risk_interventions"] = 0
         self._decision_ms: list[float] = []
 
     @property
@@ -178,7 +219,17 @@ class SafetyShield(TensorDictModuleBase):
         spec["shield_intervened"] = Binary(shape=(), dtype=torch.bool)
         spec["shield_hold"] = Binary(shape=(), dtype=torch.bool)
         spec["shield_ms"] = Unbounded((), dtype=torch.float32)
+        if self.risk_critic is not None:
+            spec[RISK_KEY] = Bounded(0.0, 1.0, shape=(), dtype=torch.float32)
+        if self.record_refused:
+            spec[REFUSED_ACTION_KEY] = Bounded(-1.0, 1.0, shape=(16,), dtype=torch.float32)
+            spec[PREDICTED_OBSERVATION_KEY] = Unbounded((self.observation_dim,), dtype=torch.float32)
         return spec
+
+    def _extra_keys(self) -> list[str]:
+        """The optional outputs: the risk of the proposed action, the refused action and its predicted outcome."""
+        return ([RISK_KEY] if self.risk_critic is not None else []) + (
+            [REFUSED_ACTION_KEY, PREDICTED_OBSERVATION_KEY] if self.record_refused else [])
 
     def reset(self) -> None:
         """Forget every env's intervention and the counters."""
@@ -259,6 +310,21 @@ class SafetyShield(TensorDictModuleBase):
                 action = self.policy(td).get(self.action_key)[0].detach().cpu().double().numpy()
         return self.lookahead, margin
 
+    def _predict_observation(self, obs: np.ndarray, measured: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The observation the (first) twin predicts one control step after ``action`` from ``measured``."""
+        twin, data = self.twins[0], self._datas[0]
+        twin.set_state(data, measured)
+        data.ctrl[:] = action_to_targets(action)
+        mujoco.mj_step(twin.model, data, self._substeps[0])
+        return self._twin_observation(twin, data, obs, measured[MEASURED_STATE_LAYOUT["object_quat"]], action)
+
+    def _risk(self, proposed: TensorDictBase) -> torch.Tensor:
+        """The risk critic's drop probability for each row's proposed action (``(n,)``, on the CPU)."""
+        with torch.no_grad():
+            td = self.risk_critic(proposed.select(*self.risk_critic.in_keys).clone(False))
+        logit = td.get(self.risk_logit_key)
+        return torch.sigmoid(logit.reshape(proposed.shape[0], -1).float().mean(-1)).cpu()
+
     def _hold_is_safer(self, row: int, measured: np.ndarray) -> bool:
         """The ``safer`` fallback's choice for ``row``: whether holding the last command keeps the object on
         the twin where the MPC's plan (planned for this step, then its last target held) would not, or keeps it
@@ -281,6 +347,9 @@ class SafetyShield(TensorDictModuleBase):
         flat = tensordict.reshape(-1)
         n = flat.shape[0]
         obs_all = flat.get(self.observation_key)
+        if self.record_refused and obs_all.shape[-1] != self.observation_dim:
+            raise ValueError(f"the shield records predicted observations of {self.observation_dim} entries "
+                             f"(observation_dim) but the observation has {obs_all.shape[-1]}")
         if obs_all.shape[-1] < ROTATION_OBS_DIM or flat.get(self.measured_state_key).shape[-1] != MEASURED_STATE_DIM:
             raise ValueError(f"the shield expects a hand-task observation ({ROTATION_OBS_DIM}+ entries) and a "
                              f"{MEASURED_STATE_DIM}-entry measured state, got {obs_all.shape[-1]} and "
@@ -294,6 +363,8 @@ class SafetyShield(TensorDictModuleBase):
         actions_np = proposed.get(self.action_key).detach().cpu().double().numpy()
         warns = (self.drop_predictor.warns(torch.as_tensor(measured_np), torch.as_tensor(actions_np)).cpu()
                  if self.drop_predictor is not None else torch.zeros(n, dtype=torch.bool))
+        risk = self._risk(proposed) if self.risk_critic is not None else None
+        risky = risk > self.risk_threshold if risk is not None else torch.zeros(n, dtype=torch.bool)
         policy_ms = 1e3 * (time.perf_counter() - start) / n
 
         controller = torch.full((n,), POLICY, dtype=torch.int64)
@@ -307,8 +378,11 @@ class SafetyShield(TensorDictModuleBase):
                 continue
             t0 = time.perf_counter()
             self.stats["checks"] += 1
-            if bool(warns[i]) or self._predicts_drop(obs_np[i], measured_np[i], actions_np[i], obs_all.device):
+            if bool(warns[i]) or bool(risky[i]) or self._predicts_drop(obs_np[i], measured_np[i], actions_np[i],
+                                                                         obs_all.device):
                 self.stats["predictor_interventions"] += int(warns[i])
+                if risk is not None:
+                    self.stats["risk_interventions"] += int(risky[i])
                 intervened[i] = True  # a predicted drop: the MPC takes over
                 controller[i] = MPC
                 self._remaining[i] = self.chunk_length
@@ -316,6 +390,16 @@ class SafetyShield(TensorDictModuleBase):
             check_ms[i] = 1e3 * (time.perf_counter() - t0)
 
         out = proposed
+        if self.record_refused:
+            # The policy's action the shield refused, and where the twin says it leads: the learner's failure data.
+            refused = torch.zeros(n, 16)
+            predicted = torch.zeros(n, self.observation_dim)
+            for i in intervened.nonzero().squeeze(-1).tolist():
+                t0 = time.perf_counter()
+                refused[i] = torch.as_tensor(actions_np[i], dtype=torch.float32)
+                predicted[i] = torch.as_tensor(self._predict_observation(obs_np[i], measured_np[i], actions_np[i]),
+                                               dtype=torch.float32)
+                check_ms[i] += 1e3 * (time.perf_counter() - t0)
         # The MPC's outputs get fresh tensors on every step, zero where the policy acted: a key the collector
         # carries from the last step (its buffers hold every spec key) must not pass as this step's output.
         for key, leaf in self.mpc.spec.items(include_nested=True, leaves_only=True):
@@ -352,8 +436,13 @@ class SafetyShield(TensorDictModuleBase):
         self.stats["hold_steps"] += int(hold.sum())
         device = obs_all.device
         out.set(CONTROLLER_KEY, controller.to(device))
-        out.set("shield_intervened", intervened.to(device))
+        out.set(SHIELD_INTERVENED_KEY, intervened.to(device))
         out.set("shield_hold", hold.to(device))
         out.set("shield_ms", decision.to(device=device, dtype=torch.float32))
+        if risk is not None:
+            out.set(RISK_KEY, risk.to(device))
+        if self.record_refused:
+            out.set(REFUSED_ACTION_KEY, refused.to(device))
+            out.set(PREDICTED_OBSERVATION_KEY, predicted.to(device))
         tensordict.update(out.reshape(batch_shape))
         return tensordict

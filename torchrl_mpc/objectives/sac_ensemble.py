@@ -252,13 +252,15 @@ class EnsembleSACLoss(EnsembleCriticLoss):
         return tanh_normal_rsample(*self._policy_params(tensordict, next=next))
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """:math:`L_\\pi`; metadata holds the (detached) ``log_prob`` of the fresh actions."""
+        """:math:`L_\\pi`; metadata holds the (detached) ``log_prob`` of the fresh actions and the actions
+        themselves (``action``, reparameterised: a penalty on them, e.g. :meth:`RiskCriticLoss.actor_penalty
+        <torchrl_mpc.objectives.RiskCriticLoss.actor_penalty>`, reaches the actor)."""
         action, log_prob = self._sample_policy(tensordict, next=False)
         x = self._critic_input(tensordict, action, next=False)
         # Detached critic parameters: the actor loss moves the actor only.
         q = self._ensemble.forward_members(x, self._critic_params(detach=True), matmul_dtype=self.matmul_dtype).squeeze(-1)
         loss = self.alpha * log_prob - q.mean(0)
-        return reduce_loss(loss, self.reduction), {"log_prob": log_prob.detach()}
+        return reduce_loss(loss, self.reduction), {"log_prob": log_prob.detach(), "action": action}
 
     def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """:math:`L_Q`; metadata holds the Q-values and targets (detached)."""

@@ -8,6 +8,12 @@ every ``actor_every`` calls, REDQ's schedule), keeps a CPU copy of the actor for
 on another device, and commits itself (networks, optimisers, warm-up, counters, random states and the
 online replay's rows) as one :class:`~torchrl_mpc.persistence.CheckpointStore` generation.
 
+Two optional safety signals, both off by default (the paper's learner): the safety shield's refused actions
+as failure transitions (``learn_from_refusals``: :func:`~torchrl_mpc.data.refused_transitions` rows added to
+the online replay beside each batch), and a risk critic (``risk_loss``, a
+:class:`~torchrl_mpc.objectives.RiskCriticLoss`) updated with every critic update, which can also penalise the
+actor (``risk_actor_weight``) and which the shield can warn on (:attr:`OnlineLearner.plant_risk_network`).
+
 It knows nothing of the clock or of processes: the drivers (:class:`~torchrl_mpc.trainers.LockstepRunner`,
 :class:`~torchrl_mpc.trainers.AsyncRunner`) decide when it records, learns and saves.
 """
@@ -21,8 +27,10 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_mpc.data import MixedReplayBuffer, add_next_action
-from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, TRANSITION_KEYS
+from torchrl_mpc.data import MixedReplayBuffer, add_next_action, refused_transitions
+from torchrl_mpc.data.refused import NEXT_OBSERVATIONS
+from torchrl_mpc.envs.task import HandTaskEnv
+from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, SHIELD_INTERVENED_KEY, TRANSITION_KEYS
 from torchrl_mpc.persistence import (
     LEARNER_FILE,
     CheckpointError,
@@ -44,7 +52,7 @@ REPLAY_PREFIX = "replay/online"    # the online buffer's chunk files inside a ch
 # What every run counts; the drivers add their own keys (next evaluation, wall time, ...) to the same dict,
 # so that one checkpoint holds them all.
 COUNTERS = ("online_steps", "updates", "actor_updates", "drops", "mpc_drops", "episodes", "mpc_steps",
-            "misses_policy", "misses_mpc", "shield_interventions")
+            "misses_policy", "misses_mpc", "shield_interventions", "refused_transitions")
 
 
 class OnlineLearner:
@@ -65,6 +73,18 @@ class OnlineLearner:
         utd (int): critic updates per collected step that :meth:`learn` runs. Defaults to ``8`` (paper).
         device: where the networks, losses and sampled batches live. The plants act with
             :attr:`plant_actor`, a CPU copy refreshed by :meth:`sync_plant_actor` (the actor itself on CPU).
+        learn_from_refusals (bool): add the safety shield's refused actions to the online replay as terminal
+            failure transitions (the batches must come from a ``SafetyShield(record_refused=True)``; counted in
+            ``counters["refused_transitions"]``). Defaults to ``False``.
+        refusal_reward (float): their reward. Defaults to the hand tasks' drop penalty (-50).
+        refusal_next_observation (str): their next observation, ``"predicted"`` (the twin's) or ``"same"``.
+        risk_loss: a :class:`~torchrl_mpc.objectives.RiskCriticLoss` built on ``actor``, updated once per critic
+            update from the same minibatch, or ``None`` (default). The replay holds no drop flag: build it with
+            ``failure_reward`` (the drop penalty) unless the stored keys hold its ``failure`` key.
+        risk_lr (float): Adam learning rate of the risk critic. Defaults to ``3e-4``.
+        risk_actor_weight (float): the weight :math:`w` of the risk penalty added to the actor's loss
+            (:meth:`RiskCriticLoss.actor_penalty <torchrl_mpc.objectives.RiskCriticLoss.actor_penalty>`); ``0``
+            (default) leaves the actor's loss as SAC's.
 
     Examples:
         >>> import torch
@@ -102,6 +122,12 @@ class OnlineLearner:
         actor_every: int = 1,
         utd: int = 8,
         device: torch.device | str = "cpu",
+        learn_from_refusals: bool = False,
+        refusal_reward: float = HandTaskEnv.drop_penalty,
+        refusal_next_observation: str = "predicted",
+        risk_loss=None,
+        risk_lr: float = 3e-4,
+        risk_actor_weight: float = 0.0,
     ):
         for name, value in dict(actor_lr=actor_lr, critic_lr=critic_lr, alpha_lr=alpha_lr).items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
@@ -110,6 +136,19 @@ class OnlineLearner:
                                  ("utd", utd, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"{name}={value!r} is not allowed: it must be an integer >= {low}")
+        if refusal_next_observation not in NEXT_OBSERVATIONS:
+            raise ValueError(f"refusal_next_observation={refusal_next_observation!r} is not allowed: it must be one "
+                             f"of {NEXT_OBSERVATIONS}")
+        if isinstance(risk_lr, bool) or not isinstance(risk_lr, (int, float)) or not risk_lr > 0:
+            raise ValueError(f"risk_lr={risk_lr!r} is not allowed: it must be a number > 0")
+        if isinstance(risk_actor_weight, bool) or not isinstance(risk_actor_weight, (int, float)) \
+                or not risk_actor_weight >= 0:
+            raise ValueError(f"risk_actor_weight={risk_actor_weight!r} is not allowed: it must be a number >= 0")
+        if risk_actor_weight > 0 and risk_loss is None:
+            raise ValueError(f"risk_actor_weight={risk_actor_weight} penalises the actor by a risk critic: give risk_loss")
+        self.learn_from_refusals, self.refusal_reward = bool(learn_from_refusals), float(refusal_reward)
+        self.refusal_next_observation = refusal_next_observation
+        self.risk_actor_weight = float(risk_actor_weight)
         self.device = torch.device(device)
         self.actor, self.loss, self.replay = actor.to(self.device), loss.to(self.device), replay
         self.actor_every, self.utd = actor_every, utd
@@ -120,12 +159,21 @@ class OnlineLearner:
             critic=torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=critic_lr),
             alpha=torch.optim.Adam([loss.log_alpha], lr=alpha_lr),
         )
+        self.risk_loss = risk_loss.to(self.device) if risk_loss is not None else None
+        # What the shield on the plants warns with: the risk network itself on a CPU learner, else a CPU copy.
+        self.plant_risk_network = None
+        if risk_loss is not None:
+            self.optimizers["risk"] = torch.optim.Adam(list(risk_loss.risk_network.parameters()), lr=risk_lr)
+            network = self.risk_loss.risk_network
+            self.plant_risk_network = network if self.device.type == "cpu" else copy.deepcopy(network).cpu()
         warmup = max(actor_warmup_updates, 1)
         self.actor_warmup = torch.optim.lr_scheduler.LambdaLR(self.optimizers["actor"],
                                                               lambda k: min(1.0, (k + 1) / warmup))
         self.counters: dict[str, Any] = dict.fromkeys(COUNTERS, 0)
         self.last_losses = dict(loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"),
                                 alpha=float("nan"))
+        if risk_loss is not None:
+            self.last_losses.update(loss_risk=float("nan"), risk_penalty=float("nan"))
         self._traj_offset = 0
 
     # -- collected data ---------------------------------------------------------------------------------
@@ -140,7 +188,8 @@ class OnlineLearner:
         ``episode_id`` (the collector's trajectory ids, unique across collectors and offset from the
         offline ids), ``episode_return`` and the recorded next action (Soft-SARSA's rows). Counts: steps,
         drops (and those in MPC steps), MPC steps, the safety shield's interventions and missed ticks per
-        controller (a wall-clock plant's ``deadline_missed``; none in lockstep).
+        controller (a wall-clock plant's ``deadline_missed``; none in lockstep). With ``learn_from_refusals``, the
+        shield's refusals are stored too, after the batch's own rows, as failure transitions.
         """
         steps, counters = batch.numel(), self.counters
         if CONTROLLER_KEY not in batch.keys():
@@ -156,14 +205,19 @@ class OnlineLearner:
         counters["drops"] += int(dropped.sum())
         counters["mpc_drops"] += int((dropped & by_mpc).sum())
         counters["mpc_steps"] += int(by_mpc.sum())
-        if "shield_intervened" in batch.keys():  # MPC chunks the shield started (their steps are MPC steps too)
-            counters["shield_interventions"] += int(batch["shield_intervened"].sum())
+        if SHIELD_INTERVENED_KEY in batch.keys():  # MPC chunks the shield started (their steps are MPC steps too)
+            counters["shield_interventions"] += int(batch[SHIELD_INTERVENED_KEY].sum())
         missed = batch.get(("next", "deadline_missed"), None)
         if missed is not None:
             missed = missed.reshape(batch.shape)
             counters["misses_policy"] += int((missed & ~by_mpc).sum())
             counters["misses_mpc"] += int((missed & by_mpc).sum())
         transitions = batch.select(*TRANSITION_KEYS, strict=True).reshape(-1)
+        if self.learn_from_refusals:
+            refused = refused_transitions(batch, reward=self.refusal_reward,
+                                          next_observation=self.refusal_next_observation)
+            counters["refused_transitions"] += refused.numel()
+            transitions = torch.cat([transitions, refused.to(transitions.device)])
         self.replay.extend(transitions)
         return transitions
 
@@ -182,12 +236,26 @@ class OnlineLearner:
         loss.update_target_params()
         self.counters["updates"] += 1
         out = dict(loss_qvalue=loss_q.item())
+        risk = self.risk_loss
+        if risk is not None:
+            loss_risk, _ = risk.risk_loss(batch)
+            optimizers["risk"].zero_grad(set_to_none=True)
+            loss_risk.backward()
+            optimizers["risk"].step()
+            risk.update_target_params()
+            out.update(loss_risk=loss_risk.item())
         if self.counters["updates"] % self.actor_every == 0:
             loss_pi, meta = loss.actor_loss(batch)
             loss_alpha, _ = loss.alpha_loss(meta["log_prob"])
             optimizers["actor"].zero_grad(set_to_none=True)
             optimizers["alpha"].zero_grad(set_to_none=True)
-            (loss_pi + loss_alpha).backward()  # the two losses reach disjoint parameters (EnsembleSACLoss)
+            total = loss_pi + loss_alpha
+            if self.risk_actor_weight > 0:
+                # The risk critic's parameters are detached in the penalty: it moves the actor only.
+                penalty, _ = risk.actor_penalty(batch, meta["action"])
+                total = total + self.risk_actor_weight * penalty
+                out.update(risk_penalty=penalty.item())
+            total.backward()  # the losses reach disjoint parameters (EnsembleSACLoss, RiskCriticLoss.actor_penalty)
             optimizers["actor"].step()
             optimizers["alpha"].step()
             self.actor_warmup.step()
@@ -208,11 +276,14 @@ class OnlineLearner:
         """Copy the learned weights into :attr:`plant_actor` (nothing to do on a CPU learner)."""
         if self.plant_actor is not self.actor:
             self.plant_actor.load_state_dict(self.actor.state_dict())
+        if self.risk_loss is not None and self.plant_risk_network is not self.risk_loss.risk_network:
+            self.plant_risk_network.load_state_dict(self.risk_loss.risk_network.state_dict())
 
     # -- state ------------------------------------------------------------------------------------------
     def components(self) -> dict[str, Any]:
         """Everything with a state that a checkpoint saves, by the names checkpoints have always used."""
-        return dict(actor=self.actor, sac_loss=self.loss, actor_warmup=self.actor_warmup,
+        risk = dict(risk_loss=self.risk_loss) if self.risk_loss is not None else {}
+        return dict(actor=self.actor, sac_loss=self.loss, actor_warmup=self.actor_warmup, **risk,
                     **{f"optim_{name}": opt for name, opt in self.optimizers.items()})
 
     def save(self, store: CheckpointStore, *, fingerprint: Mapping, extra: Mapping[str, Any] | None = None,
@@ -247,13 +318,16 @@ class OnlineLearner:
         set_rng_state(rest["rng"])
         restore_buffer(self.replay.online_buffer, generation, REPLAY_PREFIX, generation.meta["replay"])
         capacity = self.replay.online_buffer.storage.max_size
-        if len(self.replay.online_buffer) != min(self.counters["online_steps"], capacity):
+        rows = self.counters["online_steps"] + self.counters["refused_transitions"]  # the refusals have rows too
+        if len(self.replay.online_buffer) != min(rows, capacity):
             raise CheckpointError(f"{source}: the online replay holds {len(self.replay.online_buffer)} rows but the "
-                                  f"counters say {self.counters['online_steps']} online steps; the checkpoint is "
+                                  f"counters say {self.counters['online_steps']} online steps and "
+                                  f"{self.counters['refused_transitions']} refused transitions; the checkpoint is "
                                   "inconsistent")
         self.sync_plant_actor()
 
     def save_snapshot(self, path, *, fingerprint: Mapping) -> None:
         """The learner alone (actor, critics, targets, temperature) as one file, e.g. at 20 online minutes."""
-        save_learner_state(path, actor=self.actor, sac_loss=self.loss, config=dict(fingerprint),
+        risk = dict(risk_loss=self.risk_loss) if self.risk_loss is not None else {}
+        save_learner_state(path, actor=self.actor, sac_loss=self.loss, **risk, config=dict(fingerprint),
                            counters=dict(self.counters))

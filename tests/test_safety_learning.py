@@ -1,0 +1,352 @@
+"""Safety that learns: the shield's refused actions become failure transitions, a risk critic learns the drops,
+the shield warns on it, the actor can be penalised by it, and the learner's checkpoint keeps it."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from torchrl_mpc.data import MixedReplayBuffer, refused_transitions
+from torchrl_mpc.envs import make_env
+from torchrl_mpc.envs.task import obs_slices
+from torchrl_mpc.keys import (
+    CONTROLLER_KEY,
+    MPC,
+    POLICY,
+    PREDICTED_OBSERVATION_KEY,
+    REFUSED_ACTION_KEY,
+    RISK_KEY,
+    TRANSITION_KEYS,
+)
+from torchrl_mpc.modules import SafetyShield, make_actor, make_allegro_mpc, make_critic
+from torchrl_mpc.objectives import EnsembleSACLoss, RiskCriticLoss
+from torchrl_mpc.persistence import CheckpointStore
+from torchrl_mpc.trainers import OnlineLearner
+
+_OBS = obs_slices()
+# The scripted unsafe policy of tests/test_safety_shield.py: a shaking gait that throws the prism out of the
+# hand within half a second on the plant.
+_SHAKE = torch.tensor([1, 0, 0, 1, 0, 1, 1, 0, 0, 0, 1, 0, 1, 1, 0, 0], dtype=torch.bool)
+_BASE = torch.tensor([1, -1, 1, -1, -1, 1, 1, 1, -1, -1, -1, 1, -1, -1, 1, 1], dtype=torch.float32)
+
+
+def _shake(obs):
+    flipped = torch.where(obs[..., _OBS["prev_action"]] * _BASE > 0, -_BASE, _BASE)
+    return torch.where(_SHAKE, flipped, _BASE).expand(*obs.shape[:-1], 16).clone()
+
+
+SHAKE = TensorDictModule(_shake, ["observation"], ["action"])
+HOLD = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # Tiny networks: one intra-op thread is faster, and far faster on a machine shared with other work.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def mpc():
+    return make_allegro_mpc("hex45", horizon=2, num_samples=4, num_elites=2, seed=0)
+
+
+def _env():
+    return make_env("rotation", gap="nominal", seed=0, max_episode_steps=40)
+
+
+def _learner(obs, act, *, seed=0, risk=False, **kwargs) -> OnlineLearner:
+    torch.manual_seed(seed)
+    actor = make_actor(obs, act, num_cells=(16,))
+    loss = EnsembleSACLoss(actor, make_critic(obs, act, num_cells=(32,), ensemble_size=2), target_entropy=-float(act))
+    risk_loss = (RiskCriticLoss(make_critic(obs, act, num_cells=(16,), ensemble_size=1, out_key="risk_logit"), actor,
+                                failure_reward=-50.0) if risk else None)
+    replay = MixedReplayBuffer(None, offline_ratio=0.0, batch_size=32, online_capacity=10_000, min_online=8)
+    settings = dict(actor_lr=1e-3, critic_lr=3e-3, alpha_lr=1e-3, utd=1, actor_every=1, risk_loss=risk_loss) | kwargs
+    return OnlineLearner(actor, loss, replay, **settings)
+
+
+# -- 1. the blocked action is data -----------------------------------------------------------------------------
+def test_behind_the_shield_an_unsafe_policy_yields_its_refused_actions_and_the_twins_outcome(mpc):
+    shield = SafetyShield(SHAKE, mpc, lookahead=10, chunk_length=5, record_refused=True)
+    assert {REFUSED_ACTION_KEY, PREDICTED_OBSERVATION_KEY} <= set(shield.out_keys) and REFUSED_ACTION_KEY in shield.spec
+    rollout = _env().rollout(12, shield, break_when_any_done=True)
+    refused = rollout["shield_intervened"]
+    assert bool(refused[0]) and rollout.shape[0] == 12
+    # the refusal: what the policy proposed, not what was sent (the MPC acted, tagged as the MPC's)
+    proposed = _shake(rollout["observation"])
+    assert torch.equal(rollout[REFUSED_ACTION_KEY][refused], proposed[refused])
+    assert (rollout[CONTROLLER_KEY][refused] == MPC).all()
+    assert not torch.allclose(rollout["action"][refused], proposed[refused])
+    assert (rollout[REFUSED_ACTION_KEY][~refused] == 0).all() and (rollout[PREDICTED_OBSERVATION_KEY][~refused] == 0).all()
+    # the twin's outcome: one step after the refused action, continuing the step's observation
+    predicted, obs = rollout[PREDICTED_OBSERVATION_KEY][refused], rollout["observation"][refused]
+    assert torch.equal(predicted[:, _OBS["prev_action"]], proposed[refused])
+    assert torch.equal(predicted[:, _OBS["psi_prev"]], obs[:, _OBS["psi"]])
+    assert not torch.allclose(predicted[:, _OBS["joint_pos"]], obs[:, _OBS["joint_pos"]])  # the fingers moved
+
+
+def test_the_shields_outputs_are_unchanged_unless_asked(mpc):
+    shield = SafetyShield(SHAKE, mpc, lookahead=10, chunk_length=5)
+    td = shield(_env().reset())
+    assert REFUSED_ACTION_KEY not in td.keys() and RISK_KEY not in td.keys() and REFUSED_ACTION_KEY not in shield.spec
+
+
+def test_the_learner_stores_the_refusals_as_failures_beside_the_mpcs_steps(mpc):
+    shield = SafetyShield(SHAKE, mpc, lookahead=10, chunk_length=5, record_refused=True)
+    rollout = _env().rollout(12, shield, break_when_any_done=True)
+    n = rollout.shape[0]
+    rollout.set(("collector", "traj_ids"), torch.zeros(n, dtype=torch.int64))
+    learner = _learner(60, 16, learn_from_refusals=True)
+    stored = learner.record(rollout.clone())
+    refused = rollout["shield_intervened"]
+    k = int(refused.sum())
+    assert k >= 1 and stored.shape[0] == n + k and len(learner.replay) == n + k
+    assert learner.counters["refused_transitions"] == k and learner.counters["online_steps"] == n
+    steps, failures = stored[:n], stored[n:]
+    # the steps as they were: the fallback's actions, tagged as the MPC's
+    assert torch.equal(steps["action"], rollout["action"]) and torch.equal(steps[CONTROLLER_KEY], rollout[CONTROLLER_KEY])
+    # the failures: (s, a_refused, drop penalty, terminal, the twin's next observation), the policy's
+    assert torch.equal(failures["observation"], rollout["observation"][refused])
+    assert torch.equal(failures["action"], rollout[REFUSED_ACTION_KEY][refused])
+    assert torch.equal(failures["next", "observation"], rollout[PREDICTED_OBSERVATION_KEY][refused])
+    assert (failures["next", "reward"] == -50.0).all() and failures["next", "terminated"].all()
+    assert failures["next", "done"].all() and not failures["next", "truncated"].any()
+    assert (failures[CONTROLLER_KEY] == POLICY).all() and not failures["next_action_valid"].any()
+    assert set(failures.keys(True, True)) == set(steps.keys(True, True))
+    # off by default: the paper's learner stores the steps alone
+    plain = _learner(60, 16)
+    assert plain.record(rollout.clone()).shape[0] == n and plain.counters["refused_transitions"] == 0
+
+
+def test_refused_transitions_can_keep_the_observation_and_need_the_shields_keys():
+    n = 3
+    batch = TensorDict({"observation": torch.randn(n, 4), "action": torch.zeros(n, 2), "shield_intervened":
+                        torch.tensor([True, False, True]), REFUSED_ACTION_KEY: torch.ones(n, 2),
+                        PREDICTED_OBSERVATION_KEY: torch.randn(n, 4),
+                        "next": {"observation": torch.randn(n, 4), "reward": torch.zeros(n, 1)}}, [n])
+    keys = ("observation", "action", ("next", "observation"), ("next", "reward"))
+    rows = refused_transitions(batch, reward=-5.0, next_observation="same", keys=keys)
+    assert torch.equal(rows["next", "observation"], batch["observation"][[0, 2]]) and (rows["next", "reward"] == -5).all()
+    with pytest.raises(KeyError, match="record_refused"):
+        refused_transitions(batch.exclude(PREDICTED_OBSERVATION_KEY), reward=-5.0, keys=keys)
+    with pytest.raises(ValueError, match="next_observation"):
+        refused_transitions(batch, reward=-5.0, next_observation="twin", keys=keys)
+
+
+def _refusal_batches(obs=6, act=3, n=64, seed=0):
+    """Collected batches of a policy the shield stops now and then: ordinary steps (reward near 0), and on the
+    shield's steps the refused action, always the same reckless one (all joints at +1)."""
+    g = torch.Generator().manual_seed(seed)
+    batches = []
+    for b in range(4):
+        intervened = torch.rand(n, generator=g) < 0.25
+        batch = TensorDict({
+            "observation": torch.randn(n, obs, generator=g), "action": torch.rand(n, act, generator=g) - 0.5,
+            "collector": {"traj_ids": torch.full((n,), b, dtype=torch.int64)},
+            "shield_intervened": intervened, REFUSED_ACTION_KEY: torch.ones(n, act) * intervened[:, None],
+            PREDICTED_OBSERVATION_KEY: torch.randn(n, obs, generator=g),
+            CONTROLLER_KEY: torch.where(intervened, MPC, POLICY),
+            "next": {"observation": torch.randn(n, obs, generator=g), "reward": 0.1 * torch.randn(n, 1, generator=g),
+                     "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool),
+                     "truncated": torch.zeros(n, 1, dtype=torch.bool), "dropped": torch.zeros(n, 1, dtype=torch.bool),
+                     "episode_reward": torch.zeros(n, 1)}}, [n])
+        batches.append(batch)
+    return batches
+
+
+def _q(learner, obs, action):
+    x = torch.cat([obs, action], -1)
+    return learner.loss._ensemble.forward_members(x).mean(0).squeeze(-1).detach()
+
+
+def test_a_critic_trained_on_the_refusals_lowers_its_q_for_the_refused_actions():
+    probe = torch.randn(128, 6, generator=torch.Generator().manual_seed(1))
+    reckless, other = torch.ones(128, 3), torch.zeros(128, 3)
+    q = {}
+    for learns in (False, True):
+        learner = _learner(6, 3, learn_from_refusals=learns)
+        before = _q(learner, probe, reckless).mean()
+        for batch in _refusal_batches():
+            learner.record(batch)
+        for _ in range(150):
+            learner.update()
+        q[learns] = _q(learner, probe, reckless).mean()
+        if learns:
+            assert learner.counters["refused_transitions"] > 0
+            assert q[learns] < before - 5.0  # towards the drop penalty (-50)
+            assert q[learns] < _q(learner, probe, other).mean() - 5.0  # for the refused action, not every action
+    assert q[True] < q[False] - 5.0  # the refusals, not the training alone, lowered it
+
+
+# -- 2. the risk critic ---------------------------------------------------------------------------------------
+def _chain(n=512, seed=0):
+    """A 1-D chain: from x > 0.5 the next step drops the object; from 0 < x <= 0.5 the next state is beyond 0.5
+    (a drop two steps ahead); from x <= 0 the object is safe and stays so. Actions do not matter."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=g) * 2 - 1
+    dropped = x > 0.5
+    nxt = torch.where(x > 0, 0.6 + 0.4 * torch.rand(n, 1, generator=g), -torch.rand(n, 1, generator=g))
+    return TensorDict({"observation": x, "action": torch.rand(n, 1, generator=g) * 2 - 1,
+                       "next": {"observation": nxt, "dropped": dropped, "terminated": dropped.clone()}}, [n])
+
+
+def _risk_loss(obs=1, act=1, **kwargs):
+    torch.manual_seed(0)
+    actor = make_actor(obs, act, num_cells=(16,))
+    return RiskCriticLoss(make_critic(obs, act, num_cells=(32, 32), ensemble_size=1, out_key="risk_logit"), actor,
+                          **kwargs)
+
+
+def test_the_risk_critics_targets():
+    loss = _risk_loss(gamma=0.8, failure_reward=None)
+    data = TensorDict({"observation": torch.zeros(3, 1), "action": torch.zeros(3, 1),
+                       "next": {"observation": torch.zeros(3, 1), "dropped": torch.tensor([[True], [False], [False]]),
+                                "terminated": torch.tensor([[True], [True], [False]])}}, [3])
+    torch.manual_seed(0)
+    next_action = loss._next_action(data)  # the a' ~ pi(s') that the target draws with the same seed
+    with torch.no_grad():
+        next_risk = loss._logits(data, next_action, next=True, network=loss.risk_target_network).sigmoid()
+    torch.manual_seed(0)
+    target = loss.target_value(data)
+    # a drop: 1; a success (terminated, no drop): 0; otherwise gamma times the target critic's risk at s'
+    assert target[:2].tolist() == [1.0, 0.0] and 0 < target[2] < 0.8
+    assert target[2] == pytest.approx(0.8 * float(next_risk[2]), abs=1e-6)
+    # with failure_reward, a drop is told by its reward
+    by_reward = _risk_loss(failure_reward=-50.0)
+    data.set(("next", "reward"), torch.tensor([[-50.0], [200.0], [0.1]]))
+    assert by_reward.target_value(data.exclude(("next", "dropped")))[:2].tolist() == [1.0, 0.0]
+
+
+@pytest.mark.parametrize("loss_function", ["bce", "l2"])
+def test_the_risk_critic_learns_which_states_lead_to_drops(loss_function):
+    loss = _risk_loss(gamma=0.8, tau=0.05, loss_function=loss_function)
+    optim = torch.optim.Adam(loss.risk_network.parameters(), lr=5e-3)
+    probe = TensorDict({"observation": torch.tensor([[0.8], [0.25], [-0.5]]), "action": torch.zeros(3, 1)}, [3])
+    before = loss.risk(probe).detach()
+    for step in range(300):
+        data = _chain(seed=step)
+        out = loss(data)
+        optim.zero_grad()
+        out["loss_risk"].backward()
+        optim.step()
+        loss.update_target_params()
+    drop, soon, safe = loss.risk(probe).detach().tolist()
+    assert drop > 0.9 and safe < 0.1  # about 1 and 0
+    assert 0.6 < soon < drop - 0.1  # about gamma (0.8): a drop one step further ahead
+    assert not torch.allclose(before, torch.tensor([drop, soon, safe]), atol=0.1)
+
+
+def test_set_keys_renames_what_the_risk_critic_reads():
+    loss = _risk_loss()
+    data = _chain(8)
+    data.rename_key_(("next", "dropped"), ("next", "fell"))
+    with pytest.raises(KeyError, match="dropped"):
+        loss(data)
+    loss.set_keys(failure="fell")
+    assert ("next", "fell") in loss.in_keys and ("next", "dropped") not in loss.in_keys
+    assert torch.isfinite(loss(data.select(*loss.in_keys))["loss_risk"])
+    reduced = {r: _risk_loss(reduction=r) for r in ("none", "sum")}
+    for r in reduced.values():
+        r.set_keys(failure="fell")
+    torch.manual_seed(3)
+    none = reduced["none"](data)["loss_risk"]
+    torch.manual_seed(3)
+    assert none.shape == (8,) and torch.allclose(reduced["sum"](data)["loss_risk"], none.sum())
+    with pytest.raises(ValueError, match="loss_function"):
+        _risk_loss(loss_function="huber")
+
+
+def test_the_actor_penalty_moves_the_actor_not_the_risk_critic():
+    loss = _risk_loss()
+    action = torch.zeros(4, 1, requires_grad=True)
+    penalty, _ = loss.actor_penalty(_chain(4), action)
+    penalty.backward()
+    assert action.grad is not None and action.grad.abs().sum() > 0
+    assert all(p.grad is None for p in loss.risk_network.parameters())
+
+
+class _RiskOfAction(torch.nn.Module):
+    """A risk critic's network whose logit is ``scale * (action[0] - 0.5)`` (observation ignored)."""
+
+    def __init__(self, scale):
+        super().__init__()
+        self.scale = torch.nn.Parameter(torch.tensor(float(scale)))
+
+    def forward(self, observation, action):
+        return self.scale * (action[..., :1] - 0.5)
+
+
+def test_the_shield_warns_when_the_risk_of_the_proposed_action_is_above_its_threshold(mpc):
+    env = _env()
+    risky = TensorDictModule(_RiskOfAction(20.0), ["observation", "action"], ["risk_logit"])
+    # the hold policy is safe on the twin: only the risk critic can make the shield take over
+    shield = SafetyShield(HOLD, mpc, lookahead=2, risk_critic=risky, risk_threshold=0.5)
+    td = shield(env.reset())
+    assert not bool(td["shield_intervened"]) and float(td[RISK_KEY]) < 0.5 and RISK_KEY in shield.spec
+    pushing = TensorDictModule(lambda obs: torch.ones(*obs.shape[:-1], 16), ["observation"], ["action"])
+    shield = SafetyShield(pushing, mpc, lookahead=2, risk_critic=risky, risk_threshold=0.5)
+    shield._lookahead = lambda *args, **kwargs: (shield.lookahead, 0.05)  # the twin sees no drop
+    td = shield(env.reset())
+    assert bool(td["shield_intervened"]) and int(td[CONTROLLER_KEY]) == MPC and float(td[RISK_KEY]) > 0.99
+    assert shield.stats["risk_interventions"] == 1 == shield.stats["interventions"]
+    # above a threshold it does not reach, no warning
+    calm = SafetyShield(pushing, mpc, lookahead=2, risk_critic=risky, risk_threshold=0.9999999)
+    calm._lookahead = shield._lookahead
+    assert not bool(calm(env.reset())["shield_intervened"]) and calm.stats["risk_interventions"] == 0
+    with pytest.raises(ValueError, match="risk_threshold"):
+        SafetyShield(HOLD, mpc, risk_critic=risky, risk_threshold=1.0)
+
+
+def test_the_actor_penalised_by_the_risk_critic_moves_away_from_risky_actions():
+    means = {}
+    for weight in (0.0, 5.0):
+        torch.manual_seed(0)
+        actor = make_actor(4, 2, num_cells=(16,))
+        sac = EnsembleSACLoss(actor, make_critic(4, 2, num_cells=(16,), ensemble_size=2), target_entropy=-2.0)
+        risk = RiskCriticLoss(TensorDictModule(_RiskOfAction(4.0), ["observation", "action"], ["risk_logit"]), actor,
+                              failure_reward=-50.0)
+        replay = MixedReplayBuffer(None, offline_ratio=0.0, batch_size=32, online_capacity=1000, min_online=8)
+        learner = OnlineLearner(actor, sac, replay, actor_lr=3e-3, critic_lr=1e-3, alpha_lr=1e-4, risk_loss=risk,
+                                risk_lr=1e-12, risk_actor_weight=weight)  # the risk critic stays as built
+        batch = _refusal_batches(obs=4, act=2)[0]
+        learner.record(batch)
+        for _ in range(80):
+            losses = learner.update()
+        assert ("risk_penalty" in losses) == (weight > 0) and "loss_risk" in losses
+        with torch.no_grad():
+            means[weight] = actor.module[0].module(batch["observation"])[0][:, 0].mean().item()  # the pre-tanh mean
+    assert means[5.0] < means[0.0] - 0.3
+    with pytest.raises(ValueError, match="risk_loss"):
+        OnlineLearner(actor, sac, replay, actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, risk_actor_weight=1.0)
+
+
+def test_the_learner_checkpoint_round_trips_the_risk_critic(tmp_path):
+    learner = _learner(6, 3, risk=True, learn_from_refusals=True)
+    for batch in _refusal_batches():
+        learner.record(batch)
+    for _ in range(20):
+        learner.update()
+    store = CheckpointStore(tmp_path / "checkpoint")
+    learner.save(store, fingerprint=dict(seed=0))
+    resumed = _learner(6, 3, seed=1, risk=True, learn_from_refusals=True)
+    assert not torch.equal(next(resumed.risk_loss.parameters()), next(learner.risk_loss.parameters()))
+    resumed.restore(store.load(), fingerprint=dict(seed=0))
+    for name, value in learner.risk_loss.state_dict().items():  # the network and its target
+        assert torch.equal(value, resumed.risk_loss.state_dict()[name]), name
+    assert any("risk_target_network" in name for name in learner.risk_loss.state_dict())
+    saved, loaded = learner.optimizers["risk"].state_dict(), resumed.optimizers["risk"].state_dict()
+    assert saved["state"][0]["step"] == loaded["state"][0]["step"] > 0
+    assert resumed.counters == learner.counters and len(resumed.replay) == len(learner.replay)
+    assert resumed.plant_risk_network is resumed.risk_loss.risk_network  # a CPU learner's shield warns with it
+    # a learner without a risk critic resumes a checkpoint of one without it (the paper's learner)
+    plain = _learner(6, 3)
+    plain.record(_refusal_batches()[0])
+    plain.save(CheckpointStore(tmp_path / "plain"), fingerprint=dict(seed=0))
+    again = _learner(6, 3)
+    again.restore(CheckpointStore(tmp_path / "plain").load(), fingerprint=dict(seed=0))
+    assert again.risk_loss is None and "optim_risk" not in again.components()
+    assert set(TRANSITION_KEYS) <= set(again.replay.online_buffer[:1].keys(True, True))

@@ -1,0 +1,105 @@
+"""The blocked action is data: the safety shield's refusals as failure transitions for the learner.
+
+When the :class:`~torchrl_mpc.modules.SafetyShield` (``record_refused=True``) takes a step from the policy, the
+step itself is acted by the fallback and stored as the MPC's, like any MPC step. What the policy would have done
+is lost to it, and so it steers into the same states again once it is handed back. Post-posed shielding
+(Alshiekh et al., "Safe Reinforcement Learning via Shielding", AAAI 2018) gives the learner the blocked action
+with a penalty instead; :func:`refused_transitions` builds those rows from what the shield wrote:
+
+.. math::
+
+    (s, a_\\text{refused}, r_\\text{fail}, s'_\\text{twin}, \\text{terminated} = 1)
+
+one per step that started a fallback chunk (``shield_intervened``): ``s`` the step's observation,
+``a_refused`` the policy's proposal (``shield_refused_action``), ``r_fail`` the drop penalty, and ``s'`` the
+twin's predicted observation one step after the proposal (``shield_predicted_observation``), or ``s`` itself
+with ``next_observation="same"``. Terminal, so the critic's target is the penalty alone: the row teaches
+:math:`Q(s, a_\\text{refused}) \\to r_\\text{fail}`, a predicted drop counted as a drop. The rows are tagged as
+the policy's (it proposed the action) and carry no next action (``next_action_valid`` false).
+
+:class:`~torchrl_mpc.trainers.OnlineLearner` (``learn_from_refusals=True``) adds them to the online replay
+beside the batch's own transitions.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> n = 4
+    >>> batch = TensorDict({"observation": torch.randn(n, 3), "action": torch.zeros(n, 2),
+    ...     "controller": torch.ones(n, dtype=torch.int64), "episode_id": torch.zeros(n, dtype=torch.int64),
+    ...     "episode_return": torch.zeros(n), "next_action_valid": torch.ones(n, dtype=torch.bool),
+    ...     "shield_intervened": torch.tensor([False, True, False, False]),
+    ...     "shield_refused_action": torch.tensor([[0.0, 0.0], [0.5, -0.5], [0.0, 0.0], [0.0, 0.0]]),
+    ...     "shield_predicted_observation": torch.randn(n, 3),
+    ...     "next": {"observation": torch.randn(n, 3), "reward": torch.zeros(n, 1), "action": torch.zeros(n, 2),
+    ...              "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool),
+    ...              "truncated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+    >>> rows = refused_transitions(batch, reward=-50.0)
+    >>> rows.shape, rows["action"].tolist(), rows["next", "reward"].tolist(), rows["next", "terminated"].tolist()
+    (torch.Size([1]), [[0.5, -0.5]], [[-50.0]], [[True]])
+    >>> rows["controller"].tolist(), rows["next_action_valid"].tolist()
+    ([0], [False])
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_mpc.keys import (
+    CONTROLLER_KEY,
+    POLICY,
+    PREDICTED_OBSERVATION_KEY,
+    REFUSED_ACTION_KEY,
+    SHIELD_INTERVENED_KEY,
+    TRANSITION_KEYS,
+)
+
+__all__ = ["NEXT_OBSERVATIONS", "refused_transitions"]
+
+NEXT_OBSERVATIONS = ("predicted", "same")  # what a refused transition's next observation is
+
+
+def refused_transitions(batch: TensorDictBase, *, reward: float, next_observation: str = "predicted",
+                        keys=TRANSITION_KEYS) -> TensorDictBase:
+    """The shield's refusals in ``batch`` as terminal failure transitions (flat, holding ``keys``).
+
+    Args:
+        batch: a labelled collector batch (the replay's ``keys`` present) from a shield with
+            ``record_refused=True``: it holds ``shield_intervened``, ``shield_refused_action`` and
+            ``shield_predicted_observation``.
+
+    Keyword Args:
+        reward: the failure's reward (the task's drop penalty, -50 for the hand tasks).
+        next_observation: ``"predicted"`` (the twin's observation one step after the refused action) or
+            ``"same"`` (the step's own observation; the row is terminal, so a critic never reads it).
+        keys: the keys of the rows (the replay's stored keys). Defaults to
+            :data:`~torchrl_mpc.keys.TRANSITION_KEYS`.
+
+    Returns:
+        one row per step that started a fallback chunk (zero rows when none did).
+    """
+    if next_observation not in NEXT_OBSERVATIONS:
+        raise ValueError(f"next_observation must be one of {NEXT_OBSERVATIONS}, got {next_observation!r}")
+    present = set(batch.keys(include_nested=True))
+    missing = [k for k in (SHIELD_INTERVENED_KEY, REFUSED_ACTION_KEY, PREDICTED_OBSERVATION_KEY) if k not in present]
+    if missing:
+        raise KeyError(f"the batch lacks {missing}: collect behind a SafetyShield(record_refused=True) to learn "
+                       "from its refusals")
+    flat = batch.reshape(-1)
+    rows = flat.get(SHIELD_INTERVENED_KEY).reshape(flat.shape[0], -1).any(-1).nonzero().squeeze(-1)
+    out = flat.select(*keys, strict=True)[rows].clone()
+    m = rows.numel()
+    out.set("action", flat.get(REFUSED_ACTION_KEY)[rows].to(out.get("action").dtype))
+    observation = flat.get("observation")[rows] if next_observation == "same" else flat.get(PREDICTED_OBSERVATION_KEY)[rows]
+    out.set(("next", "observation"), observation.to(out.get(("next", "observation")).dtype))
+    nxt = out.get("next")
+    nxt.set("reward", torch.full_like(nxt.get("reward"), float(reward)))
+    for key, value in (("done", True), ("terminated", True), ("truncated", False)):
+        if key in nxt.keys():
+            nxt.set(key, torch.full_like(nxt.get(key), value))
+    if ("next", "action") in out.keys(include_nested=True):
+        nxt.set("action", torch.zeros_like(nxt.get("action")))
+    if "next_action_valid" in out.keys():
+        out.set("next_action_valid", torch.zeros_like(out.get("next_action_valid")))
+    if CONTROLLER_KEY in out.keys():
+        out.set(CONTROLLER_KEY, torch.full((m,), POLICY, dtype=out.get(CONTROLLER_KEY).dtype))
+    return out
