@@ -1,10 +1,13 @@
 """Run an example stage with a fault injected (used by tests/test_reliability.py, not a test itself).
 
     python tests/fault_runner.py --kill-at-write N examples/rotation/train_online.py key=value ...
+    python tests/fault_runner.py --kill-at-file NAME N examples/rotation/train_online.py key=value ...
 
-``--kill-at-write N`` makes the N-th file write of a checkpoint generation (chunk, learner, manifest or
-the CURRENT pointer, counted over the whole process) write half its bytes, fsync them, and then
-``SIGKILL`` the process: a power cut in the middle of a checkpoint, at a chosen point.
+``--kill-at-write N`` makes the N-th file write of a checkpoint generation (chunk, learner, records, manifest
+or the CURRENT pointer, counted over the whole process) write half its bytes, fsync them, and then
+``SIGKILL`` the process: a power cut in the middle of a checkpoint, at a chosen point. ``--kill-at-file
+NAME N`` does the same at the N-th write of a file whose name contains ``NAME`` (``manifest.json``,
+``CURRENT``, ``chunk-``, ...): a chosen kind of write.
 """
 import os
 import runpy
@@ -17,16 +20,18 @@ import torchrl_mpc.persistence.generations as generations
 
 def main() -> None:
     args = sys.argv[1:]
-    kill_at = None
+    kill_at, name = None, None
     if args and args[0] == "--kill-at-write":
         kill_at, args = int(args[1]), args[2:]
+    elif args and args[0] == "--kill-at-file":
+        name, kill_at, args = args[1], int(args[2]), args[3:]
     script = Path(args[0]).resolve()
     write = generations._write_file
     calls = 0
 
     def faulty_write(path, data):
         nonlocal calls
-        calls += 1
+        calls += name is None or name in Path(path).name
         if calls == kill_at:
             with open(path, "wb") as f:
                 f.write(data[: len(data) // 2])

@@ -15,7 +15,9 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -49,7 +51,7 @@ TINY = [
     "schedule.ramp_steps=60", "schedule.chunk_length=5", "checkpoint_every_steps=20", "mpc.horizon=2",
     "mpc.num_samples=4", "mpc.num_elites=2", "network.num_cells=[16,16]", "snapshot_steps=[]",
 ]
-TOTAL = 100  # checkpoints at 0 (learner, manifest, CURRENT) and every 20 steps (+ a replay chunk): 23 writes
+TOTAL = 100  # checkpoints at 0 and every 20 steps: learner, curve and drop rows, replay chunks, manifest, CURRENT
 
 
 def stage(script, *args, check=True, runner=(), timeout=600):
@@ -132,6 +134,19 @@ def test_kill_inside_a_checkpoint_write_then_resume_is_exact(run_dir, seed):
     assert_same_run(run_dir, f"write_kill{seed}")
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name, nth", [("chunk-", 1), ("learner.pt", 3), ("evaluations.csv", 2), ("manifest.json", 4),
+                                       ("CURRENT", 5)])
+def test_kill_inside_each_kind_of_generation_write_then_resume_is_exact(run_dir, name, nth):
+    # One kill per kind of file a generation holds: a replay chunk, the learner, a curve's rows, the manifest
+    # and the CURRENT pointer (the commit point), each half written and fsynced when the power goes.
+    run = f"file_kill_{name.strip('-.')}"
+    proc = train(run_dir, run, check=False, runner=(str(RUNNER), "--kill-at-file", name, str(nth)))
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    resume_until_done(run_dir, run)
+    assert_same_run(run_dir, run)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_kill_at_a_random_moment_then_resume_is_exact(run_dir, seed):
     name = f"random_kill{seed}"
@@ -175,6 +190,54 @@ def test_a_damaged_current_generation_falls_back_to_the_previous_one(run_dir):
     proc = resume_until_done(run_dir, "damaged")
     assert "using the previous generation" in proc.stderr and "does not match its manifest" in proc.stderr
     assert_same_run(run_dir, "damaged")
+
+
+ASYNC = [a for a in TINY if not a.startswith(("checkpoint_every_steps", "eval.every_steps"))] + [
+    "checkpoint_every_steps=40", "eval.every_steps=200", "env.clock=wall", "env.time_scale=10",
+    "async_learning.frames_per_batch=10", "async_learning.publish_every_updates=2"]
+
+
+def _committed_steps(out: Path) -> int:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return CheckpointStore(out / "checkpoint").load().meta["counters"]["online_steps"]
+    except (FileNotFoundError, CheckpointError, KeyError):
+        return 0  # none yet, or one being written
+
+
+@pytest.mark.parametrize("signal_to", [pytest.param("process", marks=pytest.mark.slow), "group"])
+def test_ctrl_c_stops_the_async_runner_which_commits_and_exits(run_dir, signal_to):
+    # "group": what a terminal's Ctrl-C does (SIGINT to the runner and its plant workers at once).
+    name = f"ctrl_c_{signal_to}"
+    out = Path(run_dir) / "online" / name
+    proc = subprocess.Popen([sys.executable, str(EXAMPLES / "train_async.py"), f"run_dir={run_dir}",
+                             f"run_name={name}", "online.total_steps=100000", *ASYNC], cwd=EXAMPLES,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        deadline = time.time() + 180
+        while _committed_steps(out) == 0 and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.2)  # a checkpoint past step 0: the plants stream and the learner learns
+        time.sleep(1.0)
+        assert proc.poll() is None, proc.communicate()[0][-3000:]
+        (os.killpg(proc.pid, signal.SIGINT) if signal_to == "group" else proc.send_signal(signal.SIGINT))
+        output, _ = proc.communicate(timeout=120)  # it exits: no hang in the weight-sync scheme's __del__
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            raise AssertionError(f"train_async.py did not exit within 120 s of SIGINT ({signal_to})")
+    assert proc.returncode != 0, output[-3000:]  # interrupted: not a success
+    assert "stopping the plants after KeyboardInterrupt" in output and "checkpoint committed" in output, output[-3000:]
+    generation = CheckpointStore(out / "checkpoint").load()
+    assert generation.meta["replay"]["length"] == generation.meta["counters"]["online_steps"] > 0
+    with RunLock(out):  # released
+        pass
+    deadline = time.time() + 20  # the plant workers (and multiprocessing's resource tracker) go too
+    while (leftover := subprocess.run(["pgrep", "-a", "-s", str(proc.pid)], capture_output=True, text=True).stdout
+           .strip()) and time.time() < deadline:
+        time.sleep(0.5)
+    assert not leftover, f"processes of the run's session still alive 20 s after it exited: {leftover}"
 
 
 # -- damaged and crafted files ------------------------------------------------------------------
@@ -422,6 +485,94 @@ def test_a_full_disk_is_a_clear_error_and_the_old_checkpoint_stays(tmp_path, mon
     with pytest.raises(InsufficientDiskSpace, match="nothing was written"):
         store.save({"a.pt": {"x": torch.zeros(2)}}, meta={"step": 2})
     assert store.load().meta["step"] == 1 and sorted(p.name for p in store.root.iterdir()) == ["CURRENT", "gen-00000001"]
+
+
+@pytest.mark.parametrize("fail_at", [2, 3])  # 2: the manifest (after the file), 3: the CURRENT pointer
+def test_a_disk_that_fills_inside_a_write_leaves_the_old_checkpoint_and_no_leftovers(tmp_path, monkeypatch, fail_at):
+    # The free-space check passed, then another process filled the disk: a write fails with ENOSPC.
+    import errno
+
+    import torchrl_mpc.persistence.generations as generations
+
+    store = CheckpointStore(tmp_path / "ckpt")
+    store.save({"a.pt": {"x": torch.ones(2)}}, meta={"step": 1})
+    real, calls = generations._write_file, []
+
+    def write(path, data):
+        calls.append(path)
+        if len(calls) == fail_at:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(path, data)
+
+    monkeypatch.setattr(generations, "_write_file", write)
+    with pytest.raises(OSError, match="No space left"):
+        store.save({"a.pt": {"x": torch.zeros(2)}}, meta={"step": 2})
+    monkeypatch.setattr(generations, "_write_file", real)
+    assert sorted(p.name for p in store.root.iterdir()) == ["CURRENT", "gen-00000001"]  # nothing half-written left
+    assert CheckpointStore(store.root).load().meta["step"] == 1
+    assert store.save({"a.pt": {"x": torch.zeros(2)}}, meta={"step": 2}).meta["step"] == 2  # space freed: goes on
+
+
+@pytest.fixture
+def small_tmpfs(tmp_path):
+    """A real 1 MiB tmpfs (needs mount rights: root in a container that allows it; skipped elsewhere)."""
+    where = tmp_path / "tmpfs"
+    where.mkdir()
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(where)], capture_output=True)
+    if proc.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {proc.stderr.decode(errors='replace').strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+def test_a_real_full_tmpfs_inside_a_write_leaves_the_old_checkpoint(small_tmpfs):
+    # No margin, and a payload that fits the free space by less than a page: the kernel's ENOSPC comes
+    # inside the generation's writes (the manifest's page), past the free-space check.
+    store = CheckpointStore(small_tmpfs / "ckpt", disk_margin_bytes=0)
+    store.save({"a.pt": {"x": torch.ones(2)}}, meta={"step": 1})
+    free = shutil.disk_usage(small_tmpfs).free
+    with pytest.raises(OSError) as full:
+        store.save({"blob.bin": b"\x01" * (free - 16)}, meta={"step": 2})
+    assert full.value.errno == 28  # ENOSPC from the kernel, not our InsufficientDiskSpace
+    assert not isinstance(full.value, InsufficientDiskSpace)
+    assert sorted(p.name for p in store.root.iterdir()) == ["CURRENT", "gen-00000001"]
+    assert CheckpointStore(store.root).load().meta["step"] == 1
+    store.save({"a.pt": {"x": torch.zeros(2)}}, meta={"step": 2})  # the space came back: the next one commits
+    assert CheckpointStore(store.root).load().meta["step"] == 2
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("-inf")])
+def test_an_inf_on_disk_with_a_rehashed_manifest_falls_back(tmp_path, value):
+    store = CheckpointStore(tmp_path / "ckpt")
+    for step in (1, 2):
+        store.save({"learner.pt": {"critic": torch.full((3,), float(step))}}, meta={"step": step})
+    bad = io.BytesIO()
+    torch.save({"critic": torch.tensor([1.0, value, 1.0])}, bad)
+    forge(store.root, "learner.pt", bad.getvalue())
+    with pytest.warns(RuntimeWarning, match="critic holds 1 NaN/inf"):
+        assert store.load().meta["step"] == 1
+
+
+def test_a_lock_left_by_a_kill_9_is_taken_over(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from torchrl_mpc.persistence import RunLock
+        RunLock({str(tmp_path)!r}).acquire()
+        print("held", flush=True)
+        time.sleep(600)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(RuntimeError, match=f"held by pid {holder.pid} "):
+            RunLock(tmp_path).acquire()
+    finally:
+        holder.kill()  # SIGKILL: no release, no cleanup; the run.lock file stays, naming the dead pid
+        holder.wait()
+    assert f"pid {holder.pid} " in (tmp_path / "run.lock").read_text()
+    with RunLock(tmp_path):  # the kernel dropped the flock with the process: the next run takes it
+        assert (tmp_path / "run.lock").read_text().startswith(f"pid {os.getpid()} ")
 
 
 # -- curve and drop rows committed with the checkpoint ------------------------------------------------

@@ -361,8 +361,15 @@ class CheckpointStore:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         pointer = self.root / f".tmp-CURRENT-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        _write_file(pointer, json.dumps(dict(generation=name, manifest_sha256=_sha256(raw))).encode())
-        os.replace(pointer, self.root / "CURRENT")  # the commit point
+        try:
+            _write_file(pointer, json.dumps(dict(generation=name, manifest_sha256=_sha256(raw))).encode())
+            os.replace(pointer, self.root / "CURRENT")  # the commit point
+        except BaseException:
+            # Not committed (a disk that filled since the check, an I/O error): CURRENT still names the old
+            # generation, so the new one and the half-written pointer are leftovers; remove them now.
+            pointer.unlink(missing_ok=True)
+            shutil.rmtree(self.root / name, ignore_errors=True)
+            raise
         fsync_dir(self.root)
         self._prune(name)
         return Generation(self.root / name, manifest, _sha256(raw))
