@@ -2,6 +2,11 @@
 the shield warns on it, the actor can be penalised by it, and the learner's checkpoint keeps it."""
 from __future__ import annotations
 
+import importlib
+import re
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -350,3 +355,68 @@ def test_the_learner_checkpoint_round_trips_the_risk_critic(tmp_path):
     again.restore(CheckpointStore(tmp_path / "plain").load(), fingerprint=dict(seed=0))
     assert again.risk_loss is None and "optim_risk" not in again.components()
     assert set(TRANSITION_KEYS) <= set(again.replay.online_buffer[:1].keys(True, True))
+
+
+# -- 3. the rotation example's settings ------------------------------------------------------------------------
+EXAMPLES = Path(__file__).parents[1] / "examples" / "rotation"
+
+
+def _example_utils(monkeypatch):
+    """The rotation example's ``utils`` module (another folder's ``utils`` may be imported already)."""
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    monkeypatch.delitem(sys.modules, "utils", raising=False)
+    return importlib.import_module("utils")
+
+
+def _compose(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(EXAMPLES / "config"), version_base="1.3"):
+        return compose("train", overrides=["ablation=rl_only", "network.num_cells=[16]", "mpc.horizon=2",
+                                           "mpc.num_samples=4", "mpc.num_elites=2", *overrides])
+
+
+def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(monkeypatch, tmp_path):
+    utils = _example_utils(monkeypatch)
+
+    cfg = _compose()
+    utils.check_safety_config(cfg)
+    learner = utils.make_online_learner(cfg, tmp_path, None, start=False)
+    assert learner.risk_loss is None and not learner.learn_from_refusals and "optim_risk" not in learner.components()
+    assert "record_refused" not in utils.shield_settings(cfg) and "risk_threshold" not in utils.shield_settings(cfg)
+    on = _compose("shield.enabled=true", "shield.learn_from_refusals=true", "shield.risk_critic=true",
+                  "shield.risk_threshold=0.3", "shield.risk_actor_weight=0.1")
+    utils.check_safety_config(on)
+    learner = utils.make_online_learner(on, tmp_path, None, start=False)
+    assert learner.learn_from_refusals and learner.risk_actor_weight == 0.1
+    assert isinstance(learner.risk_loss, RiskCriticLoss) and learner.risk_loss.failure_reward == -50.0
+    shield = utils.make_shield(on, learner.plant_actor, risk_network=learner.plant_risk_network)
+    assert shield.record_refused and shield.risk_critic is learner.risk_loss.risk_network
+    assert shield.risk_threshold == 0.3
+    with pytest.raises(ValueError, match="risk critic"):
+        utils.make_shield(on, learner.plant_actor, shield.mpc)  # no risk network to warn on
+    # a checkpoint written before these settings existed resumes with them off, and only then
+    old = utils.resume_fingerprint(cfg)
+    old["shield"] = {k: v for k, v in old["shield"].items() if k not in utils.INTRODUCED["shield"]}
+    from torchrl_mpc.trainers import check_fingerprint
+
+    check_fingerprint(old, utils.resume_fingerprint(cfg), "ckpt", retired=utils.RETIRED, introduced=utils.INTRODUCED)
+    with pytest.raises(ValueError, match="checkpoint was written with shield"):
+        check_fingerprint(old, utils.resume_fingerprint(on), "ckpt", retired=utils.RETIRED,
+                          introduced=utils.INTRODUCED)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["shield.learn_from_refusals=true"], "set shield.enabled=true"),
+    (["shield.enabled=true", "shield.risk_threshold=0.3"], "set shield.risk_critic=true"),
+    (["shield.risk_actor_weight=0.5"], "set shield.risk_critic=true"),
+    (["shield.enabled=true", "shield.risk_critic=true", "shield.risk_threshold=1.5"], "a probability in (0, 1)"),
+    (["shield.risk_critic=true", "shield.risk_gamma=1.0"], "a discount in [0, 1)"),
+    (["shield.refusal_next_observation=twin"], "predicted or same"),
+    (["shield.risk_critic=yes"], "true or false"),
+])
+def test_the_rotation_examples_safety_settings_are_checked(monkeypatch, overrides, message):
+    utils = _example_utils(monkeypatch)
+
+    with pytest.raises(ValueError, match=re.escape(message)):
+        utils.check_safety_config(_compose(*overrides))

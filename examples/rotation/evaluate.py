@@ -35,8 +35,8 @@ from tensordict import TensorDict
 from torchrl_mpc.evaluation import evaluate_consecutive
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.persistence import DropLog, load_learner_state
-from utils import (evaluate_task, make_learner, make_mpc, make_shield, make_train_env, shield_predictor_path,
-                   shield_settings, write_json)
+from utils import (evaluate_task, make_learner, make_mpc, make_risk_loss, make_shield, make_train_env,
+                   shield_predictor_path, shield_settings, write_json)
 
 
 def decision_ms(module, env, n: int = 50) -> float:
@@ -73,7 +73,13 @@ def evaluate(cfg: DictConfig) -> dict:
                                 "(snapshot_step<N>.pt files exist for the steps in train's snapshot_steps)")
     actor, sac_loss = make_learner(cfg)
     load_learner_state(ckpt, actor=actor, sac_loss=sac_loss)
-    shield = make_shield(cfg, actor) if cfg.shield.enabled else None  # bad shield settings fail before any test
+    risk_network = None
+    if cfg.shield.enabled and cfg.shield.risk_threshold is not None:  # the shield warns on the run's risk critic
+        risk_loss = make_risk_loss(cfg, actor)
+        load_learner_state(ckpt, risk_loss=risk_loss)
+        risk_network = risk_loss.risk_network
+    # bad shield settings fail before any test
+    shield = make_shield(cfg, actor, risk_network=risk_network) if cfg.shield.enabled else None
     env = make_train_env(cfg, seed_offset=e.seed_offset)
     result = dict(policy=evaluate_task(cfg, env, actor, episodes=e.episodes, max_steps=cfg.env.max_steps,
                                        until_successes=e.until_successes),

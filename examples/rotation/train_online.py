@@ -17,7 +17,9 @@ the old outputs aside. One process at a time holds a run (``run.lock``).
 
 ``init_checkpoint`` starts from another run's learner instead (actor, critics, targets, temperature; fresh
 optimisers), e.g. to adapt a trained policy to a new object (``examples/adaptation``). ``shield.enabled=true``
-puts the policy's steps behind the MPC safety shield. ``train_async.py`` is the same stage on the wall clock.
+puts the policy's steps behind the MPC safety shield; ``shield.learn_from_refusals``, ``shield.risk_critic``,
+``shield.risk_actor_weight`` and ``shield.risk_threshold`` let the learner learn from it (``config/shield``).
+``train_async.py`` is the same stage on the wall clock.
 """
 from __future__ import annotations
 
@@ -51,7 +53,8 @@ def train(cfg: DictConfig) -> dict:
         # -- the plant, the MPC and the shield ----------------------------------------------------------
         env = make_train_env(cfg, continuous=cfg.env.continuous, on_clock=True)
         mpc = make_mpc(cfg) if (a.guidance or cfg.shield.enabled) else None
-        policy = make_shield(cfg, learner.plant_actor, mpc) if cfg.shield.enabled else learner.plant_actor
+        policy = (make_shield(cfg, learner.plant_actor, mpc, risk_network=learner.plant_risk_network)
+                  if cfg.shield.enabled else learner.plant_actor)
         runner = LockstepRunner(run, env, policy=policy, mpc=mpc if a.guidance else None,
                                 schedule=make_schedule(cfg) if a.guidance else None,
                                 frames_per_batch=cfg.online.frames_per_batch, total_steps=cfg.online.total_steps,

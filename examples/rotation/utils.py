@@ -35,9 +35,16 @@ def make_mpc(cfg, obj=None) -> MPCPolicy:
     return instantiate(cfg.mpc, twin=obj or cfg.env.obj, task=cfg.env.task, seed=cfg.seed)
 
 
-def make_shield(cfg, actor, mpc: MPCPolicy | None = None) -> SafetyShield:
-    """The MPC safety shield of ``config/shield`` around ``actor`` (with ``mpc``, or the run's MPC)."""
+def make_shield(cfg, actor, mpc: MPCPolicy | None = None, risk_network=None) -> SafetyShield:
+    """The MPC safety shield of ``config/shield`` around ``actor`` (with ``mpc``, or the run's MPC); with
+    ``shield.risk_threshold`` it warns on ``risk_network`` (the learner's risk critic, which it needs)."""
     settings = dict(shield_settings(cfg), drop_predictor=shield_predictor_path(cfg))
+    if cfg.shield.get("risk_threshold") is not None:
+        if risk_network is None:
+            raise ValueError("shield.risk_threshold warns on the run's risk critic, which this stage does not have "
+                             "(train_online.py and evaluate.py give it; train_async.py's plants would keep the one "
+                             "they started with)")
+        settings.update(risk_critic=risk_network)
     return SafetyShield(actor, mpc if mpc is not None else make_mpc(cfg), **settings)
 
 
@@ -49,11 +56,52 @@ def shield_predictor_path(cfg) -> Path | None:
     return path if path.is_absolute() else Path(cfg.run_dir) / "online" / cfg.run_name / path
 
 
+# config/shield's settings that are the learner's, not the shield's (issue 29: the shield's data for the learner).
+SHIELD_LEARNER_KEYS = ("learn_from_refusals", "refusal_next_observation", "risk_critic", "risk_gamma", "risk_lr",
+                       "risk_actor_weight", "risk_threshold")
+
+
 def shield_settings(cfg) -> dict:
-    """``config/shield`` as :class:`SafetyShield` keyword arguments (``enabled`` says whether a stage uses it)."""
+    """``config/shield`` as :class:`SafetyShield` keyword arguments (``enabled`` says whether a stage uses it;
+    ``learn_from_refusals`` makes the shield record its refusals; :func:`make_shield` adds the risk critic)."""
     from omegaconf import OmegaConf
 
-    return {k: v for k, v in OmegaConf.to_container(cfg.shield).items() if k != "enabled"}
+    settings = OmegaConf.to_container(cfg.shield)
+    out = {k: v for k, v in settings.items() if k != "enabled" and k not in SHIELD_LEARNER_KEYS}
+    if settings.get("learn_from_refusals"):
+        out.update(record_refused=True, observation_dim=_observation_dim(cfg))
+    if settings.get("risk_threshold") is not None:
+        out.update(risk_threshold=settings["risk_threshold"])
+    return out
+
+
+def _observation_dim(cfg) -> int:
+    from torchrl_mpc.envs import TASKS
+
+    return TASKS[cfg.env.task].obs_dim
+
+
+def check_safety_config(cfg) -> None:
+    """``config/shield``'s learning settings: in range, and each with what it needs."""
+    sh = cfg.shield
+    for key in ("learn_from_refusals", "risk_critic"):
+        if not isinstance(sh[key], bool):
+            raise ValueError(f"shield.{key}={sh[key]!r} is not allowed: it must be true or false")
+    if sh.refusal_next_observation not in ("predicted", "same"):
+        raise ValueError(f"shield.refusal_next_observation={sh.refusal_next_observation!r} is not allowed: it must be "
+                         "predicted or same")
+    require(cfg, "shield.risk_gamma", float, lambda v: 0 <= v < 1, "a discount in [0, 1)")
+    require(cfg, "shield.risk_lr", float, lambda v: v > 0, "a number > 0")
+    require(cfg, "shield.risk_actor_weight", float, lambda v: v >= 0, "a number >= 0")
+    if sh.risk_threshold is not None:
+        require(cfg, "shield.risk_threshold", float, lambda v: 0 < v < 1, "a probability in (0, 1), or null")
+    if sh.learn_from_refusals and not sh.enabled:
+        raise ValueError("shield.learn_from_refusals learns from the shield's refusals: set shield.enabled=true")
+    if (sh.risk_actor_weight > 0 or sh.risk_threshold is not None) and not sh.risk_critic:
+        raise ValueError("shield.risk_actor_weight and shield.risk_threshold use the risk critic: set "
+                         "shield.risk_critic=true")
+    if sh.risk_threshold is not None and not sh.enabled:
+        raise ValueError("shield.risk_threshold is the shield's warning: set shield.enabled=true")
 
 
 def make_buffer(capacity: int, batch_size: int | None = None, sampler=None) -> ReplayBuffer:
@@ -94,6 +142,19 @@ def make_learner(cfg, action_dim: int = 16):
     loss = EnsembleSACLoss(actor, critic, gamma=s.gamma, tau=s.tau, alpha_init=s.alpha_init,
                            target_entropy=s.target_entropy, sub_sample_len=s.sub_sample_len)
     return actor, loss
+
+
+def make_risk_loss(cfg, actor, action_dim: int = 16):
+    """The risk critic of ``shield.risk_*`` (a :class:`~torchrl_mpc.objectives.RiskCriticLoss` on a one-member
+    critic of the learner's width), telling drops in the replay by the task's drop penalty."""
+    from torchrl_mpc.envs.task import HandTaskEnv
+    from torchrl_mpc.modules import make_critic
+    from torchrl_mpc.objectives import RiskCriticLoss
+
+    network = make_critic(_observation_dim(cfg), action_dim, num_cells=tuple(cfg.network.num_cells), ensemble_size=1,
+                          out_key="risk_logit")
+    return RiskCriticLoss(network, actor, gamma=cfg.shield.risk_gamma, tau=cfg.sac.tau,
+                          failure_reward=HandTaskEnv.drop_penalty)
 
 
 def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_successes: int | None = None,
@@ -157,6 +218,9 @@ RETIRED = dict(online=dict(mpc_anchor_weight=0.0, mpc_anchor_steps=None, actor_d
                optim=dict(actor_warmup_unit="actor_updates"))
 # Settings added since, with the value that behaves as before they existed: a checkpoint without them resumes.
 INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4), async_learning=dict(async_learning=dict(utd_warning=0.5)))
+# Issue 29's safety learning (config/shield), off as before it existed.
+INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", risk_critic=False,
+                            risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_threshold=None)
 
 
 def resume_fingerprint(cfg, runner: str = "lockstep") -> dict:
@@ -235,6 +299,7 @@ def check_train_config(cfg, run_dir: Path) -> None:
 
     refuse_added_keys(cfg)
     check_env_config(cfg)
+    check_safety_config(cfg)
     learner_device(cfg)
     ChunkSchedule(p0=cfg.schedule.p0, ramp_steps=cfg.schedule.ramp_steps, chunk_length=cfg.schedule.chunk_length)
     o, a = cfg.online, cfg.ablation
@@ -321,10 +386,14 @@ def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
     actor, loss = make_learner(cfg)
     if start:
         start_learner(cfg, run_dir, actor, loss)
-    o, opt = cfg.online, cfg.optim
+    o, opt, sh = cfg.online, cfg.optim, cfg.shield
+    risk = make_risk_loss(cfg, actor) if sh.risk_critic else None  # a resumed run gets its state from the checkpoint
     return OnlineLearner(actor, loss, make_replay(cfg, offline), actor_lr=opt.actor_lr, critic_lr=opt.critic_lr,
                          alpha_lr=opt.alpha_lr, actor_warmup_updates=opt.actor_warmup_updates,
-                         actor_every=o.actor_every, utd=o.utd, device=learner_device(cfg))
+                         actor_every=o.actor_every, utd=o.utd, device=learner_device(cfg),
+                         learn_from_refusals=bool(sh.enabled and sh.learn_from_refusals),
+                         refusal_next_observation=sh.refusal_next_observation, risk_loss=risk, risk_lr=sh.risk_lr,
+                         risk_actor_weight=sh.risk_actor_weight)
 
 
 def make_schedule(cfg):

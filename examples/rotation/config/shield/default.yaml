@@ -12,3 +12,14 @@ edge_twin: null               # null: the look-ahead runs on the MPC's nominal t
                               # edges): a second look-ahead on that twin, a drop on either counts
 drop_predictor: null          # null: the twin's look-ahead alone; a DropPredictor file (fit_drop_predictor.py; a
                               # relative path is under online/<run_name>/): where it warns, the fallback takes over
+# Safety that learns (all off by default: the paper's learner and the measured shield runs are unchanged).
+learn_from_refusals: false    # the shield records the policy's refused action and the twin's outcome, and the learner
+                              # stores each as a failure (drop penalty, terminal) beside the MPC's step (needs enabled)
+refusal_next_observation: predicted  # a refusal's next observation: predicted (the twin's, one step on) or same
+risk_critic: false            # train a risk critic (RiskCriticLoss: the discounted drop probability) beside SAC
+risk_gamma: 0.9               # its discount: how far ahead a drop counts (0.9: a drop 10 steps ahead counts 0.35)
+risk_lr: 3.0e-4               # its Adam learning rate
+risk_actor_weight: 0.0        # > 0: the actor's loss adds this times the risk of its actions (needs risk_critic)
+risk_threshold: null          # a drop probability in (0, 1): the shield takes over where the risk critic's value of
+                              # the proposed action is above it (needs risk_critic and enabled; train_online.py and
+                              # evaluate.py, which loads the run's risk critic); null: no risk warning
