@@ -151,6 +151,13 @@ def test_the_committed_results_doc_is_what_the_committed_run_files_give():
     assert proc.returncode == 0, proc.stderr[-3000:]
 
 
+def test_the_fidelity_doc_is_what_the_committed_result_files_give():
+    # docs/fidelity.md is generated from the calibration's and the report's committed files, never typed.
+    script = Path(__file__).parents[1] / "experiments" / "plant_fidelity" / "fidelity_table.py"
+    proc = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
 def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_run, tmp_path):
     tiny_run = Path(shutil.copytree(tiny_run, tmp_path / "run"))  # a second seed is added below
     shutil.copytree(tiny_run / "online" / "full_seed0", tiny_run / "online" / "full_seed1")
@@ -571,10 +578,27 @@ def test_two_plants_on_the_clock_feed_the_async_learner_the_same_replay_rows_as_
     assert async_keys == lockstep_keys
 
 
+@pytest.mark.slow  # a local Ray instance and two plant actors start in tens of seconds on two cores
+def test_two_plants_on_ray_feed_the_async_learner(tiny_run, tmp_path):
+    pytest.importorskip("ray")
+    run_dir = _with_tiny_inputs(tiny_run, tmp_path)
+    # utils.py reaches the Ray workers through train_async.py's runtime_env (the plant constructor uses it).
+    run("train_async.py", f"run_dir={run_dir}", "online.total_steps=60", "async_learning.plants=2", *TINY_ASYNC,
+        "async_learning.backend=ray", "async_learning.ray_plant_resources={num_cpus:1}")
+    out = run_dir / "online" / "full_seed0"
+    realtime = json.loads((out / "realtime.json").read_text())
+    assert realtime["backend"] == "ray" and realtime["online_steps"] >= 60 and realtime["publishes"] >= 1
+    plants = {row["plant"]: row for row in realtime["plants_table"]}
+    assert set(plants) == {0, 1} and all(row["steps"] > 0 for row in plants.values())  # both plants fed it
+    assert set(realtime["cpu_share"]) == {"learner", "plant0", "plant1"}  # all on this node
+
+
 @pytest.mark.parametrize("overrides, message", [
     (["env.clock=lockstep"], "env.clock must be wall"),
     (["ablation=no_guidance"], "has no guidance"),
     (["async_learning.plants=0"], "async_learning.plants"),
+    (["async_learning.backend=threads"], "async_learning.backend"),
+    (["async_learning.ray_plant_resources={num_cpus:1}"], "async_learning.ray_plant_resources"),  # process plants
 ])
 def test_async_bad_settings_fail_before_any_work(tiny_run, tmp_path, overrides, message):
     run_dir = _with_tiny_inputs(tiny_run, tmp_path)

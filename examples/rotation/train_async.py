@@ -15,18 +15,31 @@ policy-only episodes on a separate lockstep plant in this process (they pause th
 
     python examples/rotation/train_async.py env.clock=wall env.time_scale=1 seed=0 online.total_steps=27000
 
-A learner that fails stops the plants (each holds its last joint targets) and commits its checkpoint; a
+With ``async_learning.backend=ray`` each plant is a Ray actor instead, on whichever node of a Ray cluster has
+the resources it asks for (``async_learning.ray_plant_resources``); the learner joins the cluster this node
+belongs to (``ray start``, or ``RAY_ADDRESS``), else starts a local Ray instance. See ``docs/ray.md``:
+
+    python examples/rotation/train_async.py env.clock=wall async_learning.backend=ray async_learning.plants=4
+
+A learner that fails stops the plants (each holds its last joint targets) and commits its checkpoint; so does a
+plant that is lost (its process or its Ray node): the run stops rather than going on with fewer plants. A
 resumed run restores learner, optimisers, replay and counters and starts fresh episodes.
+
+``viewer=spawn`` (or ``viewer=runs/live.rrd`` headless) streams the plants to rerun as the learner receives
+them: the hand's joints, the object's pose, who is in charge, the shield's interventions, reward, rotation.
 """
 from __future__ import annotations
 
 import functools
+import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from torchrl_mpc.envs import PlantTag
+from torchrl_mpc.evaluation import LiveView
 from torchrl_mpc.persistence import CheckpointStore, MetricsTable, RunLock, load_mpc_buffer
 from torchrl_mpc.runtime import configure_cpu_learner
 from torchrl_mpc.trainers import AsyncRunner, prepare_run_dir
@@ -53,6 +66,24 @@ def check_async_config(cfg: DictConfig, run_dir: Path) -> None:
         require(cfg, key, int, lambda v: v >= 1, "an integer >= 1")
     require(cfg, "async_learning.learner_nice", int, lambda v: 0 <= v <= 19, "an integer in [0, 19]")
     require(cfg, "async_learning.utd_warning", float, lambda v: 0 <= v <= 1, "a share in [0, 1]")
+    require(cfg, "async_learning.backend", str, lambda v: v in ("process", "ray"), "process or ray")
+    resources = cfg.async_learning.ray_plant_resources
+    if resources is not None and (cfg.async_learning.backend != "ray" or not isinstance(resources, Mapping)):
+        raise ValueError(f"async_learning.ray_plant_resources={resources} is not allowed: it is a mapping of Ray "
+                         "resources (ray.remote options) for async_learning.backend=ray, or null")
+    if cfg.async_learning.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError as err:
+            raise ValueError("async_learning.backend=ray needs Ray: pip install -e '.[ray]' (or pip install ray)") from err
+
+
+def ray_options(cfg: DictConfig) -> dict:
+    """AsyncRunner's Ray settings: each plant's resources, and ``utils.py`` shipped to every node (the plant
+    constructor below builds its env with it; Ray copies this script's own functions by value)."""
+    resources = cfg.async_learning.ray_plant_resources
+    return dict(ray_plant_resources=None if resources is None else OmegaConf.to_container(resources),
+                ray_init_config=dict(runtime_env={"py_modules": [sys.modules[make_train_env.__module__]]}))
 
 
 def train(cfg: DictConfig) -> dict:
@@ -75,14 +106,20 @@ def train(cfg: DictConfig) -> dict:
         # -- the plants: one TorchRL worker process each -----------------------------------------------
         mpc = make_mpc(cfg)
         policy = make_shield(cfg, learner.plant_actor, mpc) if cfg.shield.enabled else learner.plant_actor
+        viewer = LiveView(str(cfg.viewer)) if cfg.viewer else None  # off by default
         runner = AsyncRunner(
             run, [functools.partial(make_plant, cfg, i) for i in range(al.plants)], mpc=mpc,
             schedule=make_schedule(cfg), policy=policy, frames_per_batch=al.frames_per_batch,
             total_steps=cfg.online.total_steps, seed=cfg.seed, publish_every_updates=al.publish_every_updates,
             learner_threads=al.learner_threads, learner_threads_with_mpc=al.learner_threads_with_mpc,
             learner_nice=al.learner_nice, tick_s=0.1 / cfg.env.time_scale, utd_warning=al.utd_warning,
-            plants_table=MetricsTable(out / "plants.csv", resume=resuming))
-        return runner.run()
+            plants_table=MetricsTable(out / "plants.csv", resume=resuming), backend=al.backend, viewer=viewer,
+            **(ray_options(cfg) if al.backend == "ray" else {}))
+        try:
+            return runner.run()
+        finally:
+            if viewer is not None:
+                viewer.close()
 
 
 @hydra.main(config_path="config", config_name="train", version_base="1.3")

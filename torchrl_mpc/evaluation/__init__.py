@@ -2,8 +2,10 @@
 
 :func:`evaluate_rotation` (the paper's 5-episode protocol, optionally until N successes),
 :func:`evaluate_continuous` and :func:`evaluate_consecutive` (N rotations in a row; drops reset and are
-counted), :func:`evaluate_reorientation` (goal reaching).
+counted), :func:`evaluate_reorientation` (goal reaching); :class:`LiveView` streams plant steps to rerun.
 """
+from torchrl_mpc.evaluation.live_view import LiveView, view_columns
 from torchrl_mpc.evaluation.protocols import evaluate_consecutive, evaluate_continuous, evaluate_reorientation, evaluate_rotation
 
-__all__ = ["evaluate_consecutive", "evaluate_continuous", "evaluate_reorientation", "evaluate_rotation"]
+__all__ = ["LiveView", "evaluate_consecutive", "evaluate_continuous", "evaluate_reorientation", "evaluate_rotation",
+           "view_columns"]

@@ -241,6 +241,9 @@ class AsyncRunner:
         ray_init_config (dict, optional): with ``backend="ray"``, ``ray.init``'s arguments when no Ray runtime is
             up in this process (``None``: ``ray.init()``, which joins ``RAY_ADDRESS`` or the cluster this node
             joined with ``ray start``, else starts a local one).
+        viewer: a live view fed every batch the learner receives (``log_batch(batch)``), e.g. a
+            :class:`~torchrl_mpc.evaluation.LiveView`; ``None`` (default): none. A viewer that fails is dropped
+            with a message, never the run. The caller closes it.
 
     Examples:
         Wiring the driver to your own plants (a real rig's env factory works the same way)::
@@ -289,6 +292,7 @@ class AsyncRunner:
         backend: str = "process",
         ray_plant_resources: dict | None = None,
         ray_init_config: dict | None = None,
+        viewer=None,
     ):
         if not plants:
             raise ValueError("AsyncRunner needs at least one plant (an env constructor per plant)")
@@ -323,6 +327,7 @@ class AsyncRunner:
         if not 0.0 <= utd_warning <= 1.0:
             raise ValueError(f"utd_warning={utd_warning!r} is not allowed: it must be a share in [0, 1]")
         self.utd_warning = utd_warning
+        self.viewer = viewer
         self._last_eval = (0, 0)  # (online steps, updates) at the previous evaluation
         self.stats = PlantStats(len(self.plants))  # this process's lifetime (they restart with a resume)
         self._lock = threading.Lock()  # the replay and the counters: written by the feed thread, read by the learner
@@ -346,11 +351,20 @@ class AsyncRunner:
                     self.run_.record(batch)
                     self.stats.add(batch, learner.counters["updates"])
                 self._arrived.set()
+                if self.viewer is not None:
+                    self._view(batch)
         except BaseException as err:  # a plant process died, or a batch could not be stored
             if not self._stopping.is_set():
                 self._failure.append(err)
         finally:
             self._arrived.set()
+
+    def _view(self, batch: TensorDictBase) -> None:
+        try:
+            self.viewer.log_batch(batch)
+        except Exception as err:  # a view is for watching: losing it must not stop the plants
+            print(f"AsyncRunner: the live view failed ({type(err).__name__}: {err}); going on without it")
+            self.viewer = None
 
     def _checkpoint(self) -> None:
         with self._lock:  # a consistent cut: no batch lands while the replay and the counters are written

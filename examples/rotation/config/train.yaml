@@ -16,6 +16,9 @@ run_name: ${ablation.name}_seed${seed}  # the run's folder under online/
 resume: true                  # continue from the run's checkpoint when there is one
 pretrain_dir: pretrain        # where P's learner is (<run_dir>/<pretrain_dir>/learner.pt)
 init_checkpoint: null         # start from this learner (another run's checkpoint) instead of scratch/pretraining
+viewer: null                  # train_async.py: a live view of the plants in rerun (pip install -e '.[viewer]'): null
+                              # (none), spawn (a viewer window here), rerun+http://HOST:PORT/proxy (a running
+                              # viewer), or a file path (headless: a recording, e.g. ${run_dir}/live.rrd; rerun FILE)
 
 optim:
   actor_lr: 3.0e-4            # Adam, after the warm-up (paper)
@@ -58,6 +61,10 @@ async_learning:               # train_async.py only: plants on the clock in thei
                               # cores the control loop comes first, as a rig's real-time thread would
   utd_warning: 0.5            # warn at an evaluation when the updates per step since the last one fell below this
                               # share of online.utd (a learner starved by a busy machine; 0: never)
+  backend: process            # where the plants run: process (one worker process each, on this machine) or ray (one
+                              # Ray actor each, on a Ray cluster: docs/ray.md; needs pip install -e '.[ray]')
+  ray_plant_resources: null   # backend=ray: the Ray resources each plant asks for (null: {num_cpus: 1}); e.g.
+                              # '{num_cpus:1,resources:{rig:1}}' puts each plant on a node started with a rig resource
 
 learner:
   device: cpu                 # cpu | cuda | cuda:N: networks, losses, optimisers and sampled batches live here;
