@@ -122,6 +122,10 @@ def test_the_learner_stores_the_refusals_as_failures_beside_the_mpcs_steps(mpc):
     assert failures["next", "done"].all() and not failures["next", "truncated"].any()
     assert (failures[CONTROLLER_KEY] == POLICY).all() and not failures["next_action_valid"].any()
     assert set(failures.keys(True, True)) == set(steps.keys(True, True))
+    # a batch in which the shield never took over adds no rows
+    calm = rollout.clone()
+    calm.set("shield_intervened", torch.zeros_like(refused))
+    assert learner.record(calm).shape[0] == n and learner.counters["refused_transitions"] == k
     # off by default: the paper's learner stores the steps alone
     plain = _learner(60, 16)
     assert plain.record(rollout.clone()).shape[0] == n and plain.counters["refused_transitions"] == 0
@@ -420,3 +424,31 @@ def test_the_rotation_examples_safety_settings_are_checked(monkeypatch, override
 
     with pytest.raises(ValueError, match=re.escape(message)):
         utils.check_safety_config(_compose(*overrides))
+
+
+def test_the_lockstep_driver_learns_from_the_shields_refusals_and_its_risk_and_resumes(tmp_path, mpc):
+    from torchrl_mpc.collectors import ChunkSchedule
+    from torchrl_mpc.trainers import LockstepRunner, OnlineRun
+
+    def lockstep(total):
+        learner = _learner(60, 16, risk=True, learn_from_refusals=True)
+        store = CheckpointStore(tmp_path / "checkpoint")
+        run = OnlineRun(learner, tmp_path, evaluate=lambda policy, **kw: dict(success_rate=0.0), eval_every=20,
+                        checkpoint_every=20, fingerprint={}, resume_from=store.load() if store.exists() else None,
+                        total_steps=total)
+        # the scripted unsafe policy acts behind the shield, the MPC guides some chunks; the learner learns from both
+        shield = SafetyShield(SHAKE, mpc, lookahead=5, chunk_length=3, record_refused=True,
+                              risk_critic=learner.plant_risk_network, risk_threshold=0.99)
+        runner = LockstepRunner(run, make_env("rotation", gap="nominal", seed=0, max_episode_steps=30), policy=shield,
+                                mpc=mpc, schedule=ChunkSchedule(p0=0.7, ramp_steps=30, chunk_length=4),
+                                frames_per_batch=10, total_steps=total, seed=0)
+        return learner, shield, runner.run()
+
+    learner, shield, summary = lockstep(20)
+    c = learner.counters
+    assert summary["online_steps"] == 20 and c["refused_transitions"] == shield.stats["interventions"] >= 1
+    assert len(learner.replay) == 20 + c["refused_transitions"] and c["updates"] > 0
+    assert learner.last_losses["loss_risk"] == learner.last_losses["loss_risk"]  # the risk critic learned (not nan)
+    resumed, _, summary = lockstep(40)  # resumes from the 20-step checkpoint: replay rows and counters agree
+    assert summary["online_steps"] == 40 and resumed.counters["refused_transitions"] >= c["refused_transitions"]
+    assert len(resumed.replay) == 40 + resumed.counters["refused_transitions"]

@@ -216,7 +216,7 @@ class OnlineLearner:
         if self.learn_from_refusals:
             refused = refused_transitions(batch, reward=self.refusal_reward,
                                           next_observation=self.refusal_next_observation)
-            counters["refused_transitions"] += refused.numel()
+            counters["refused_transitions"] += refused.shape[0]
             transitions = torch.cat([transitions, refused.to(transitions.device)])
         self.replay.extend(transitions)
         return transitions
