@@ -9,7 +9,8 @@ from tensordict import TensorDict
 
 from torchrl_mpc.envs import DigitalTwin, MEASURED_STATE_DIM, make_env
 from torchrl_mpc.envs.rotations import quat_from_axis_angle, quat_mul, twist_angle, axis_heading
-from torchrl_mpc.modules import (CEM, GaitPrimitives, HeadingCost, MPCPolicy, RotationCost, TwinRollout, heading,
+from torchrl_mpc.modules import (CEM, GaitPrimitives, GraspCost, HeadingCost, MPCPolicy, Prediction, RotationCost,
+                                 TwinRollout, heading,
                                  make_allegro_mpc, rotation_progress)
 
 POINT_MASS = """
@@ -443,6 +444,28 @@ def test_mpc_is_composed_from_parts_and_takes_a_users_cost(twin, measured):
     assert isinstance(built.cost, RotationCost) and isinstance(built.cem, CEM)
     assert built.cost.max_progress == pytest.approx(np.radians(10.0) * TINY["horizon"] * 0.1)
     assert isinstance(make_allegro_mpc(twin, task="reorientation", **TINY).cost, HeadingCost)
+
+
+def test_the_pace_weight_makes_progress_beyond_the_cap_cost():
+    grasp = GraspCost(palm_center=np.zeros(3), rest_offset=np.array([0.0, 0.0, 0.03]))
+    angles = np.array([0.0, 0.05, 0.1, 0.3])  # predicted rotation over the horizon (rad); the cap is 0.1
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (4, 3, 1))
+    quat[:, -1] = np.stack([np.cos(angles / 2), 0 * angles, 0 * angles, np.sin(angles / 2)], axis=-1)
+    p = Prediction(thetas=np.zeros((4, 1)), pos=np.tile([0.0, 0.0, 0.03], (4, 3, 1)), quat=quat,
+                   linvel=np.zeros((4, 3, 3)), quat0=quat[0, 0])
+    capped = RotationCost(grasp, w_rotation=10.0, max_progress=0.1)(p)
+    paced = RotationCost(grasp, w_rotation=10.0, max_progress=0.1, w_overspeed=5.0)(p)
+    # up to the cap both pay the same; beyond it the capped cost is flat, the paced one charges the excess
+    np.testing.assert_allclose(capped, [0.0, -0.5, -1.0, -1.0], atol=1e-9)
+    np.testing.assert_allclose(paced, [0.0, -0.5, -1.0, -1.0 + 5.0 * 0.2], atol=1e-9)
+    assert np.argmin(paced) == 2  # the planner's best is the cap's pace, not the fastest turn
+    with pytest.raises(ValueError, match="w_overspeed must be >= 0"):
+        RotationCost(grasp, max_progress=0.1, w_overspeed=-1.0)
+    with pytest.raises(ValueError, match="finite max_progress"):
+        RotationCost(grasp, w_overspeed=1.0)
+    with pytest.raises(ValueError, match="finite max_progress"):
+        make_allegro_mpc("hex45", target_speed_deg_s=None, w_overspeed=1.0, **TINY)
+    assert make_allegro_mpc("hex45", w_overspeed=2.0, **TINY).cost.w_overspeed == 2.0
 
 
 @pytest.mark.parametrize("parts, error, match", [

@@ -217,7 +217,7 @@ RESUME_KEYS = ("seed", "network", "sac", "optim", "ablation", "online", "schedul
 RETIRED = dict(online=dict(mpc_anchor_weight=0.0, mpc_anchor_steps=None, actor_delay_steps=0),
                optim=dict(actor_warmup_unit="actor_updates"))
 # Settings added since, with the value that behaves as before they existed: a checkpoint without them resumes.
-INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4), async_learning=dict(async_learning=dict(
+INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async_learning=dict(async_learning=dict(
     utd_warning=0.5, backend="process", ray_plant_resources=None)))
 # Issue 29's safety learning (config/shield), off as before it existed.
 INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", risk_critic=False,

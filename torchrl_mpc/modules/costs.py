@@ -130,7 +130,9 @@ class Prediction:
 
 @dataclasses.dataclass
 class RotationCost:
-    """Keep the grasp and rotate about the object's primary axis: ``grasp - w_rotation * min(progress, cap)``.
+    """Keep the grasp and rotate about the object's primary axis.
+
+    ``cost = grasp - w_rotation * min(progress, cap) + w_overspeed * max(progress - cap, 0)``
 
     Keyword Args:
         grasp: the :class:`GraspCost`.
@@ -138,6 +140,10 @@ class RotationCost:
         max_progress: predicted progress beyond this (rad over the horizon) earns nothing. The twin can
             rotate the prism much faster than it can keep it: an uncapped planner drops it; a cap makes
             the MPC a cautious, reliable demonstrator (the paper's MPC rotates at 9.9 deg/s, never drops).
+        w_overspeed: cost per rad of predicted progress beyond ``max_progress``. With 0 the cap only stops
+            paying, and a planner searching around a fast gait keeps the gait's pace; a positive weight makes
+            the cap a target pace (the paper's MPC is slow by design, and a slow demonstrator is what the
+            pretrained policy inherits).
         direction: sign of the desired rotation about the object's local z (as the task's).
 
     Examples:
@@ -154,12 +160,21 @@ class RotationCost:
     grasp: GraspCost
     w_rotation: float = 10.0
     max_progress: float = math.inf
+    w_overspeed: float = 0.0
     direction: float = 1.0
     needs_goal: ClassVar[bool] = False
 
+    def __post_init__(self):
+        if self.w_overspeed < 0:
+            raise ValueError(f"w_overspeed must be >= 0 (a cost per rad beyond max_progress), got {self.w_overspeed}")
+        if self.w_overspeed > 0 and not math.isfinite(self.max_progress):
+            raise ValueError("w_overspeed > 0 needs a finite max_progress (the pace beyond which progress costs)")
+
     def __call__(self, p: Prediction) -> np.ndarray:
         progress = rotation_progress(p.quat0, p.quat, self.direction)[:, -1]
-        return self.grasp(p.pos, p.linvel) - self.w_rotation * np.minimum(progress, self.max_progress)
+        excess = np.maximum(progress - self.max_progress, 0.0) if self.w_overspeed else 0.0
+        return (self.grasp(p.pos, p.linvel) - self.w_rotation * np.minimum(progress, self.max_progress)
+                + self.w_overspeed * excess)
 
 
 @dataclasses.dataclass

@@ -352,6 +352,7 @@ def make_allegro_mpc(
     w_heading: float = 20.0,
     w_prior: float = 2.0,
     target_speed_deg_s: float | None = 10.0,
+    w_overspeed: float = 0.0,
     grasp_tolerance: float = 0.02,
     w_position: float = 2.0e3,
     w_velocity: float = 5.0,
@@ -379,6 +380,8 @@ def make_allegro_mpc(
         num_knots, residual_scale: residual knots of the :class:`GaitPrimitives`.
         direction, w_rotation: the rotation cost's sign and weight (per rad of predicted progress).
         w_prior: see :class:`MPCPolicy`.
+        w_overspeed: rotation task: cost per rad of predicted progress beyond ``target_speed_deg_s``
+            (0: faster progress only stops paying; see :class:`RotationCost`).
         grasp_tolerance, w_position, w_velocity, w_axial, drop_penalty, drop_radius: the :class:`GraspCost`.
         nthread: twin rollout threads.
         deadline_s: the plan's time budget from the tick's start (s), see :class:`MPCPolicy`; ``None``: no
@@ -412,7 +415,8 @@ def make_allegro_mpc(
                                 w_axial=w_axial, drop_radius=drop_radius, drop_penalty=drop_penalty)
     if task == "rotation":
         cap = math.inf if target_speed_deg_s is None else math.radians(target_speed_deg_s) * horizon * CONTROL_DT
-        cost = RotationCost(grasp, w_rotation=w_rotation, max_progress=cap, direction=direction)
+        cost = RotationCost(grasp, w_rotation=w_rotation, max_progress=cap, w_overspeed=w_overspeed,
+                            direction=direction)
     else:
         cost = HeadingCost(grasp, w_heading=w_heading, direction=direction)
     return MPCPolicy(twin, optimizer, primitives, cost, w_prior=w_prior, nthread=nthread, deadline_s=deadline_s, **keys)

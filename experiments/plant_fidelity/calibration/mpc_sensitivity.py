@@ -7,7 +7,10 @@ seeds (70000 + 1000 k: kept apart from every seed a reported result uses), so th
 (common random numbers). Speeds are in simulated time on the lockstep plant, so a busy machine changes nothing.
 
     nice -n 10 .venv/bin/python experiments/plant_fidelity/calibration/mpc_sensitivity.py [--episodes 5]
-        [--variants nominal hardware-like ...]
+        [--variants nominal hardware-like ...] [--set w_overspeed=30 --out results/overspeed_30.json]
+
+``--set KEY=VALUE`` overrides one of the example MPC's settings (a YAML value) for an MPC experiment; its results
+go to their own ``--out``, which remembers the settings and refuses to resume under others.
 
 Resumable: every finished episode is written to ``results/mpc_sensitivity.json`` at once, and a rerun skips the
 episodes already there (delete a variant's entry to rerun it; a changed variant definition is refused until then).
@@ -23,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from omegaconf import OmegaConf
 
 from torchrl_mpc.envs import DigitalTwin, make_env
@@ -96,6 +100,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--variants", nargs="+", default=None, help="variant names (default: all)")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "mpc_sensitivity.json")
+    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="MPC settings to override")
     args = parser.parse_args()
     table = variants()
     by_name = {v.name: v for v in table}
@@ -105,6 +110,11 @@ def main() -> None:
         parser.error(f"need --episodes >= 1 and variants among {sorted(by_name)}; got {args.episodes}, {sorted(unknown)}")
     torch.set_num_threads(1)
     settings = mpc_settings()
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or key not in settings:
+            parser.error(f"--set takes KEY=VALUE with KEY among {sorted(settings)}; got {item!r}")
+        settings[key] = yaml.safe_load(value)
     store = json.loads(args.out.read_text()) if args.out.exists() else {}
     for name, entry in store.items():  # summaries written by an older version of summarise: rebuilt from the episodes
         if name in by_name and entry["episodes"]:
@@ -115,6 +125,8 @@ def main() -> None:
         entry = store.setdefault(name, dict(definition=variant.describe(), episodes=[]))
         if entry["definition"] != variant.describe():
             raise SystemExit(f"variant {name!r} changed since its episodes were run: delete its entry in {args.out}")
+        if entry["episodes"] and entry.get("mpc_settings", settings) != settings:
+            raise SystemExit(f"{args.out} holds {name!r} run with other MPC settings: give another --out")
         for k in range(len(entry["episodes"]), args.episodes):
             entry["episodes"].append(episode(variant, k, settings))
             entry["summary"] = summarise(variant, entry["episodes"])

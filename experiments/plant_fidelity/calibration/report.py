@@ -36,7 +36,9 @@ def collection_table() -> list[str]:
              "|---|---|---|---|---|---|---|"]
     for f in files:
         s = json.loads(f.read_text())
-        lines.append(f"| `{s['config']['env']['gap']}` | {s['trajectories']}/{s['attempts']} | {s['drops']} | "
+        w = s["config"]["mpc"].get("w_overspeed", 0)
+        plant = f"`{s['config']['env']['gap']}`" + (f", MPC paced (w_overspeed {w:g})" if w else "")
+        lines.append(f"| {plant} | {s['trajectories']}/{s['attempts']} | {s['drops']} | "
                      f"{s['speed_deg_s']:.1f} | {s['trajectories'] * 360 / (s['online_minutes'] * 60):.1f} | "
                      f"{s['online_minutes']:.1f} | {s['wall_s_this_run'] / 60:.0f} |")
     return lines + ["", "(`results/collect_*.json`)", ""]
@@ -109,7 +111,8 @@ def main() -> None:
             mpc_sensitivity.write_tables(store, [n for n in names if n in store], path)
     for path in args.collection:
         summary = json.loads(path.read_text())
-        (RESULTS / f"collect_{summary['config']['env']['gap']}.json").write_text(json.dumps(summary, indent=1) + "\n")
+        paced = "-paced" if summary["config"]["mpc"].get("w_overspeed", 0) else ""  # the MPC paced by w_overspeed
+        (RESULTS / f"collect_{summary['config']['env']['gap']}{paced}.json").write_text(json.dumps(summary, indent=1) + "\n")
     blocks = [
         *fidelity_table(),
         *section("The example MPC, one plant factor at a time (`mpc_sensitivity.py`)", RESULTS / "mpc_sensitivity.md",

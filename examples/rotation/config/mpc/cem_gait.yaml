@@ -14,6 +14,7 @@ residual_scale: 0.3           # residual bound (rad) around the gait's targets
 direction: 1.0                # sign of the desired rotation about the object's local z (as the task's)
 w_rotation: 10.0              # rotation task: cost per rad of predicted progress
 target_speed_deg_s: 10.0      # rotation task: progress beyond this speed earns nothing (cautious demonstrator)
+w_overspeed: 0.0              # rotation task: cost per rad of progress beyond that speed (0: it only stops paying)
 w_heading: 20.0               # reorientation task: cost per rad of mean |heading error|
 w_prior: 2.0                  # cost of a plan's squared distance from the default gait (units of the box)
 grasp_tolerance: 0.02         # m from the rest position that costs nothing

@@ -1,0 +1,169 @@
+"""Write docs/fidelity.md: each observable the paper publishes, the paper's figure and each plant's, from result files.
+
+Every cell is computed from a committed result file (the calibration's ``results/``, ``experiments/report/``'s run
+files, ``benchmarks/results/``, the paper-settings runs' ``results/``); a cell whose run does not exist yet says so.
+Nothing is typed by hand except the paper's published figures (``shared/notes/paper-settings.md``, "Observables").
+
+    .venv/bin/python experiments/plant_fidelity/fidelity_table.py           # write docs/fidelity.md
+    .venv/bin/python experiments/plant_fidelity/fidelity_table.py --check   # exit 1 if the committed doc is stale
+
+Columns: the paper's hardware; ``hardware-like`` (the plant every earlier result used) with the example MPC;
+``hardware-v2`` (the calibrated plant: public hand figures) with the example MPC; and ``hardware-v2`` with the
+MPC paced to the paper's (``mpc.w_overspeed`` chosen on calibration seeds, see calibration/README.md).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+CAL = HERE / "calibration" / "results"
+PAPER_RUNS = HERE / "paper_settings" / "results"
+REPORT = ROOT / "experiments" / "report"
+DOC = ROOT / "docs" / "fidelity.md"
+PACED_W = 1.0  # the pace weight chosen on the calibration seeds (calibration/README.md, "Pacing the MPC")
+
+# The paper's hardware figures (shared/notes/paper-settings.md, "Observables the paper publishes").
+PAPER = dict(
+    mpc="20/20 attempts, about 12 min of interaction for 20; 9.9 deg/s, 0 drops (extended evaluation)",
+    reach_mean="140 deg on average, 0/10 full rotations (sampling or mean action: not stated)",
+    reach_sampled="(the same trials)",
+    noise="trains with it (std 0.3 head, target entropy -16): 1, 3 and 6 training drops over 45 min (3 seeds)",
+    first="7.4 min",
+    speed20="55.3 deg/s (saturates after about 15 min)",
+    ppo="100/100 in simulation; on hardware 31.5 deg/s, 20 of 28",
+)
+NOT_RUN = "not run yet"
+
+
+def load(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def rows_of(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def sensitivity(path: Path, variant: str) -> str | None:
+    entry = (load(path) or {}).get(variant)
+    if not entry or not entry["episodes"]:
+        return None
+    eps = entry["episodes"]
+    speeds = [e["speed_deg_s"] for e in eps if e["success"]]
+    mean = f"{sum(speeds) / len(speeds):.1f} deg/s" if speeds else "no full turn"
+    return (f"{sum(e['success'] for e in eps)}/{len(eps)} at {mean}, {sum(e['dropped'] for e in eps)} drops "
+            "(calibration seeds)")
+
+
+def collection(path: Path) -> str | None:
+    s = load(path)
+    if s is None:
+        return None
+    return (f"collection {s['trajectories']}/{s['attempts']}, {s['drops']} drops, {s['speed_deg_s']:.1f} deg/s, "
+            f"{s['online_minutes']:.1f} min for {s['trajectories']}")
+
+
+def mpc_cell(*parts: str | None) -> str:
+    return "; ".join(p for p in parts if p) or NOT_RUN
+
+
+def reach(name: str, row: int) -> str:
+    s = load(CAL / f"pretrained_reach_{name}.json")
+    if s is None:
+        return NOT_RUN
+    r = s["rows"][row]
+    return f"{r['mean_reach_deg']} deg, {r['full_rotations']}/{r['episodes']} full, {r['drops']} drops"
+
+
+def online(runs: list[Path]) -> dict[str, str]:
+    """First 5/5 after minute 0, training drops and speed at 20 minutes over the runs that exist."""
+    runs = [r for r in runs if (r / "evaluations.csv").exists()]
+    if not runs:
+        return dict(first=NOT_RUN, drops=NOT_RUN, speed20=NOT_RUN)
+    first, drops, speed20, minutes = [], [], [], []
+    for run in runs:
+        rows = rows_of(run / "evaluations.csv")
+        hit = next((r for r in rows if float(r["online_minutes"]) > 0 and float(r["success_rate"]) >= 1.0), None)
+        first.append("-" if hit is None else f"{float(hit['online_minutes']):.1f}")
+        drops.append(int(float(rows[-1]["drops"])))
+        minutes.append(float(rows[-1]["online_minutes"]))
+        at20 = [r for r in rows if float(r["online_minutes"]) == 20.0]
+        speed20.append("-" if not at20 else f"{float(at20[0]['rotation_speed_deg_s']):.1f}")
+    label = f"({len(runs)} seed{'s' if len(runs) > 1 else ''}, {min(minutes):.0f} online min)"
+    return dict(first=f"{', '.join(first)} min {label}", drops=f"{', '.join(map(str, drops))} {label}",
+                speed20=f"{', '.join(speed20)} deg/s {label}")
+
+
+def ppo_cell(path: Path) -> str:
+    s = load(path)
+    if s is None:
+        return NOT_RUN
+    sim, plant = s["sim"], s["plant"]
+    return (f"{sim['successes']}/{sim['trials']} in simulation; on the plant {plant['rotation_speed_deg_s']:.1f} deg/s, "
+            f"{plant['successes']}/{plant['trials']}")
+
+
+def table() -> str:
+    bench = load(ROOT / "benchmarks" / "results" / "mpc.json")
+    bench_cell = (f"benchmarks/mpc.py {bench['successes']}/{bench['attempts']}, {bench['drops']} drops, "
+                  f"{bench['speed_deg_s']:.1f} deg/s" if bench and bench["gap"] == "hardware-like" else None)
+    w = f"{PACED_W:g}"
+    like = online([REPORT / "runs" / "grid_utd2" / f"full_seed{s}" for s in range(3)])
+    v2 = online(sorted(PAPER_RUNS.glob("full_seed*")))
+    cells = [
+        ("MPC success and speed", PAPER["mpc"],
+         mpc_cell(sensitivity(CAL / "mpc_sensitivity.json", "hardware-like"), bench_cell),
+         mpc_cell(sensitivity(CAL / "mpc_sensitivity.json", "hardware-v2"), collection(CAL / "collect_hardware-v2.json")),
+         mpc_cell(sensitivity(CAL / f"overspeed_{w}.json", "hardware-v2"),
+                  collection(CAL / "collect_hardware-v2-paced.json"))),
+        ("pretrained policy, mean action, 10 policy-only episodes (plant seed 100)", PAPER["reach_mean"],
+         reach("shipped_on_hardware-like", 0), reach("shipped_on_hardware-v2", 0) + " (learner pretrained on "
+         "hardware-like data)", reach("hardware-v2-paced_pretrained_on_hardware-v2", 0)),
+        ("pretrained policy, sampled at std 0.3 (the paper's exploration noise: a check, not a fit target)",
+         PAPER["reach_sampled"], reach("shipped_on_hardware-like", 1), reach("shipped_on_hardware-v2", 1),
+         reach("hardware-v2-paced_pretrained_on_hardware-v2", 1)),
+        ("full method, training drops with the paper's exploration (the test: never fitted)", PAPER["noise"],
+         like["drops"] + ", UTD 2", "-", v2["drops"]),
+        ("full method, first 5/5 after minute 0", PAPER["first"], like["first"] + ", UTD 2", "-", v2["first"]),
+        ("full method, speed at 20 online minutes", PAPER["speed20"], like["speed20"] + ", UTD 2", "-", v2["speed20"]),
+        ("sim-to-real PPO (our budget: see docs/results.md)", PAPER["ppo"], ppo_cell(REPORT / "ppo" / "final.json"),
+         NOT_RUN, NOT_RUN),
+    ]
+    lines = [
+        "# Plant fidelity: the paper's published observables on each plant",
+        "",
+        "Generated by `experiments/plant_fidelity/fidelity_table.py` from committed result files; do not edit by hand. "
+        "The paper's figures are its hardware's (published); every other cell names its runs. Calibration seeds "
+        "(70000 + 1000 k) served the choices; the pretrained-policy rows use plant seed 100 and the online rows seeds "
+        "0-2, which no choice saw. Drops are never a fit target. How the plants differ and why: "
+        "[experiments/plant_fidelity/calibration](../experiments/plant_fidelity/calibration/README.md).",
+        "",
+        f"| observable | paper (hardware) | `hardware-like`, example MPC | `hardware-v2`, example MPC | "
+        f"`hardware-v2`, MPC paced (`mpc.w_overspeed={w}`) |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [f"| {' | '.join(c)} |" for c in cells]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 if docs/fidelity.md is not what this gives")
+    args = parser.parse_args()
+    text = table()
+    if args.check:
+        if not DOC.exists() or DOC.read_text() != text:
+            sys.exit(f"{DOC.relative_to(ROOT)} is stale: run experiments/plant_fidelity/fidelity_table.py")
+        print(f"{DOC.relative_to(ROOT)} is what the committed result files give")
+        return
+    DOC.write_text(text)
+    print(f"wrote {DOC.relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()
