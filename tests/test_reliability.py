@@ -5,6 +5,7 @@ parameters, replay rows and counters of an uninterrupted one; every damaged file
 named; no file read back may run code; a second process on a run must be refused.
 """
 import csv
+import functools
 import io
 import json
 import os
@@ -28,6 +29,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl_mpc.persistence import (
     CheckpointError,
     CheckpointStore,
+    DeferredPayload,
     DropLog,
     InsufficientDiskSpace,
     MetricsTable,
@@ -573,6 +575,44 @@ def test_a_lock_left_by_a_kill_9_is_taken_over(tmp_path):
     assert f"pid {holder.pid} " in (tmp_path / "run.lock").read_text()
     with RunLock(tmp_path):  # the kernel dropped the flock with the process: the next run takes it
         assert (tmp_path / "run.lock").read_text().startswith(f"pid {os.getpid()} ")
+
+
+# -- memory: a checkpoint holds one replay chunk's copy at a time ----------------------------------------
+def test_deferred_payloads_are_made_one_at_a_time_and_counted_in_the_disk_check(tmp_path, monkeypatch):
+    import weakref
+
+    made = []
+
+    def make(i):
+        assert all(ref() is None for ref in made), "an earlier chunk's copy is still alive"  # written and dropped
+        chunk = torch.full((1000,), float(i))
+        made.append(weakref.ref(chunk))
+        return {"x": chunk}
+
+    store = CheckpointStore(tmp_path / "ckpt")
+    files = {f"replay/chunk-{i:05d}.pt": DeferredPayload(functools.partial(make, i), nbytes=4000) for i in range(3)}
+    gen = store.save({**files, "learner.pt": {"w": torch.ones(2)}}, meta={"step": 1})
+    assert len(made) == 3 and [gen.load(f"replay/chunk-{i:05d}.pt")["x"][0].item() for i in range(3)] == [0, 1, 2]
+    # the free-space check counts a deferred payload's announced size before anything is made or written
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=20 * 2**20))
+    with pytest.raises(InsufficientDiskSpace, match="as it was"):
+        store.save({"big.pt": DeferredPayload(lambda: pytest.fail("made before the disk check"), nbytes=16 * 2**20)})
+    # a NaN in a deferred payload is refused when it is made; the previous generation stays current
+    monkeypatch.undo()
+    with pytest.raises(NonFiniteError, match="chunk.pt"):
+        store.save({"chunk.pt": DeferredPayload(lambda: {"x": torch.tensor([float("nan")])}, nbytes=4)})
+    assert CheckpointStore(store.root).load().meta["step"] == 1 and not list(store.root.glob(".tmp-*"))
+
+
+def test_a_replay_checkpoint_makes_its_chunks_only_when_it_writes_them(tmp_path):
+    rb = _buffer(10)
+    files, meta = buffer_payload(rb, "replay", chunk_rows=4)
+    assert all(isinstance(f, DeferredPayload) for f in files.values()) and len(files) == 3
+    assert [f.nbytes for f in files.values()] == [4 * 8, 4 * 8, 2 * 8]  # obs and next.r: float32, 8 bytes a row
+    gen = CheckpointStore(tmp_path / "ckpt").save(files, meta=dict(replay=meta))
+    rows = restore_buffer(ReplayBuffer(storage=LazyTensorStorage(100)), gen, "replay", gen.meta["replay"])
+    assert rows[:10]["obs"].tolist() == list(range(10))
 
 
 # -- curve and drop rows committed with the checkpoint ------------------------------------------------

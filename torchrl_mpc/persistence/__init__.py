@@ -7,7 +7,7 @@ replay buffers are saved as tensors (:func:`save_buffer`); single learner files 
 """
 from torchrl_mpc.persistence.buffer_io import buffer_payload, load_buffer, restore_buffer, save_buffer
 from torchrl_mpc.persistence.drop_log import DROP_FIELDS, DropLog
-from torchrl_mpc.persistence.generations import CheckpointStore, Generation, InsufficientDiskSpace
+from torchrl_mpc.persistence.generations import CheckpointStore, DeferredPayload, Generation, InsufficientDiskSpace
 from torchrl_mpc.persistence.learner_io import (
     LEARNER_FILE,
     apply_learner_state,
@@ -26,6 +26,7 @@ __all__ = [
     "CheckpointError",
     "CheckpointStore",
     "DROP_FIELDS",
+    "DeferredPayload",
     "DropLog",
     "Generation",
     "InsufficientDiskSpace",

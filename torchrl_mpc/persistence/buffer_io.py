@@ -11,6 +11,7 @@ previous one never shares a damaged file (see :mod:`~torchrl_mpc.persistence.gen
 """
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import ReplayBuffer
 
-from torchrl_mpc.persistence.generations import CheckpointStore, Generation
+from torchrl_mpc.persistence.generations import CheckpointStore, DeferredPayload, Generation
 from torchrl_mpc.persistence.safe_io import CheckpointError
 
 __all__ = ["buffer_payload", "load_buffer", "restore_buffer", "save_buffer"]
@@ -43,10 +44,12 @@ def _rows(buffer: ReplayBuffer):
 def buffer_payload(buffer: ReplayBuffer, prefix: str, *, chunk_rows: int = CHUNK_ROWS) -> tuple[dict, dict]:
     """The files and metadata that hold ``buffer``'s filled rows in storage order.
 
-    Returns ``(files, meta)``: ``files`` maps ``"<prefix>/chunk-00000.pt"``... to flat dicts of tensors (each
-    a copy, so ``torch.save`` does not write the whole storage); ``meta`` holds the ring state and keys.
-    Pass both to :meth:`CheckpointStore.save` (merged with other files) and ``meta`` back to
-    :func:`restore_buffer`.
+    Returns ``(files, meta)``: ``files`` maps ``"<prefix>/chunk-00000.pt"``... to
+    :class:`~torchrl_mpc.persistence.generations.DeferredPayload` s of flat dicts of tensors (each a copy, so
+    ``torch.save`` does not write the whole storage, made only when the store writes that chunk: one
+    chunk's copy at a time); ``meta`` holds the ring state and keys. Pass both to
+    :meth:`CheckpointStore.save` (merged with other files) right away, before the buffer changes, and
+    ``meta`` back to :func:`restore_buffer`.
     """
     if chunk_rows < 1:
         raise ValueError(f"chunk_rows must be >= 1, got {chunk_rows}")
@@ -58,10 +61,16 @@ def buffer_payload(buffer: ReplayBuffer, prefix: str, *, chunk_rows: int = CHUNK
     if data is None:
         return files, meta
     flat = data.flatten_keys(".")
-    meta["keys"] = sorted(flat.keys())
+    meta["keys"] = keys = sorted(flat.keys())
+    row_bytes = sum(flat.get(k)[0].numel() * flat.get(k).element_size() for k in keys)
+
+    def chunk(start: int, stop: int) -> dict:
+        return {k: flat.get(k)[start:stop].clone() for k in keys}
+
     for i, start in enumerate(range(0, n, chunk_rows)):
         stop = min(start + chunk_rows, n)
-        files[f"{prefix}/chunk-{i:05d}.pt"] = {k: flat.get(k)[start:stop].clone() for k in meta["keys"]}
+        files[f"{prefix}/chunk-{i:05d}.pt"] = DeferredPayload(functools.partial(chunk, start, stop),
+                                                              nbytes=(stop - start) * row_bytes)
     return files, meta
 
 

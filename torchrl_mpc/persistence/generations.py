@@ -27,6 +27,13 @@ good one. A ``CURRENT`` without its manifest's hash (edited by hand, e.g. rewoun
 is treated as damaged. Leftovers of killed writes (``.tmp-*``, generations newer than ``CURRENT``) are
 removed by :meth:`CheckpointStore.clean`. Payloads are serialised with ``torch.save`` and read back with
 ``weights_only=True``: nothing is unpickled.
+
+Large payloads (a replay's chunks) can be given as :class:`DeferredPayload`: each is made, serialised,
+hashed, written and dropped in turn, so a checkpoint holds one chunk's copy at a time beside the replay
+instead of a copy and a serialised copy of all of it. (Held all at once, those copies set the process's
+memory high-water mark at about three times the replay's size at every checkpoint, and with
+:func:`~torchrl_mpc.runtime.configure_cpu_learner`'s malloc settings, which keep freed memory in the heap,
+the resident memory stays there: it grew with the replay at several times the replay's own rate.)
 """
 from __future__ import annotations
 
@@ -48,7 +55,7 @@ import torch
 
 from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, fsync_dir, load_tensors
 
-__all__ = ["CheckpointStore", "Generation", "InsufficientDiskSpace"]
+__all__ = ["CheckpointStore", "DeferredPayload", "Generation", "InsufficientDiskSpace"]
 
 FORMAT = "torchrl_mpc.generations/1"
 _GEN = re.compile(r"^gen-(\d{8})$")
@@ -70,6 +77,31 @@ def _write_file(path: Path, data: bytes) -> None:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
+
+
+class DeferredPayload:
+    """A generation file's payload made only when :meth:`CheckpointStore.save` writes it (one at a time).
+
+    Args:
+        make: returns the payload (an object for ``torch.save``, or ``bytes``) when called, once.
+        nbytes (int): its size, near enough, for the free-space check made before anything is written
+            (the margin absorbs ``torch.save``'s few hundred bytes of framing).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> rows = torch.arange(6.0)
+        >>> chunk = DeferredPayload(lambda: {"x": rows[:3].clone()}, nbytes=12)
+        >>> gen = CheckpointStore(tempfile.mkdtemp()).save({"chunk.pt": chunk})
+        >>> gen.load("chunk.pt")["x"].tolist()
+        [0.0, 1.0, 2.0]
+    """
+
+    __slots__ = ("make", "nbytes")
+
+    def __init__(self, make, nbytes: int):
+        if not callable(make):
+            raise TypeError(f"DeferredPayload needs a callable that makes the payload, got {type(make).__name__}")
+        self.make, self.nbytes = make, int(nbytes)
 
 
 def _sha256(data: bytes) -> str:
@@ -310,27 +342,27 @@ class CheckpointStore:
         ``payloads`` may be empty: a generation of ``meta`` alone (e.g. a collection's progress before its
         first kept episode).
 
-        Every floating tensor is checked for NaN/inf first (``check``): a diverged learner raises
-        :class:`~torchrl_mpc.persistence.NonFiniteError` and the previous checkpoint stays current. Free disk
+        Every floating tensor is checked for NaN/inf first (``check``; a :class:`DeferredPayload` when it is
+        made): a diverged learner raises :class:`~torchrl_mpc.persistence.NonFiniteError` and the previous
+        checkpoint stays current. Free disk
         space is checked before anything is written. ``meta`` (JSON-serialisable) goes into the manifest.
         Every file is written afresh (none is shared with an older generation; see the module docstring).
         After the commit, older generations are pruned down to the newest ``keep - 1`` that verify.
         """
         meta = dict(meta or {})
         json.dumps(meta)  # fail before writing anything if it is not JSON
-        blobs: dict[str, bytes] = {}
+        blobs: dict[str, bytes | DeferredPayload] = {}
         for name, obj in payloads.items():
             if not _safe_name(name):
                 raise ValueError(f"invalid file name {name!r} in a generation: a relative path without '..', "
                                  "other than manifest.json")
-            if not isinstance(obj, bytes):
+            if not isinstance(obj, (bytes, DeferredPayload)):
                 if check:
                     check_finite(obj, where=f"{name} (about to be saved)")
                 obj = serialize(obj)
             blobs[name] = obj
         self.root.mkdir(parents=True, exist_ok=True)
-        entries = {name: dict(bytes=len(data), sha256=_sha256(data)) for name, data in blobs.items()}
-        new_bytes = sum(len(data) for data in blobs.values())
+        new_bytes = sum(data.nbytes if isinstance(data, DeferredPayload) else len(data) for data in blobs.values())
         margin = self.disk_margin(new_bytes)
         free = shutil.disk_usage(self.root).free
         if free < new_bytes + margin:
@@ -346,10 +378,16 @@ class CheckpointStore:
         tmp = self.root / f".tmp-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         try:
             tmp.mkdir()
-            for fname, data in blobs.items():
+            entries = {}
+            for fname in list(blobs):
+                data = blobs.pop(fname)  # dropped once written: one deferred payload's copy at a time
+                if isinstance(data, DeferredPayload):
+                    data = _made(data, fname, check)
+                entries[fname] = dict(bytes=len(data), sha256=_sha256(data))
                 target = tmp / fname
                 target.parent.mkdir(parents=True, exist_ok=True)
                 _write_file(target, data)
+                del data
             manifest = dict(format=FORMAT, generation=name, created_unix=time.time(), files=entries, meta=meta)
             raw = (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode()
             _write_file(tmp / "manifest.json", raw)
@@ -407,6 +445,15 @@ class CheckpointStore:
                 kept += 1
             elif verdict is False:
                 shutil.rmtree(self.root / name, ignore_errors=True)
+
+
+def _made(deferred: DeferredPayload, name: str, check: bool) -> bytes:
+    obj = deferred.make()
+    if isinstance(obj, bytes):
+        return obj
+    if check:
+        check_finite(obj, where=f"{name} (about to be saved)")
+    return serialize(obj)
 
 
 def _safe_name(name: str) -> bool:
