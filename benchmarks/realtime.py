@@ -19,7 +19,10 @@ Needs a run directory with the MPC dataset and a pretrained learner: the README'
 Every result names the machine's speed: the raw real-time factor of the plant (its MuJoCo model stepped
 alone, one core, for 2 s before the run), so results from faster and slower machines can be told apart.
 
-Last line: ``deadline_miss_pct: X achieved_utd: Y mpc_p95_ms: Z``; writes ``benchmarks/results/realtime.json``.
+Last line: ``deadline_miss_pct: X achieved_utd: Y mpc_p95_ms: Z``; writes ``benchmarks/results/realtime.json``
+(idle) or ``benchmarks/results/realtime_load<N>.json`` (``--load N``), unless ``--out`` says otherwise:
+``benchmarks/summary.py`` puts them side by side in the load table of ``docs/benchmarks.md``, each with the
+machine's raw MuJoCo rate.
 """
 from __future__ import annotations
 
@@ -45,10 +48,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--time-scale", type=float, default=1.0)
     parser.add_argument("--plants", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "realtime.json")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default: benchmarks/results/realtime.json, or realtime_load<N>.json with --load N")
     parser.add_argument("--override", action="append", default=[], help="extra hydra override for train_async.py")
     parser.add_argument("--load", type=int, default=0, help="CPU-bound processes to run beside it (0: none)")
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = default_out(args.load)
     run_dir = args.run_dir.resolve()
     missing = [p for p in ("mpc_data/dataset", "pretrain/learner.pt") if not (run_dir / p).exists()]
     if missing:
@@ -56,6 +62,7 @@ def main(argv=None) -> dict:
                  f"makes runs/demo) or pass --run-dir")
     if args.minutes <= 0 or args.time_scale <= 0 or args.plants < 1 or args.load < 0:
         sys.exit("--minutes and --time-scale must be > 0, --plants >= 1 and --load >= 0")
+    load_before = [round(x, 2) for x in os.getloadavg()]  # other work on the machine, before ours starts
     raw_factor = raw_realtime_factor()
     steps = int(round(args.minutes * 600))
     steps -= steps % 10
@@ -96,7 +103,8 @@ def main(argv=None) -> dict:
         cpu_share=realtime["cpu_share"], online_minutes=realtime["online_minutes"], wall_s=round(wall, 1),
         drops=summary["drops"], mpc_steps=summary["mpc_steps"], updates=summary["updates"],
         target_utd=realtime["target_utd"], time_scale=args.time_scale, plants=args.plants, run_dir=str(args.run_dir),
-        load_processes=args.load, raw_mujoco_realtime_factor=round(raw_factor, 1),
+        load_processes=args.load, raw_mujoco_realtime_factor=round(raw_factor, 1), load_average_before=load_before,
+        date=time.strftime("%Y-%m-%d"),
         utd_warnings=realtime.get("utd_warnings", 0),
         targets=dict(deadline_miss_pct="< 1", policy_misses="0", achieved_utd=">= 4 (aim 8)"),
         overrides=overrides, cpu_count=os.cpu_count(), cpu=platform.processor() or platform.machine(),
@@ -110,6 +118,13 @@ def main(argv=None) -> dict:
     print(f"deadline_miss_pct: {result['deadline_miss_pct']} achieved_utd: {result['achieved_utd']} "
           f"mpc_p95_ms: {result['mpc_p95_ms']} load: {args.load} raw_mujoco_x: {result['raw_mujoco_realtime_factor']}")
     return result
+
+
+def default_out(load: int) -> Path:
+    """Where a run with ``load`` CPU-bound processes beside it writes: one file per load, so that the idle and
+    the loaded results stand side by side."""
+    name = "realtime.json" if load == 0 else f"realtime_load{load}.json"
+    return ROOT / "benchmarks" / "results" / name
 
 
 def raw_realtime_factor(seconds: float = 2.0) -> float:

@@ -3,12 +3,15 @@
     python benchmarks/summary.py [--results benchmarks/results] [--out docs/benchmarks.md]
 
 A JSON file with no row rule below is an error (add its rule), so a new benchmark cannot go unlisted.
+The real-time results (``realtime.json`` idle, ``realtime_load<N>.json`` with ``--load N``) also go into a
+load table, side by side, each with the raw MuJoCo rate of the machine it ran on.
 Last line: the path written. ``tests/test_benchmark_summary.py`` fails when the committed doc is stale.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,6 +87,50 @@ RULES = {
 }
 
 
+def _realtime_load(d):
+    what, measured, target = RULES["realtime"](d)
+    return what.replace("`realtime.py`", f"`realtime.py --load {d['load_processes']}`", 1) + (
+        f", {d['load_processes']} CPU-bound process(es) beside it"), measured, target
+
+
+def rule(stem: str):
+    """The row rule of a results file (``realtime_load<N>`` shares the real-time one)."""
+    if re.fullmatch(r"realtime_load\d+", stem):
+        return _realtime_load
+    return RULES.get(stem)
+
+
+def _cell(d, key, form="{}", missing="not recorded"):
+    return missing if d.get(key) is None else form.format(d[key])
+
+
+def load_table(results: Path) -> list[str]:
+    """The real-time benchmark idle and under load, one row per file, with the machine's raw MuJoCo rate."""
+    paths = sorted(results.glob("realtime*.json"), key=lambda p: (json.loads(p.read_text()).get("load_processes", 0),
+                                                                 p.name))
+    paths = [p for p in paths if rule(p.stem) in (RULES["realtime"], _realtime_load)]
+    if not paths:
+        return []
+    lines = ["", "## Real time, idle and under load", "",
+             "`realtime.py` idle and with `--load N` CPU-bound processes beside it (targets: misses below 1 % of ticks "
+             "and none by the policy). The raw MuJoCo rate is the plant's model stepped alone before the run: the "
+             "machine's speed.", "",
+             "| results file | CPU-bound processes beside it | raw MuJoCo (x real time) | load average before | "
+             "ticks missed | policy misses | MPC misses (MPC steps) | MPC plan p50 / p95 | achieved UTD (target) | "
+             "UTD warnings | drops |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for path in paths:
+        d = json.loads(path.read_text())
+        load_avg = d.get("load_average_before")
+        lines.append("| " + " | ".join([
+            f"[`{path.name}`](../benchmarks/results/{path.name})", str(d.get("load_processes", 0)),
+            _cell(d, "raw_mujoco_realtime_factor", "{:g}x"), "not recorded" if load_avg is None else f"{load_avg[0]:g}",
+            f"{d['deadline_miss_pct']:g} %", str(d["misses_policy"]), f"{d['misses_mpc']} ({d['mpc_steps']})",
+            f"{d['mpc_p50_ms']:.0f} / {d['mpc_p95_ms']:.0f} ms", f"{d['achieved_utd']:.2f} ({d['target_utd']})",
+            _cell(d, "utd_warnings"), str(d["drops"])]) + " |")
+    return lines
+
+
 def machine(d):
     """What the JSON records about where and when it ran (nothing is guessed)."""
     fields = [(("machine", "cpu"), "{}"), (("cpu_count", "cpus"), "{} cores"), (("threads", "torch_threads"), "torch threads {}"),
@@ -98,11 +145,12 @@ def summary(results: Path) -> str:
              "| results file | what it measures | measured | target (as the file states it) | recorded on |",
              "|---|---|---|---|---|"]
     for path in sorted(results.glob("*.json")):
-        if path.stem not in RULES:
+        if rule(path.stem) is None:
             raise ValueError(f"{path}: no row rule in benchmarks/summary.py RULES (known: {sorted(RULES)}); add one")
         data = json.loads(path.read_text())
-        row = [f"[`{path.name}`](../benchmarks/results/{path.name})", *RULES[path.stem](data), machine(data)]
+        row = [f"[`{path.name}`](../benchmarks/results/{path.name})", *rule(path.stem)(data), machine(data)]
         lines.append("| " + " | ".join(row) + " |")
+    lines += load_table(results)
     lines += ["", "Each row is what its file holds; where a file records no date, `git log <file>` says when it was committed."]
     return "\n".join(lines) + "\n"
 

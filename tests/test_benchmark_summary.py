@@ -41,3 +41,19 @@ def test_result_without_a_rule_is_refused(tmp_path):
     assert run.returncode != 0
     assert "new_benchmark.json: no row rule" in run.stderr
 
+
+
+def test_the_load_table_puts_the_idle_and_the_loaded_run_side_by_side(tmp_path):
+    results = shutil.copytree(ROOT / "benchmarks" / "results", tmp_path / "results")
+    loaded = json.loads((results / "realtime.json").read_text())
+    loaded.update(load_processes=1, raw_mujoco_realtime_factor=54.3, load_average_before=[1.5, 1.0, 0.5],
+                  deadline_miss_pct=0.731, misses_policy=0, utd_warnings=3)
+    (results / "realtime_load1.json").write_text(json.dumps(loaded))
+    out = tmp_path / "benchmarks.md"
+    assert summarise(results, out).returncode == 0
+    text = out.read_text()
+    assert "`realtime.py --load 1`" in text  # its row in the main table
+    table = text.split("## Real time, idle and under load")[1].split("\n\n")[2].splitlines()
+    assert [row.split(" | ")[0] for row in table[2:]] == ["| [`realtime.json`](../benchmarks/results/realtime.json)",
+                                                          "| [`realtime_load1.json`](../benchmarks/results/realtime_load1.json)"]
+    assert "| 1 | 54.3x | 1.5 | 0.731 % | 0 |" in table[3] and table[3].split(" | ")[-2] == "3"
