@@ -50,6 +50,12 @@ def lost_plant(i, after):
     return env.append_transform(PlantTag(i)).append_transform(DieAfter(after))
 
 
+def plant_noting_its_node(i, folder):
+    """Plant ``i``, writing the id of the Ray node it was built on to ``folder/plant<i>.node``."""
+    Path(folder, f"plant{i}.node").write_text(ray.get_runtime_context().get_node_id())
+    return _tagged_plant(i)
+
+
 @pytest.fixture(scope="module")
 def local_ray():
     ray.init(**RAY_INIT)
@@ -136,3 +142,41 @@ def test_a_plant_lost_on_ray_stops_the_run_with_a_consistent_checkpoint_that_res
     rows = (tmp_path / "evaluations.csv").read_text().splitlines()[1:]
     steps = [int(r.split(",")[0]) for r in rows]
     assert steps == sorted(steps) and steps[-1] >= 120  # one curve across the stop
+
+
+def test_plants_asking_for_a_rig_run_on_the_node_that_has_one(tmp_path):
+    # The head + workers setup of docs/ray.md on one machine: a head with cores but no rig, a worker node with
+    # two rigs; ray_plant_resources asks each plant for a rig, so both must land on the worker node.
+    script = textwrap.dedent(f"""
+        import functools, json, pathlib, sys
+        sys.path.insert(0, {TESTS!r})
+        import ray
+        from ray.cluster_utils import Cluster
+        from test_ray import RAY_INIT, plant_noting_its_node
+        from test_trainers import _evaluate, _plant_learner, _tiny_mpc
+        from torchrl_mpc.collectors import ChunkSchedule
+        from torchrl_mpc.trainers import AsyncRunner, OnlineRun
+        cluster = Cluster(initialize_head=True, head_node_args=dict(num_cpus=2, include_dashboard=False))
+        rigs = cluster.add_node(num_cpus=2, resources={{"rig": 2}})
+        ray.init(address=cluster.address, runtime_env=RAY_INIT["runtime_env"])
+        out = pathlib.Path({str(tmp_path)!r})
+        run = OnlineRun(_plant_learner(), out / "run", evaluate=_evaluate, eval_every=20, checkpoint_every=20,
+                        fingerprint={{}}, total_steps=40)
+        summary = AsyncRunner(run, [functools.partial(plant_noting_its_node, i, out) for i in range(2)], mpc=_tiny_mpc(),
+                              schedule=ChunkSchedule(p0=0.5, ramp_steps=20, chunk_length=5), frames_per_batch=10,
+                              total_steps=40, backend="ray",
+                              ray_plant_resources={{"num_cpus": 1, "resources": {{"rig": 1}}}}).run()
+        print(json.dumps(dict(steps=summary["online_steps"], rig_node=rigs.node_id,
+                              plants=[r["steps"] for r in summary["realtime"]["plants_table"]])))
+        ray.shutdown()
+        cluster.shutdown()
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, (proc.stdout[-2000:], proc.stderr[-3000:])
+    import json
+
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["steps"] >= 40 and all(steps > 0 for steps in result["plants"])
+    # Each plant was built where the rigs are (the collector's spec probe builds plant 0 in the driver first,
+    # on the head; its actor's plant, built after, writes last).
+    assert {(tmp_path / f"plant{i}.node").read_text() for i in range(2)} == {result["rig_node"]}
