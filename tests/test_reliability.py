@@ -615,6 +615,20 @@ def test_a_replay_checkpoint_makes_its_chunks_only_when_it_writes_them(tmp_path)
     assert rows[:10]["obs"].tolist() == list(range(10))
 
 
+def test_the_async_runners_per_step_samples_are_bounded(monkeypatch):
+    from torchrl_mpc.trainers.asynchronous import PlantStats
+
+    monkeypatch.setattr(PlantStats, "SAMPLES", 8)
+    stats = PlantStats(plants=1)
+    for k in range(3):
+        batch = TensorDict({"controller": torch.ones(4, dtype=torch.int64), "is_init": torch.zeros(4, 1, dtype=torch.bool),
+                            "mpc_plan_ms": torch.arange(4.0) + 10 * k, "weights_version": torch.zeros(4, dtype=torch.int64),
+                            "next": {"dropped": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
+        stats.add(batch, updates_now=k)
+    assert list(stats.plan_ms) == [10.0, 11.0, 12.0, 13.0, 20.0, 21.0, 22.0, 23.0]  # the most recent 8, not all 12
+    assert stats.rows[0]["steps"] == 12  # the counts are not samples: they cover every step
+
+
 # -- curve and drop rows committed with the checkpoint ------------------------------------------------
 def _fsynced_paths(monkeypatch):
     synced = []

@@ -42,6 +42,7 @@ import os
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -105,11 +106,14 @@ class PlantStats:
     """
 
     FIELDS = ("steps", "policy_steps", "mpc_steps", "drops", "mpc_drops", "misses_policy", "misses_mpc")
+    #: Per-step samples kept for the percentiles: the most recent ones. A rig runs for days; a list of every
+    #: step's plan time and weight staleness would grow by tens of bytes a step for as long.
+    SAMPLES = 100_000
 
     def __init__(self, plants: int):
         self.rows = [dict.fromkeys(self.FIELDS, 0) for _ in range(plants)]
-        self.plan_ms: list[float] = []  # MPC plan times while the learner runs (a sample, for p50/p95)
-        self.staleness: list[int] = []  # learner updates done between a weights version and each step using it
+        self.plan_ms: deque[float] = deque(maxlen=self.SAMPLES)  # MPC plan times while the learner runs (p50/p95)
+        self.staleness: deque[int] = deque(maxlen=self.SAMPLES)  # updates between a weights version and its use
         self.misses: list[dict] = []     # the first missed ticks: where in the run and in the episode, by whom
 
     def add(self, batch: TensorDictBase, updates_now: int) -> None:
