@@ -93,3 +93,29 @@ def test_the_async_runner_streams_every_batch_it_receives_to_the_view(tmp_path):
     assert len(rows["/plant0/hand/joint_pos"]["plant_step"]) == summary["online_steps"]
     logged = np.array(rows["/plant0/controller"]["Scalars:scalars"]).reshape(-1)
     assert int((logged == MPC).sum()) == summary["mpc_steps"]  # the controller in charge, step for step
+
+
+class _Collecting:
+    """A stand-in view: what the runner hands it, or an error on the second batch."""
+
+    def __init__(self, fail_at=None):
+        self.steps, self.fail_at = [], fail_at
+
+    def log_batch(self, batch):
+        if len(self.steps) == self.fail_at:
+            raise OSError("the viewer went away")
+        self.steps.append(batch.numel())
+
+
+def test_the_lockstep_runner_feeds_its_view_and_goes_on_without_a_failed_one(tmp_path, capsys):
+    from test_trainers import _evaluate, _plant_learner
+
+    from torchrl_mpc.trainers import LockstepRunner, OnlineRun
+
+    run = OnlineRun(_plant_learner(), tmp_path, evaluate=_evaluate, eval_every=20, checkpoint_every=20, fingerprint={},
+                    total_steps=30)
+    view = _Collecting(fail_at=2)
+    runner = LockstepRunner(run, make_env("rotation", gap="nominal", seed=0, max_episode_steps=30), frames_per_batch=10,
+                            total_steps=30, viewer=view)
+    assert runner.run()["online_steps"] == 30  # the run went on after its view failed at the third batch
+    assert view.steps == [10, 10] and runner.viewer is None and "live view failed" in capsys.readouterr().out

@@ -19,6 +19,7 @@ the old outputs aside. One process at a time holds a run (``run.lock``).
 optimisers), e.g. to adapt a trained policy to a new object (``examples/adaptation``). ``shield.enabled=true``
 puts the policy's steps behind the MPC safety shield; ``shield.learn_from_refusals``, ``shield.risk_critic``,
 ``shield.risk_actor_weight`` and ``shield.risk_threshold`` let the learner learn from it (``config/shield``).
+``viewer=spawn`` (or ``viewer=FILE.rrd`` headless) streams the plant's steps to rerun (``config/train.yaml``).
 ``train_async.py`` is the same stage on the wall clock.
 """
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
+from torchrl_mpc.evaluation import LiveView
 from torchrl_mpc.persistence import CheckpointStore, RunLock, load_mpc_buffer
 from torchrl_mpc.runtime import configure_cpu_learner
 from torchrl_mpc.trainers import LockstepRunner, prepare_run_dir
@@ -55,11 +57,16 @@ def train(cfg: DictConfig) -> dict:
         mpc = make_mpc(cfg) if (a.guidance or cfg.shield.enabled) else None
         policy = (make_shield(cfg, learner.plant_actor, mpc, risk_network=learner.plant_risk_network)
                   if cfg.shield.enabled else learner.plant_actor)
+        viewer = LiveView(str(cfg.viewer)) if cfg.viewer else None  # off by default
         runner = LockstepRunner(run, env, policy=policy, mpc=mpc if a.guidance else None,
                                 schedule=make_schedule(cfg) if a.guidance else None,
                                 frames_per_batch=cfg.online.frames_per_batch, total_steps=cfg.online.total_steps,
-                                seed=cfg.seed)
-        return runner.run()
+                                seed=cfg.seed, viewer=viewer)
+        try:
+            return runner.run()
+        finally:
+            if viewer is not None:
+                viewer.close()
 
 
 @hydra.main(config_path="config", config_name="train", version_base="1.3")

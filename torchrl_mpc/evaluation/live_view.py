@@ -105,7 +105,7 @@ class LiveView:
         self.rec = rr.RecordingStream(application_id)
         if self.target == "spawn":
             self.rec.spawn()
-        elif self.target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        elif self.target.startswith(("rerun+http://", "rerun+https://")):
             self.rec.connect_grpc(self.target)
         else:
             Path(self.target).parent.mkdir(parents=True, exist_ok=True)

@@ -33,6 +33,9 @@ class LockstepRunner:
         total_steps (int): online steps to reach (a resumed run goes on from its checkpoint's count).
         seed (int): the plant is seeded with ``seed + online_steps`` at every (re)start; the chunk draws
             with ``seed``.
+        viewer: a live view fed every collected batch (``log_batch(batch)``), e.g. a
+            :class:`~torchrl_mpc.evaluation.LiveView`; ``None`` (default): none. A viewer that fails is dropped
+            with a message, never the run. The caller closes it.
 
     Examples:
         >>> import tempfile, torch
@@ -69,6 +72,7 @@ class LockstepRunner:
         frames_per_batch: int,
         total_steps: int,
         seed: int = 0,
+        viewer=None,
     ):
         if (mpc is None) != (schedule is None):
             raise ValueError("mpc and schedule go together: both for MPC guidance, neither for the policy alone")
@@ -79,6 +83,7 @@ class LockstepRunner:
             raise ValueError(f"checkpoint_every ({run.checkpoint_every}) must be a multiple of frames_per_batch "
                              f"({frames_per_batch}): checkpoints are taken between batches")
         self.run_, self.env, self.frames_per_batch, self.total_steps, self.seed = run, env, frames_per_batch, total_steps, seed
+        self.viewer = viewer
         learner = run.learner
         # One collector for the run, restarted at every checkpoint; its mixture (schedule step, chunk draws)
         # carries on across the restarts and is checkpointed with the learner as "schedule".
@@ -93,6 +98,13 @@ class LockstepRunner:
         """The scheduled chance that a new chunk is the MPC's (0 without guidance)."""
         mixture = self.collector.mixture
         return dict(mpc_prob=mixture.mpc_fraction if mixture is not None else 0.0)
+
+    def _view(self, batch) -> None:
+        try:
+            self.viewer.log_batch(batch)
+        except Exception as err:  # a view is for watching: losing it must not stop the run
+            print(f"LockstepRunner: the live view failed ({type(err).__name__}: {err}); going on without it")
+            self.viewer = None
 
     def run(self) -> dict:
         """Run to ``total_steps`` and return the summary (``summary.json``)."""
@@ -110,6 +122,8 @@ class LockstepRunner:
                 for batch in self.collector:
                     previous = counters["online_steps"]
                     run.record(batch)
+                    if self.viewer is not None:
+                        self._view(batch)
                     learner.learn(batch.numel())
                     run.after_steps(previous, self.row_extra)
                     collected += batch.numel()

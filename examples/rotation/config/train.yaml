@@ -16,7 +16,7 @@ run_name: ${ablation.name}_seed${seed}  # the run's folder under online/
 resume: true                  # continue from the run's checkpoint when there is one
 pretrain_dir: pretrain        # where P's learner is (<run_dir>/<pretrain_dir>/learner.pt)
 init_checkpoint: null         # start from this learner (another run's checkpoint) instead of scratch/pretraining
-viewer: null                  # train_async.py: a live view of the plants in rerun (pip install -e '.[viewer]'): null
+viewer: null                  # train_online.py, train_async.py: a live view of the plants in rerun (pip install -e '.[viewer]'): null
                               # (none), spawn (a viewer window here), rerun+http://HOST:PORT/proxy (a running
                               # viewer), or a file path (headless: a recording, e.g. ${run_dir}/live.rrd; rerun FILE)
 
