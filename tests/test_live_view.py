@@ -73,6 +73,23 @@ def test_a_recording_written_headless_reads_back_step_for_step(tmp_path):
     assert events.count("mpc in charge") == 2 and sum("shield intervened" in e for e in events) == 8
 
 
+def test_a_tapped_env_streams_each_step_and_each_episode_start(tmp_path):
+    pytest.importorskip("rerun")
+    from torchrl_mpc.evaluation import LiveView, LiveViewTap
+
+    view = LiveView(tmp_path / "eval.rrd", hand_model=None)
+    env = make_env("rotation", gap="nominal", seed=0, max_episode_steps=5).append_transform(LiveViewTap(view, "eval"))
+    rollouts = [env.rollout(5, break_when_any_done=True) for _ in range(2)]
+    view.close()
+    rows = _read_back(tmp_path / "eval.rrd")
+    assert rows["/eval/hand/joint_pos"]["plant_step"] == list(range(10))  # every step of both episodes, in order
+    logged = np.array(rows["/eval/object"]["Transform3D:translation"]).reshape(10, 3)
+    states = torch.cat([r["next", "measured_state"] for r in rollouts]).double().numpy()
+    assert np.allclose(logged, states[:, MEASURED_STATE_LAYOUT["object_pos"]])
+    events = [text for row in rows["/eval/events"]["TextLog:text"] for text in row]
+    assert events.count("episode starts") == 2
+
+
 @pytest.mark.slow  # a plant worker process starts in 15 to 35 s on two busy cores
 def test_the_async_runner_streams_every_batch_it_receives_to_the_view(tmp_path):
     pytest.importorskip("rerun")

@@ -32,7 +32,7 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
-from torchrl_mpc.evaluation import evaluate_consecutive
+from torchrl_mpc.evaluation import LiveView, LiveViewTap, evaluate_consecutive
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.persistence import DropLog, load_learner_state
 from utils import (evaluate_task, make_learner, make_mpc, make_risk_loss, make_shield, make_train_env,
@@ -80,15 +80,32 @@ def evaluate(cfg: DictConfig) -> dict:
         risk_network = risk_loss.risk_network
     # bad shield settings fail before any test
     shield = make_shield(cfg, actor, risk_network=risk_network) if cfg.shield.enabled else None
-    env = make_train_env(cfg, seed_offset=e.seed_offset)
+    view = LiveView(str(cfg.viewer)) if cfg.viewer else None  # off by default
+    try:
+        return _evaluate(cfg, run, actor, shield, view)
+    finally:
+        if view is not None:
+            view.close()
+
+
+def _tap(env, view, name: str):
+    """``env`` streaming its steps to the live view under ``name`` (as it is without a view)."""
+    return env if view is None else env.append_transform(LiveViewTap(view, name))
+
+
+def _evaluate(cfg: DictConfig, run: Path, actor, shield, view) -> dict:
+    """The tests, each plant behind the live view's tap when there is a view."""
+    e = cfg.evaluate
+    env = _tap(make_train_env(cfg, seed_offset=e.seed_offset), view, "eval_policy")
     result = dict(policy=evaluate_task(cfg, env, actor, episodes=e.episodes, max_steps=cfg.env.max_steps,
                                        until_successes=e.until_successes),
                   policy_decision_ms=decision_ms(actor, env))
     if e.consecutive_rotations:
         stem = Path(e.output).stem
-        result["consecutive"] = consecutive_test(cfg, actor, run / f"{stem}.drops.csv")
+        result["consecutive"] = consecutive_test(cfg, actor, run / f"{stem}.drops.csv", view=view)
         if shield is not None:
-            result["consecutive_shield"] = consecutive_test(cfg, shield, run / f"{stem}.shield.drops.csv")
+            result["consecutive_shield"] = consecutive_test(cfg, shield, run / f"{stem}.shield.drops.csv", view=view,
+                                                            name="consecutive_shield")
             result["consecutive_shield"].update(
                 shield=shield_settings(cfg), intervention_rate=shield.intervention_rate,
                 mpc_share=shield.stats["mpc_steps"] / max(result["consecutive_shield"]["steps"], 1),
@@ -100,7 +117,7 @@ def evaluate(cfg: DictConfig) -> dict:
                 result["consecutive_shield"]["drop_predictor_report"] = json.loads(report.read_text())
     if e.mpc_episodes:
         mpc = make_mpc(cfg)
-        mpc_env = make_train_env(cfg, seed_offset=e.seed_offset)
+        mpc_env = _tap(make_train_env(cfg, seed_offset=e.seed_offset), view, "eval_mpc")
         result["mpc"] = evaluate_task(cfg, mpc_env, mpc, episodes=e.mpc_episodes, max_steps=cfg.env.max_steps,
                                       until_successes=min(e.until_successes, e.mpc_episodes)
                                       if e.until_successes else None)
@@ -116,12 +133,12 @@ def evaluate(cfg: DictConfig) -> dict:
     return result
 
 
-def consecutive_test(cfg: DictConfig, policy, drops_csv: Path) -> dict:
+def consecutive_test(cfg: DictConfig, policy, drops_csv: Path, view=None, name: str = "consecutive") -> dict:
     """The consecutive-rotation test of ``policy`` on a fresh continuous plant, its seed the same for every policy;
     each drop is a row of ``drops_csv`` (``examples/results/drop_report.py`` reads it as a run's drops.csv)."""
     e = cfg.evaluate
-    env = make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + e.seed_offset + 1,
-                   continuous=True, max_episode_steps=e.consecutive_max_steps)
+    env = _tap(make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + e.seed_offset + 1,
+                        continuous=True, max_episode_steps=e.consecutive_max_steps), view, name)
     start = time.perf_counter()
     out = evaluate_consecutive(env, policy, rotations=e.consecutive_rotations, max_steps=e.consecutive_max_steps,
                                stall_steps=e.consecutive_stall_steps, drop_log=DropLog(drops_csv))

@@ -4,8 +4,8 @@
 :func:`evaluate_continuous` and :func:`evaluate_consecutive` (N rotations in a row; drops reset and are
 counted), :func:`evaluate_reorientation` (goal reaching); :class:`LiveView` streams plant steps to rerun.
 """
-from torchrl_mpc.evaluation.live_view import LiveView, view_columns
+from torchrl_mpc.evaluation.live_view import LiveView, LiveViewTap, view_columns
 from torchrl_mpc.evaluation.protocols import evaluate_consecutive, evaluate_continuous, evaluate_reorientation, evaluate_rotation
 
-__all__ = ["LiveView", "evaluate_consecutive", "evaluate_continuous", "evaluate_reorientation", "evaluate_rotation",
-           "view_columns"]
+__all__ = ["LiveView", "LiveViewTap", "evaluate_consecutive", "evaluate_continuous", "evaluate_reorientation",
+           "evaluate_rotation", "view_columns"]

@@ -14,22 +14,25 @@ transform), with the object's measured pose beside it. Its target is ``"spawn"``
 this machine), a ``rerun+http://...`` address (a viewer running elsewhere: ``rerun --serve-web`` or a desktop
 viewer's address), or a file path (headless: write a recording, open it later with ``rerun FILE.rrd``).
 
-The asynchronous runner feeds it every batch it receives (``AsyncRunner(viewer=LiveView(...))``, or
-``viewer=...`` on ``examples/rotation/train_async.py``): the view follows the plants with the delay of one
-batch, from the learner's process, whichever backend runs the plants.
+The runners feed it every batch they collect (``AsyncRunner(viewer=LiveView(...))``,
+``LockstepRunner(viewer=...)``, ``viewer=...`` on ``examples/rotation/train_async.py`` and ``train_online.py``):
+the view follows the plants with the delay of one batch, from the learner's process, whichever backend runs
+the plants. :class:`LiveViewTap`, appended to an env, sends each step as it happens instead (evaluation
+episodes, ``viewer=...`` on ``examples/rotation/evaluate.py``).
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import Transform
 
 from torchrl_mpc.envs import MEASURED_STATE_KEY, PLANT_ID_KEY, unpack_measured_state
 from torchrl_mpc.envs.scene import HAND_XML, JOINT_NAMES
 from torchrl_mpc.keys import CONTROLLER_KEY, SHIELD_INTERVENED_KEY, WEIGHTS_VERSION_KEY, controller_label
 
-__all__ = ["LiveView", "view_columns"]
+__all__ = ["LiveView", "LiveViewTap", "view_columns"]
 
 TIMELINE = "plant_step"
 SHIELD_HOLD_KEY = "shield_hold"  # written by the SafetyShield: the step held the last command (modules/safety_shield.py)
@@ -90,13 +93,16 @@ class LiveView:
         hand_model: the hand's MJCF file drawn in 3D (the Allegro hand of the plant by default; its joints must
             be named as :data:`~torchrl_mpc.envs.scene.JOINT_NAMES`, in the measured state's order), or
             ``None`` for the plots alone.
+        min_rows (int): a plant's steps are sent once this many are pending (a collected batch usually is
+            that many; single steps, as from :class:`LiveViewTap`, wait for the rest): each send is one rerun
+            chunk per entity, and chunks of one row each would make a recording many times larger.
 
     Call :meth:`log_batch` with each batch of one plant's steps (a ``plant_id`` from
     :class:`~torchrl_mpc.envs.PlantTag` names the plant, else plant 0), and :meth:`close` at the end (a
     recording file is complete once closed).
     """
 
-    def __init__(self, target: str, *, application_id: str = "torchrl_mpc", hand_model=HAND_XML):
+    def __init__(self, target: str, *, application_id: str = "torchrl_mpc", hand_model=HAND_XML, min_rows: int = 10):
         try:
             import rerun as rr
         except ImportError as err:
@@ -110,16 +116,20 @@ class LiveView:
         else:
             Path(self.target).parent.mkdir(parents=True, exist_ok=True)
             self.rec.save(self.target)
-        self.steps: dict[int, int] = {}  # per plant: steps logged so far
-        self.last_controller: dict[int, str] = {}
+        self.steps: dict[str, int] = {}  # per plant (its subtree): steps logged so far
+        self.last_controller: dict[str, str] = {}
         self.hand_model = None if hand_model is None else str(hand_model)
-        self.hands: dict[int, dict] = {}  # per plant: its model's joints by name (logged once, on its first batch)
+        self.hands: dict[str, dict] = {}  # per plant: its model's joints by name (logged once, on its first batch)
+        if isinstance(min_rows, bool) or not isinstance(min_rows, int) or min_rows < 1:
+            raise ValueError(f"min_rows={min_rows!r} is not allowed: it must be an integer >= 1")
+        self.min_rows = min_rows
+        self.pending: dict[str, tuple[np.ndarray, dict]] = {}  # per plant: steps and columns not sent yet
 
-    def _hand(self, plant: int) -> dict:
-        """The plant's hand model, logged on first use under ``plant<i>/hand/model`` with frames ``plant<i>/...``."""
+    def _hand(self, plant: str) -> dict:
+        """The plant's hand model, logged on first use under ``<plant>/hand/model`` with frames ``<plant>/...``."""
         if plant not in self.hands:
-            tree = self.rr.mjcf.MjcfTree.from_file_path(self.hand_model, f"plant{plant}/hand/model",
-                                                         frame_prefix=f"plant{plant}/")
+            tree = self.rr.mjcf.MjcfTree.from_file_path(self.hand_model, f"{plant}/hand/model",
+                                                         frame_prefix=f"{plant}/")
             tree.log_to_recording(self.rec)
             joints = {joint.name: joint for joint in tree.joints()}
             missing = [name for name in JOINT_NAMES if name not in joints]
@@ -128,18 +138,35 @@ class LiveView:
             self.hands[plant] = joints
         return self.hands[plant]
 
-    def log_batch(self, batch: TensorDictBase) -> None:
-        """Send one plant's batch of steps (they follow that plant's earlier ones on the timeline)."""
-        rr, rec = self.rr, self.rec
+    def log_batch(self, batch: TensorDictBase, name: str | None = None) -> None:
+        """Log one plant's batch of steps (they follow that plant's earlier ones on the timeline); ``name``
+        replaces ``plant<i>`` as the plant's subtree (e.g. an evaluation plant)."""
         plant_ids = batch.get(PLANT_ID_KEY, None)
-        plant = 0 if plant_ids is None else int(plant_ids.reshape(-1)[0])
+        root = name if name is not None else f"plant{0 if plant_ids is None else int(plant_ids.reshape(-1)[0])}"
         columns = view_columns(batch)
-        n = batch.numel()
-        start = self.steps.get(plant, 0)
-        steps = np.arange(start, start + n)
-        self.steps[plant] = start + n
+        start = self.steps.get(root, 0)
+        steps = np.arange(start, start + batch.numel())
+        self.steps[root] = start + batch.numel()
+        if root in self.pending:
+            old_steps, old = self.pending.pop(root)
+            if set(old) == set(columns):
+                steps, columns = np.concatenate([old_steps, steps]), {k: np.concatenate([old[k], columns[k]]) for k in old}
+            else:  # the plant's outputs changed (a shield added?): send what was pending first
+                self._send(root, old_steps, old)
+        if len(steps) < self.min_rows:
+            self.pending[root] = (steps, columns)
+        else:
+            self._send(root, steps, columns)
+
+    def flush(self) -> None:
+        """Send every plant's pending steps."""
+        for root in list(self.pending):
+            self._send(root, *self.pending.pop(root))
+
+    def _send(self, root: str, steps: np.ndarray, columns: dict) -> None:
+        rr, rec = self.rr, self.rec
+        plant, n = root, len(steps)
         index = [rr.TimeColumn(TIMELINE, sequence=steps)]
-        root = f"plant{plant}"
         for entity in ("hand/joint_pos", "hand/joint_target"):
             values = columns[entity]
             rec.send_columns(f"{root}/{entity}", indexes=index,
@@ -159,7 +186,12 @@ class LiveView:
                 rec.send_columns(f"{root}/{entity}", indexes=index, columns=rr.Scalars.columns(scalars=columns[entity]))
         self._events(root, plant, steps, columns)
 
-    def _events(self, root: str, plant: int, steps: np.ndarray, columns: dict) -> None:
+    def log_event(self, name: str, text: str, level: str = "INFO") -> None:
+        """A text event in plant ``name``'s subtree, at its next step (e.g. an episode starts)."""
+        self.rec.set_time(TIMELINE, sequence=self.steps.get(name, 0))
+        self.rec.log(f"{name}/events", self.rr.TextLog(text, level=level))
+
+    def _events(self, root: str, plant: str, steps: np.ndarray, columns: dict) -> None:
         """Text events: who takes over, when the shield intervenes (the moments a watcher looks for)."""
         rr, rec = self.rr, self.rec
         controller = columns.get("controller")
@@ -178,5 +210,45 @@ class LiveView:
                 rec.log(f"{root}/events", rr.TextLog(text, level=level))
 
     def close(self) -> None:
+        self.flush()
         self.rec.flush()
         self.rec.disconnect()
+
+
+class LiveViewTap(Transform):
+    """Appended to an env, sends every step to a :class:`LiveView` as it happens, under ``name``.
+
+    For episodes that no collector yields in batches (the evaluation protocols' rollouts): the step's policy
+    outputs (who acted, the shield's flags) with the state, reward and rotation after it; each reset logs an
+    ``episode starts`` event.
+
+    Examples:
+        >>> class Recorder:  # any object with LiveView's log_batch / log_event (a LiveView needs rerun)
+        ...     def __init__(self): self.rows = []
+        ...     def log_batch(self, batch, name=None): self.rows.append((name, batch.numel()))
+        ...     def log_event(self, name, text, level="INFO"): self.rows.append((name, text))
+        >>> from torchrl_mpc.envs import make_env
+        >>> recorder = Recorder()
+        >>> env = make_env("rotation", gap="nominal", seed=0).append_transform(LiveViewTap(recorder, "eval"))
+        >>> _ = env.rollout(3)
+        >>> recorder.rows
+        [('eval', 'episode starts'), ('eval', 1), ('eval', 1), ('eval', 1)]
+    """
+
+    _STEP_KEYS = (CONTROLLER_KEY, SHIELD_INTERVENED_KEY, SHIELD_HOLD_KEY, WEIGHTS_VERSION_KEY)
+    _NEXT_KEYS = (MEASURED_STATE_KEY, "reward", "psi", "dropped")
+
+    def __init__(self, view, name: str):
+        super().__init__()
+        self.view, self.name = view, name
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        step = TensorDict({key: tensordict.get(key) for key in self._STEP_KEYS if key in tensordict.keys()},
+                          batch_size=tensordict.batch_size)
+        step.set("next", next_tensordict.select(*self._NEXT_KEYS, strict=False))
+        self.view.log_batch(step.reshape(-1), name=self.name)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self.view.log_event(self.name, "episode starts")
+        return tensordict_reset

@@ -12,6 +12,8 @@ defaults:
 run_dir: runs/rotation        # reads online/<run_name>/checkpoint/, writes final.json there
 seed: 0                       # the run's seed; evaluation plants are seeded apart (evaluate.seed_offset)
 run_name: ${ablation.name}_seed${seed}  # which online run (folder under online/)
+viewer: null                  # a live view of the evaluation episodes in rerun (pip install -e '.[viewer]'): null
+                              # (none), spawn, rerun+http://HOST:PORT/proxy, or a recording file path (headless)
 
 evaluate:
   episodes: 20                # rotation episodes for the learned policy (paper: 20 rotations)
