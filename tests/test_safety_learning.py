@@ -452,3 +452,30 @@ def test_the_lockstep_driver_learns_from_the_shields_refusals_and_its_risk_and_r
     resumed, _, summary = lockstep(40)  # resumes from the 20-step checkpoint: replay rows and counters agree
     assert summary["online_steps"] == 40 and resumed.counters["refused_transitions"] >= c["refused_transitions"]
     assert len(resumed.replay) == 40 + resumed.counters["refused_transitions"]
+
+
+@pytest.mark.slow
+def test_the_rotation_scripts_train_and_evaluate_with_both_signals(tmp_path):
+    import json
+    import subprocess
+
+    tiny = ["ablation=rl_only", "mpc.horizon=2", "mpc.num_samples=4", "mpc.num_elites=2", "network.num_cells=[32,32]",
+            "shield.enabled=true", "shield.lookahead=2", "shield.chunk_length=3", "shield.risk_critic=true",
+            "shield.risk_threshold=0.5"]
+
+    def run(script, *args):
+        proc = subprocess.run([sys.executable, str(EXAMPLES / script), f"run_dir={tmp_path}", *tiny, *args],
+                              cwd=EXAMPLES, capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+
+    run("train_online.py", "online.total_steps=40", "online.frames_per_batch=20", "online.utd=1", "online.actor_every=1",
+        "online.batch_size=32", "online.learning_starts=20", "eval.every_steps=20", "eval.episodes=1",
+        "eval.max_steps=10", "checkpoint_every_steps=20", "shield.learn_from_refusals=true",
+        "shield.risk_actor_weight=0.1")
+    online = tmp_path / "online" / "rl_only_seed0"
+    summary = json.loads((online / "summary.json").read_text())
+    assert summary["online_steps"] == 40 and summary["refused_transitions"] == summary["shield_interventions"] >= 1
+    run("evaluate.py", "evaluate.episodes=1", "env.max_steps=10", "evaluate.consecutive_rotations=1",
+        "evaluate.consecutive_max_steps=20")
+    shielded = json.loads((online / "final.json").read_text())["consecutive_shield"]
+    assert shielded["shield"]["risk_threshold"] == 0.5 and "risk_interventions" in shielded
