@@ -59,7 +59,9 @@ class RiskCriticLoss(LossModule):
     (:data:`~torchrl_mpc.keys.TRANSITION_KEYS`), which has no drop flag: with ``failure_reward`` the loss
     tells a failure by its reward instead, :math:`f = d \wedge (r \le r_\text{fail})` (the hand tasks give
     -50 on a drop and nothing near it otherwise; the safety shield's refused actions,
-    :func:`~torchrl_mpc.data.refused_transitions`, carry the same penalty and count as drops).
+    :func:`~torchrl_mpc.data.refused_transitions`, carry the same penalty and count as drops; where the shield
+    also warns on this critic, the refusals its warnings cause teach it those warnings back, a loop to measure
+    before it is trusted).
 
     Args:
         risk_network (TensorDictModule): reads the observation key(s) and the action key, writes the logit

@@ -22,4 +22,5 @@ risk_lr: 3.0e-4               # its Adam learning rate
 risk_actor_weight: 0.0        # > 0: the actor's loss adds this times the risk of its actions (needs risk_critic)
 risk_threshold: null          # a drop probability in (0, 1): the shield takes over where the risk critic's value of
                               # the proposed action is above it (needs risk_critic and enabled; train_online.py and
-                              # evaluate.py, which loads the run's risk critic); null: no risk warning
+                              # evaluate.py, which loads the run's risk critic); null: no risk warning. With
+                              # learn_from_refusals too, its own warnings become failures it learns from
