@@ -389,11 +389,12 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     assert learner.risk_loss is None and not learner.learn_from_refusals and "optim_risk" not in learner.components()
     assert "record_refused" not in utils.shield_settings(cfg) and "risk_threshold" not in utils.shield_settings(cfg)
     on = _compose("shield.enabled=true", "shield.learn_from_refusals=true", "shield.risk_critic=true",
-                  "shield.risk_threshold=0.3", "shield.risk_actor_weight=0.1")
+                  "shield.risk_threshold=0.3", "shield.risk_actor_weight=0.1", "shield.risk_budget=0.2")
     utils.check_safety_config(on)
     learner = utils.make_online_learner(on, tmp_path, None, start=False)
     assert learner.learn_from_refusals and learner.risk_actor_weight == 0.1
     assert isinstance(learner.risk_loss, RiskCriticLoss) and learner.risk_loss.failure_reward == -50.0
+    assert learner.risk_loss.risk_budget == 0.2 and "optim_lagrange" in learner.components()
     shield = utils.make_shield(on, learner.plant_actor, risk_network=learner.plant_risk_network)
     assert shield.record_refused and shield.risk_critic is learner.risk_loss.risk_network
     assert shield.risk_threshold == 0.3
@@ -414,6 +415,8 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     (["shield.learn_from_refusals=true"], "set shield.enabled=true"),
     (["shield.enabled=true", "shield.risk_threshold=0.3"], "set shield.risk_critic=true"),
     (["shield.risk_actor_weight=0.5"], "set shield.risk_critic=true"),
+    (["shield.risk_budget=0.1"], "set shield.risk_critic=true"),
+    (["shield.risk_critic=true", "shield.risk_budget=0"], "a probability in (0, 1)"),
     (["shield.enabled=true", "shield.risk_critic=true", "shield.risk_threshold=1.5"], "a probability in (0, 1)"),
     (["shield.risk_critic=true", "shield.risk_gamma=1.0"], "a discount in [0, 1)"),
     (["shield.refusal_next_observation=twin"], "predicted or same"),
@@ -479,3 +482,29 @@ def test_the_rotation_scripts_train_and_evaluate_with_both_signals(tmp_path):
         "evaluate.consecutive_max_steps=20")
     shielded = json.loads((online / "final.json").read_text())["consecutive_shield"]
     assert shielded["shield"]["risk_threshold"] == 0.5 and "risk_interventions" in shielded
+
+
+def test_the_lagrange_multiplier_grows_while_the_actor_is_riskier_than_its_budget(tmp_path):
+    lagrange = {}
+    for budget in (0.05, 0.95):
+        torch.manual_seed(0)
+        actor = make_actor(4, 2, num_cells=(16,))
+        sac = EnsembleSACLoss(actor, make_critic(4, 2, num_cells=(16,), ensemble_size=2), target_entropy=-2.0)
+        # the critic rates every action the untrained actor takes at about sigmoid(4 * -0.5) = 0.12
+        risk = RiskCriticLoss(TensorDictModule(_RiskOfAction(4.0), ["observation", "action"], ["risk_logit"]), actor,
+                              failure_reward=-50.0, risk_budget=budget, lagrange_init=1.0)
+        replay = MixedReplayBuffer(None, offline_ratio=0.0, batch_size=32, online_capacity=1000, min_online=8)
+        learner = OnlineLearner(actor, sac, replay, actor_lr=1e-5, critic_lr=1e-3, alpha_lr=1e-4, risk_loss=risk,
+                                risk_lr=0.05)
+        learner.record(_refusal_batches(obs=4, act=2)[0])
+        for _ in range(20):
+            losses = learner.update()
+        assert "lagrange" in losses and losses["lagrange"] == pytest.approx(float(risk.lagrange))
+        lagrange[budget] = float(risk.lagrange)
+    assert lagrange[0.05] > 1.5 and lagrange[0.95] < 0.67  # above the budget it grows, below it shrinks
+    with pytest.raises(ValueError, match="risk_budget"):
+        RiskCriticLoss(risk.risk_network, actor, risk_budget=1.0)
+    with pytest.raises(RuntimeError, match="risk_budget"):
+        RiskCriticLoss(risk.risk_network, actor).lagrange_loss(torch.ones(3))
+    # the multiplier is part of the risk critic's state: a checkpoint keeps it
+    assert "log_lagrange" in risk.state_dict() and "optim_lagrange" in learner.components()

@@ -18,7 +18,8 @@ the old outputs aside. One process at a time holds a run (``run.lock``).
 ``init_checkpoint`` starts from another run's learner instead (actor, critics, targets, temperature; fresh
 optimisers), e.g. to adapt a trained policy to a new object (``examples/adaptation``). ``shield.enabled=true``
 puts the policy's steps behind the MPC safety shield; ``shield.learn_from_refusals``, ``shield.risk_critic``,
-``shield.risk_actor_weight`` and ``shield.risk_threshold`` let the learner learn from it (``config/shield``).
+``shield.risk_actor_weight``, ``shield.risk_budget`` and ``shield.risk_threshold`` let the learner learn from it
+(``config/shield``).
 ``viewer=spawn`` (or ``viewer=FILE.rrd`` headless) streams the plant's steps to rerun (``config/train.yaml``).
 ``train_async.py`` is the same stage on the wall clock.
 """

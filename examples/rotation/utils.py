@@ -58,7 +58,7 @@ def shield_predictor_path(cfg) -> Path | None:
 
 # config/shield's settings that are the learner's, not the shield's (issue 29: the shield's data for the learner).
 SHIELD_LEARNER_KEYS = ("learn_from_refusals", "refusal_next_observation", "risk_critic", "risk_gamma", "risk_lr",
-                       "risk_actor_weight", "risk_threshold")
+                       "risk_actor_weight", "risk_budget", "risk_threshold")
 
 
 def shield_settings(cfg) -> dict:
@@ -93,13 +93,14 @@ def check_safety_config(cfg) -> None:
     require(cfg, "shield.risk_gamma", float, lambda v: 0 <= v < 1, "a discount in [0, 1)")
     require(cfg, "shield.risk_lr", float, lambda v: v > 0, "a number > 0")
     require(cfg, "shield.risk_actor_weight", float, lambda v: v >= 0, "a number >= 0")
-    if sh.risk_threshold is not None:
-        require(cfg, "shield.risk_threshold", float, lambda v: 0 < v < 1, "a probability in (0, 1), or null")
+    for key in ("risk_threshold", "risk_budget"):
+        if sh[key] is not None:
+            require(cfg, f"shield.{key}", float, lambda v: 0 < v < 1, "a probability in (0, 1), or null")
     if sh.learn_from_refusals and not sh.enabled:
         raise ValueError("shield.learn_from_refusals learns from the shield's refusals: set shield.enabled=true")
-    if (sh.risk_actor_weight > 0 or sh.risk_threshold is not None) and not sh.risk_critic:
-        raise ValueError("shield.risk_actor_weight and shield.risk_threshold use the risk critic: set "
-                         "shield.risk_critic=true")
+    if (sh.risk_actor_weight > 0 or sh.risk_threshold is not None or sh.risk_budget is not None) and not sh.risk_critic:
+        raise ValueError("shield.risk_actor_weight, shield.risk_budget and shield.risk_threshold use the risk critic: "
+                         "set shield.risk_critic=true")
     if sh.risk_threshold is not None and not sh.enabled:
         raise ValueError("shield.risk_threshold is the shield's warning: set shield.enabled=true")
 
@@ -154,7 +155,7 @@ def make_risk_loss(cfg, actor, action_dim: int = 16):
     network = make_critic(_observation_dim(cfg), action_dim, num_cells=tuple(cfg.network.num_cells), ensemble_size=1,
                           out_key="risk_logit")
     return RiskCriticLoss(network, actor, gamma=cfg.shield.risk_gamma, tau=cfg.sac.tau,
-                          failure_reward=HandTaskEnv.drop_penalty)
+                          failure_reward=HandTaskEnv.drop_penalty, risk_budget=cfg.shield.get("risk_budget"))
 
 
 def evaluate_task(cfg, env, policy, *, episodes: int, max_steps: int, until_successes: int | None = None,
@@ -221,7 +222,8 @@ INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async
     utd_warning=0.5, backend="process", ray_plant_resources=None)))
 # Issue 29's safety learning (config/shield), off as before it existed.
 INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", risk_critic=False,
-                            risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_threshold=None)
+                            risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_budget=None,
+                            risk_threshold=None)
 
 
 def resume_fingerprint(cfg, runner: str = "lockstep") -> dict:

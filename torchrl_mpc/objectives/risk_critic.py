@@ -10,6 +10,7 @@ stage (:class:`~torchrl_mpc.trainers.OnlineLearner` with ``risk_loss``): the saf
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import torch
@@ -52,7 +53,17 @@ class RiskCriticLoss(LossModule):
     The penalty the actor can be given (:meth:`actor_penalty`) is
     :math:`P = \operatorname{mean}_\text{batch} Q_\text{risk}(s, \tilde a)` for the actor's reparameterised
     action :math:`\tilde a`, with the risk critic's parameters detached (it moves the actor only); a learner
-    adds :math:`w P` to SAC's actor loss.
+    adds :math:`w P` to SAC's actor loss. With a ``risk_budget`` :math:`\beta` the weight is also a Lagrange
+    multiplier :math:`\lambda \ge 0` (the constrained problem :math:`\max_\pi J(\pi)` subject to
+    :math:`P \le \beta`, as SAC-Lagrangian, a baseline of Recovery RL's comparisons, constrains it), learned by
+    :meth:`lagrange_loss`:
+
+    .. math::
+
+        L_\lambda = -\lambda \, (P - \beta) \quad (\lambda = e^{\log\lambda}, \ P \text{ detached})
+
+    so that :math:`\lambda` grows while the actor's actions are riskier than the budget and shrinks when they are
+    not; the actor's term is then :math:`(w + \lambda) P`.
 
     Failures: the loss reads ``("next", "dropped")`` (the hand env's flag; rename it with
     :meth:`set_keys`). The replay stores what both the MPC demonstrations and online data hold
@@ -79,6 +90,9 @@ class RiskCriticLoss(LossModule):
         failure_reward (float, optional): tell failures by ``terminated`` and a reward at or below this instead
             of the ``failure`` key. Defaults to ``None`` (read the key).
         reduction (str): ``"mean"``, ``"sum"`` or ``"none"`` (one value per sample) over the batch.
+        risk_budget (float, optional): :math:`\beta` in (0, 1), the risk the actor's actions may have on
+            average; ``None`` (default): no Lagrange multiplier.
+        lagrange_init (float): the multiplier's initial value (> 0). Defaults to ``1.0``.
 
     Examples:
         >>> import torch
@@ -138,6 +152,8 @@ class RiskCriticLoss(LossModule):
         loss_function: str = "bce",
         failure_reward: float | None = None,
         reduction: str = "mean",
+        risk_budget: float | None = None,
+        lagrange_init: float = 1.0,
     ):
         super().__init__()
         if not 0.0 <= gamma < 1.0:
@@ -155,6 +171,13 @@ class RiskCriticLoss(LossModule):
         self.__dict__["_actor"] = actor_network  # a reference: the SAC loss owns and trains the actor
         self.gamma, self.tau, self.loss_function, self.reduction = float(gamma), float(tau), loss_function, reduction
         self.failure_reward = None if failure_reward is None else float(failure_reward)
+        if risk_budget is not None and not 0.0 < risk_budget < 1.0:
+            raise ValueError(f"risk_budget must be a probability in (0, 1) or None, got {risk_budget}")
+        if not lagrange_init > 0:
+            raise ValueError(f"lagrange_init must be > 0, got {lagrange_init}")
+        self.risk_budget = None if risk_budget is None else float(risk_budget)
+        if risk_budget is not None:
+            self.log_lagrange = torch.nn.Parameter(torch.tensor(math.log(lagrange_init)))
 
     # -- the networks ----------------------------------------------------------------------------------
     def _logits(self, tensordict: TensorDictBase, action: torch.Tensor | None = None, *, next: bool = False,
@@ -228,6 +251,20 @@ class RiskCriticLoss(LossModule):
         with params.detach().to_module(self.risk_network):
             risk = torch.sigmoid(self._logits(tensordict, action).mean(-1))
         return reduce_loss(risk, self.reduction), {"risk": risk.detach()}
+
+    @property
+    def lagrange(self) -> torch.Tensor:
+        r"""The Lagrange multiplier :math:`\lambda` (no gradient; 0 without a ``risk_budget``)."""
+        if self.risk_budget is None:
+            return torch.zeros(())
+        return self.log_lagrange.detach().exp()
+
+    def lagrange_loss(self, risk: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        r""":math:`L_\lambda` from :math:`P` (the actor's risk, :meth:`actor_penalty`'s value; detached here)."""
+        if self.risk_budget is None:
+            raise RuntimeError("lagrange_loss needs a risk_budget (RiskCriticLoss(..., risk_budget=...))")
+        loss = -self.log_lagrange.exp() * (risk.detach().mean() - self.risk_budget)
+        return loss, {"lagrange": self.lagrange}
 
     @torch.no_grad()
     def update_target_params(self, tau: float | None = None) -> None:

@@ -84,7 +84,8 @@ class OnlineLearner:
         risk_lr (float): Adam learning rate of the risk critic. Defaults to ``3e-4``.
         risk_actor_weight (float): the weight :math:`w` of the risk penalty added to the actor's loss
             (:meth:`RiskCriticLoss.actor_penalty <torchrl_mpc.objectives.RiskCriticLoss.actor_penalty>`); ``0``
-            (default) leaves the actor's loss as SAC's.
+            (default) leaves the actor's loss as SAC's, unless the risk loss has a ``risk_budget``: then its
+            Lagrange multiplier is added to the weight and learned with each actor update (Adam, ``risk_lr``).
 
     Examples:
         >>> import torch
@@ -164,6 +165,8 @@ class OnlineLearner:
         self.plant_risk_network = None
         if risk_loss is not None:
             self.optimizers["risk"] = torch.optim.Adam(list(risk_loss.risk_network.parameters()), lr=risk_lr)
+            if risk_loss.risk_budget is not None:
+                self.optimizers["lagrange"] = torch.optim.Adam([risk_loss.log_lagrange], lr=risk_lr)
             network = self.risk_loss.risk_network
             self.plant_risk_network = network if self.device.type == "cpu" else copy.deepcopy(network).cpu()
         warmup = max(actor_warmup_updates, 1)
@@ -174,6 +177,8 @@ class OnlineLearner:
                                 alpha=float("nan"))
         if risk_loss is not None:
             self.last_losses.update(loss_risk=float("nan"), risk_penalty=float("nan"))
+            if risk_loss.risk_budget is not None:
+                self.last_losses.update(lagrange=float("nan"))
         self._traj_offset = 0
 
     # -- collected data ---------------------------------------------------------------------------------
@@ -250,14 +255,22 @@ class OnlineLearner:
             optimizers["actor"].zero_grad(set_to_none=True)
             optimizers["alpha"].zero_grad(set_to_none=True)
             total = loss_pi + loss_alpha
-            if self.risk_actor_weight > 0:
+            constrained = risk is not None and risk.risk_budget is not None
+            if self.risk_actor_weight > 0 or constrained:
                 # The risk critic's parameters are detached in the penalty: it moves the actor only.
                 penalty, _ = risk.actor_penalty(batch, meta["action"])
-                total = total + self.risk_actor_weight * penalty
+                total = total + (self.risk_actor_weight + risk.lagrange) * penalty
                 out.update(risk_penalty=penalty.item())
+                if constrained:  # the multiplier grows while the actor is riskier than the budget
+                    loss_lagrange, _ = risk.lagrange_loss(penalty)
+                    optimizers["lagrange"].zero_grad(set_to_none=True)
+                    total = total + loss_lagrange
             total.backward()  # the losses reach disjoint parameters (EnsembleSACLoss, RiskCriticLoss.actor_penalty)
             optimizers["actor"].step()
             optimizers["alpha"].step()
+            if constrained:
+                optimizers["lagrange"].step()
+                out.update(lagrange=risk.lagrange.item())
             self.actor_warmup.step()
             self.counters["actor_updates"] += 1
             out.update(loss_actor=loss_pi.item(), loss_alpha=loss_alpha.item(), alpha=loss.alpha.item())

@@ -20,6 +20,8 @@ risk_critic: false            # train a risk critic (RiskCriticLoss: the discoun
 risk_gamma: 0.9               # its discount: how far ahead a drop counts (0.9: a drop 10 steps ahead counts 0.35)
 risk_lr: 3.0e-4               # its Adam learning rate
 risk_actor_weight: 0.0        # > 0: the actor's loss adds this times the risk of its actions (needs risk_critic)
+risk_budget: null             # a drop probability in (0, 1): a Lagrange multiplier, learned, adds to risk_actor_weight
+                              # while the actor's actions are riskier than this on average (needs risk_critic)
 risk_threshold: null          # a drop probability in (0, 1): the shield takes over where the risk critic's value of
                               # the proposed action is above it (needs risk_critic and enabled; train_online.py and
                               # evaluate.py, which loads the run's risk critic); null: no risk warning. With
