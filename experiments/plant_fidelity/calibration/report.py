@@ -91,6 +91,24 @@ def fidelity_table() -> list[str]:
             f"{reach('hardware-v2_pretrained_on_hardware-v2')} |", ""]
 
 
+def pace_table() -> list[str]:
+    """The example MPC on hardware-v2 by pace weight (``mpc_sensitivity.py --set w_overspeed=W``; W = 0 is the sweep's row)."""
+    runs = [(0.0, RESULTS / "mpc_sensitivity.json")] + sorted(
+        (float(f.stem.removeprefix("overspeed_")), f) for f in RESULTS.glob("overspeed_*.json"))
+    lines = ["### Pacing the MPC: `mpc.w_overspeed` on `hardware-v2` (calibration seeds 70000 + 1000 k)", "",
+             "| w_overspeed | attempts | full turns | drops | timeouts | speed of full turns (deg/s, mean [min, max]) |",
+             "|---|---|---|---|---|---|"]
+    for w, f in runs:
+        if not f.exists() or "hardware-v2" not in (store := json.loads(f.read_text())):
+            continue
+        eps = store["hardware-v2"]["episodes"]
+        speeds = [e["speed_deg_s"] for e in eps if e["success"]]
+        speed = f"{sum(speeds) / len(speeds):.1f} [{min(speeds):.1f}, {max(speeds):.1f}]" if speeds else "-"
+        lines.append(f"| {w:g} | {len(eps)} | {sum(e['success'] for e in eps)} | {sum(e['dropped'] for e in eps)} | "
+                     f"{sum(not e['success'] and not e['dropped'] for e in eps)} | {speed} |")
+    return lines + ["", "(`results/overspeed_*.json`; w = 0: `results/mpc_sensitivity.json`)", ""]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--collection", type=Path, nargs="*", default=[], help="collect_mpc_data.py summary.json files")
@@ -122,6 +140,7 @@ def main() -> None:
                  "(`mpc_sensitivity.py --variants hardware-v2-twin --out results/mpc_twin_shared.json`; "
                  "the nominal-twin row is in the sweep above)",
                  RESULTS / "mpc_twin_shared.md"),
+        *pace_table(),
         *collection_table(),
         *section("Our MPC with its prior gait slowed to 0.15 Hz (`slow_gait_mpc.py`: an MPC change, not a plant one)",
                  RESULTS / "slow_gait_mpc_0.15Hz.md"),
