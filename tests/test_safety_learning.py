@@ -7,6 +7,7 @@ import re
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -508,3 +509,36 @@ def test_the_lagrange_multiplier_grows_while_the_actor_is_riskier_than_its_budge
         RiskCriticLoss(risk.risk_network, actor).lagrange_loss(torch.ones(3))
     # the multiplier is part of the risk critic's state: a checkpoint keeps it
     assert "log_lagrange" in risk.state_dict() and "optim_lagrange" in learner.components()
+
+
+def test_the_risk_warning_measurement_counts_leads_and_false_alarms(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "experiments" / "safety_learning"))
+    import measure_risk_warning as measure
+    from torchrl_mpc.modules.drop_predictor import steps_to_drop
+    from torchrl_mpc.persistence import save_learner_state
+
+    # two episodes: the first drops at its step 5, the second never does
+    episode, step = np.array([0] * 6 + [1] * 40), np.array(list(range(6)) + list(range(40)))
+    to_drop = steps_to_drop(episode, {0: 5}, step)
+    score = np.zeros(46)
+    score[[1, 3, 5]] = 0.8  # warned 4, 2 and 0 steps ahead
+    score[[10, 11]] = 0.6  # two false alarms among the 40 far steps
+    low = measure.warning_report(score, to_drop, 0.5, horizon=3, far_steps=30)
+    assert low["leads"] == [2] and low["warned_share"] == {">=1": 1.0, ">=5": 0.0, ">=10": 0.0}
+    assert low["false_alarm_rate"] == pytest.approx(2 / 40) and low["far_steps_counted"] == 40
+    high = measure.warning_report(score, to_drop, 0.9, horizon=3, far_steps=30)
+    assert high["leads"] == [None] and high["median_lead"] is None and high["false_alarm_rate"] == 0.0
+    # end to end on a logged file and a learner with a risk critic
+    torch.manual_seed(0)
+    actor = make_actor(60, 16, num_cells=(16,))
+    risk = RiskCriticLoss(make_critic(60, 16, num_cells=(16,), ensemble_size=1, out_key="risk_logit"), actor)
+    save_learner_state(tmp_path / "learner.pt", actor=actor, risk_loss=risk, config=dict(network=dict(num_cells=[16])))
+    torch.save(dict(observation=torch.randn(46, 60), action=torch.rand(46, 16), episode=torch.as_tensor(episode),
+                    step=torch.as_tensor(step), dropped=torch.as_tensor(to_drop == 0)), tmp_path / "log.pt")
+    report = measure.main(["--checkpoint", str(tmp_path / "learner.pt"), "--log", str(tmp_path / "log.pt"),
+                           "--thresholds", "0.2,0.8", "--out", str(tmp_path / "report.json")])
+    assert report["steps"] == 46 and report["drops"] == 1 and [r["threshold"] for r in report["thresholds"]] == [0.2, 0.8]
+    assert (tmp_path / "report.json").exists()
+    with pytest.raises(SystemExit, match="no risk critic"):
+        save_learner_state(tmp_path / "plain.pt", actor=actor)
+        measure.main(["--checkpoint", str(tmp_path / "plain.pt"), "--log", str(tmp_path / "log.pt")])
