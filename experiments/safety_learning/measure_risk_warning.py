@@ -21,7 +21,7 @@ own log in that format works too.
         --seed 50000 --save-log experiments/safety_learning/logs/full_seed0.pt \\
         --out experiments/safety_learning/results/full_seed0.json
 
-Nothing here is run by the tests; the README says what has been measured with it.
+tests/test_safety_learning.py checks its counting on a hand-made log; the README says what has been measured with it.
 """
 from __future__ import annotations
 
