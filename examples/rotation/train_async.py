@@ -61,6 +61,9 @@ def check_async_config(cfg: DictConfig, run_dir: Path) -> None:
     if not cfg.ablation.guidance:
         raise ValueError(f"train_async.py runs the MPC-guided mixture; ablation {cfg.ablation.name!r} has no guidance: "
                          "use train_online.py for it")
+    if cfg.shield.risk_threshold is not None:
+        raise ValueError("shield.risk_threshold is not for train_async.py: its plants would warn with the risk critic "
+                         "they started with, never the learner's (train_online.py shares it)")
     for key in ("async_learning.plants", "async_learning.frames_per_batch", "async_learning.publish_every_updates",
                 "async_learning.learner_threads", "async_learning.learner_threads_with_mpc"):
         require(cfg, key, int, lambda v: v >= 1, "an integer >= 1")
