@@ -42,8 +42,26 @@ def _fresh_clone(d):
             f"{d['load_average_before'][0]:g} before", "-")
 
 
+def _soak(d):
+    row, rss = d.get("final_row") or {}, d.get("rss_growth_steady_mib")
+    replay = d.get("replay_bytes_steady") or {}
+    measured = (("no steady phase (the replay was never full in a checkpoint)" if rss is None else
+                 f"RSS of learner and plants {rss:+.1f} MiB over the steady phase (from {d['steady_from_s']:.0f} s; slope "
+                 f"{d['total_rss_slope_mib_per_h']:+.1f} MiB/h)")
+                + (f"; replay in the checkpoints {replay['min'] / 2**20:.2f}-{replay['max'] / 2**20:.2f} MiB" if replay else "")
+                + (f"; {row['misses_policy']} policy and {row['misses_mpc']} MPC misses in {row['online_steps']} steps, "
+                   f"{row['updates']} updates" if row else "")
+                + f"; exit {d['exit_after_sigint_s']:g} s after Ctrl-C" + ("" if d["exited_after_sigint"] else " (did not exit)")
+                + (f", processes left {d['processes_left']}" if d["processes_left"] else ""))
+    return (f"`soak.py` (experiments/reliability): `train_async.py` at tiny sizes on the wall clock (time scale "
+            f"{d['time_scale']:g}, replay of {d['replay_capacity']:,} rows) for "
+            + (f"{d['seconds'] / 3600:.3g} h" if d["seconds"] >= 3600 else f"{d['seconds'] / 60:.3g} min") + ", then Ctrl-C",
+            measured, f"RSS growth <= {d['bound_mib']:g} MiB in the steady phase, flat replay, a clean exit")
+
+
 RULES = {
     "fresh_clone": _fresh_clone,
+    "soak": _soak,
     "env_throughput": lambda d: (
         f"`env_throughput.py`: plant control steps per second, one core, {d['steps']} steps",
         f"{d['realtime_factor']:.0f}x real time ({d['ms_per_step']:.2f} ms per 10 Hz control step)",

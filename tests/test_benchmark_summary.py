@@ -57,3 +57,18 @@ def test_the_load_table_puts_the_idle_and_the_loaded_run_side_by_side(tmp_path):
     assert [row.split(" | ")[0] for row in table[2:]] == ["| [`realtime.json`](../benchmarks/results/realtime.json)",
                                                           "| [`realtime_load1.json`](../benchmarks/results/realtime_load1.json)"]
     assert "| 1 | 54.3x | 1.5 | 0.731 % | 0 |" in table[3] and table[3].split(" | ")[-2] == "3"
+
+
+def test_a_soak_result_gets_its_row(tmp_path):
+    results = shutil.copytree(ROOT / "benchmarks" / "results", tmp_path / "results")
+    soak = dict(seconds=7200.0, time_scale=10.0, replay_capacity=20000, bound_mib=64.0, rss_growth_steady_mib=3.25,
+                steady_from_s=1800.0, total_rss_slope_mib_per_h=0.5, replay_bytes_steady=dict(min=2**23, max=2**23),
+                final_row=dict(online_steps=500000, updates=400000, misses_policy=3, misses_mpc=40),
+                exit_after_sigint_s=6.5, exited_after_sigint=True, processes_left=[], cpu_count=2)
+    (results / "soak.json").write_text(json.dumps(soak))
+    out = tmp_path / "benchmarks.md"
+    assert summarise(results, out).returncode == 0
+    row = next(line for line in out.read_text().splitlines() if line.startswith("| [`soak.json`]"))
+    assert "for 2 h, then Ctrl-C" in row and "+3.2 MiB over the steady phase (from 1800 s" in row
+    assert "3 policy and 40 MPC misses in 500000 steps" in row and "exit 6.5 s after Ctrl-C" in row
+    assert "RSS growth <= 64 MiB" in row

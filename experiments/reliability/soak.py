@@ -19,9 +19,10 @@ least-squares slope over it is reported as MiB per hour.
 ``exited_after_sigint`` says whether the runner exited within 120 s of the SIGINT, ``processes_left`` which
 processes of its session were still alive 20 s after that.
 
-    .venv/bin/python experiments/reliability/soak.py --seconds 7200 --out experiments/reliability/soak.json
+    .venv/bin/python experiments/reliability/soak.py --seconds 7200 --out benchmarks/results/soak.json
     .venv/bin/python experiments/reliability/soak.py --seconds 120 --replay-capacity 2000 --out /tmp/soak.json
 
+``benchmarks/summary.py`` gives ``benchmarks/results/soak.json`` a row of ``docs/benchmarks.md``.
 ``tests/test_soak.py`` (``-m slow``) runs it for ``TORCHRL_MPC_SOAK_SECONDS`` (default 7200) and asserts the
 verdicts. Last line: ``memory_flat: B growth_mib: X slope_mib_per_h: Y exited_after_sigint: B``.
 """
