@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -180,3 +181,37 @@ def test_plants_asking_for_a_rig_run_on_the_node_that_has_one(tmp_path):
     # Each plant was built where the rigs are (the collector's spec probe builds plant 0 in the driver first,
     # on the head; its actor's plant, built after, writes last).
     assert {(tmp_path / f"plant{i}.node").read_text() for i in range(2)} == {result["rig_node"]}
+
+
+def test_a_learner_that_fails_stops_the_ray_plants_and_commits_its_checkpoint(local_ray, tmp_path):
+    from test_trainers import _async_plant, _evaluate, _plant_learner, _tiny_mpc
+
+    from torchrl_mpc.persistence import CheckpointStore
+    from torchrl_mpc.trainers import AsyncRunner, OnlineRun
+
+    learner = _plant_learner()
+    update, calls = learner.update, [0]
+
+    def fail_on_the_fifth(batch=None):
+        calls[0] += 1
+        if calls[0] == 5:
+            raise RuntimeError("injected learner fault")
+        return update(batch)
+
+    learner.update = fail_on_the_fifth
+    run = OnlineRun(learner, tmp_path, evaluate=_evaluate, eval_every=20, checkpoint_every=20, fingerprint={},
+                    total_steps=400)
+    runner = AsyncRunner(run, [functools.partial(_async_plant, i) for i in range(2)], mpc=_tiny_mpc(),
+                         schedule=ChunkSchedule(p0=0.5, ramp_steps=20, chunk_length=5), frames_per_batch=10,
+                         total_steps=400, publish_every_updates=2, backend="ray")
+    with pytest.raises(RuntimeError, match="injected learner fault"):
+        runner.run()
+    generation = CheckpointStore(tmp_path / "checkpoint").load()
+    counters = generation.meta["counters"]
+    assert counters["online_steps"] >= 16 and counters["updates"] == 4  # the steps received, the updates done
+    _plant_learner().restore(generation, fingerprint={})  # its replay holds exactly the counted rows
+    # The plants were stopped: their actors gave their cores back to the cluster.
+    deadline = time.monotonic() + 30
+    while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert ray.available_resources().get("CPU", 0) == 2
