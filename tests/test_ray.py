@@ -52,8 +52,9 @@ def lost_plant(i, after):
 
 
 def plant_noting_its_node(i, folder):
-    """Plant ``i``, writing the id of the Ray node it was built on to ``folder/plant<i>.node``."""
-    Path(folder, f"plant{i}.node").write_text(ray.get_runtime_context().get_node_id())
+    """Plant ``i``, noting the id of the Ray node it is built on as a line of ``folder/plant<i>.node``."""
+    with open(Path(folder, f"plant{i}.node"), "a") as f:
+        f.write(ray.get_runtime_context().get_node_id() + "\n")
     return _tagged_plant(i)
 
 
@@ -178,9 +179,10 @@ def test_plants_asking_for_a_rig_run_on_the_node_that_has_one(tmp_path):
 
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["steps"] >= 40 and all(steps > 0 for steps in result["plants"])
-    # Each plant was built where the rigs are (the collector's spec probe builds plant 0 in the driver first,
-    # on the head; its actor's plant, built after, writes last).
-    assert {(tmp_path / f"plant{i}.node").read_text() for i in range(2)} == {result["rig_node"]}
+    # Every plant env was built where the rigs are, the collector's spec probe of plant 0 included: none in the
+    # learner's process (a rig's env may only be buildable on its own machine).
+    builds = {i: (tmp_path / f"plant{i}.node").read_text().split() for i in range(2)}
+    assert builds[0] == [result["rig_node"]] * 2 and builds[1] == [result["rig_node"]]
 
 
 def test_a_learner_that_fails_stops_the_ray_plants_and_commits_its_checkpoint(local_ray, tmp_path):

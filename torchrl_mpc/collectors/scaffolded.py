@@ -17,7 +17,8 @@ With ``backend="ray"`` each plant is a Ray actor (on any node of the cluster) an
 ``RayWeightSyncScheme``: an actor applies a publish between two of its batches (its tasks run one at a time),
 so a batch is acted with one whole version of the weights too. A publish waits until every plant took it
 (up to one batch); :meth:`snapshot` and :meth:`send` let a driver publish from another thread. Each actor is
-named ``plant<i>`` in Ray's logs.
+named ``plant<i>`` in Ray's logs. The specs the mixture needs are read from plant 0's env by a Ray task with
+that plant's resources: a rig's env is only ever built where the rig is, never in the learner's process.
 
 With several plants (a list of env constructors and a process or Ray backend) each worker holds its
 own copy of the mixture, so each plant's schedule ramps over its own steps.
@@ -101,6 +102,35 @@ class _WeightsOnly(TensorDictModuleBase):
         return self.module(tensordict)
 
 
+class _EnvSpecs:
+    """What :func:`mixture_spec` reads of an env (its fake tensordict and action spec), brought back from a Ray task."""
+
+    def __init__(self, fake: TensorDictBase, action_spec):
+        self._fake, self.action_spec = fake, action_spec
+
+    def fake_tensordict(self) -> TensorDictBase:
+        return self._fake.clone()
+
+
+def _env_specs(make_env: Callable[[], EnvBase]) -> tuple[TensorDictBase, Any]:
+    env = make_env()
+    try:
+        return env.fake_tensordict(), env.action_spec.clone()
+    finally:
+        env.close()
+
+
+def _specs_on_ray(make_env: Callable[[], EnvBase], remote_configs, ray_init_config: dict) -> _EnvSpecs:
+    """Plant 0's specs, read by a Ray task with plant 0's resources (so on a node that can build it)."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(**ray_init_config)
+    config = dict(remote_configs[0] if isinstance(remote_configs, Sequence) else remote_configs)
+    task = ray.remote(_env_specs).options(**{k: v for k, v in config.items() if k != "concurrency_groups"})
+    return _EnvSpecs(*ray.get(task.remote(make_env)))
+
+
 class ScaffoldedCollector:
     """A TorchRL collector whose policy is the learned ``policy`` and the ``mpc`` alternating by chunks.
 
@@ -161,13 +191,25 @@ class ScaffoldedCollector:
         several = isinstance(create_env_fn, Sequence)
         if several and backend is None:
             raise ValueError("several env constructors (plants) need a backend: backend='process' or 'ray'")
+        if backend == "ray":
+            collector_kwargs.setdefault("weight_sync_schemes", {"policy": RayWeightSyncScheme()})
+            options = dict(collector_kwargs.pop("backend_options", None) or {})
+            options.setdefault("collector_class", PlantCollector)
+            # TorchRL's default asks each actor for 2 GiB and a fifth of a GPU: a plant needs a core.
+            options.setdefault("remote_configs", {"num_cpus": 1})
+            options.setdefault("ray_init_config", {})
+            collector_kwargs["backend_options"] = options
         if mpc is None:
             self.policy = policy
         else:
             probe = create_env_fn[0] if several else create_env_fn
-            env = probe if isinstance(probe, EnvBase) else probe()
+            if backend == "ray" and not isinstance(probe, EnvBase):
+                # Where the plant's resources are (a rig's node): its env may not be buildable here.
+                env = _specs_on_ray(probe, options["remote_configs"], options["ray_init_config"])
+            else:
+                env = probe if isinstance(probe, EnvBase) else probe()
             spec = mixture_spec(policy, mpc, env)
-            if env is not probe:
+            if env is not probe and isinstance(env, EnvBase):
                 env.close()
             self.policy = ChunkedMixturePolicy(policy, mpc, schedule, spec=spec, seed=seed)
             self.policy.steps.fill_(int(schedule_step))  # before the workers get their copies
@@ -178,14 +220,6 @@ class ScaffoldedCollector:
                     if v is not None}
         if backend == "process":
             collector_kwargs.setdefault("weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(atomic=True)})
-        if backend == "ray":
-            collector_kwargs.setdefault("weight_sync_schemes", {"policy": RayWeightSyncScheme()})
-            options = dict(collector_kwargs.pop("backend_options", None) or {})
-            options.setdefault("collector_class", PlantCollector)
-            # TorchRL's default asks each actor for 2 GiB and a fifth of a GPU: a plant needs a core.
-            options.setdefault("remote_configs", {"num_cpus": 1})
-            options.setdefault("ray_init_config", {})
-            collector_kwargs["backend_options"] = options
         self._create_env_fn, self._frames_per_batch = create_env_fn, frames_per_batch
         self._collector_kwargs = dict(selector, **collector_kwargs)
         self._acting = _WeightsOnly(self.policy) if backend == "ray" else self.policy  # what TorchRL runs
