@@ -99,6 +99,14 @@ def test_two_plants_on_ray_act_with_the_published_weights_and_keep_their_own_sch
         assert acted.numel() and (acted > 0.9).float().mean() > 0.9
 
 
+def test_plants_asking_for_resources_the_cluster_lacks_are_refused_before_anything_runs(local_ray):
+    plants = [functools.partial(_tagged_plant, s) for s in (0, 1)]
+    mpc = make_allegro_mpc("hex45", horizon=2, num_samples=4, num_elites=2, iterations=1, seed=0)
+    with pytest.raises(ValueError, match="'rig': 1"):
+        ScaffoldedCollector(plants, make_actor(60, 16, num_cells=(16,)), mpc, ChunkSchedule(), frames_per_batch=10,
+                            backend="ray", backend_options={"remote_configs": {"num_cpus": 1, "resources": {"rig": 1}}})
+
+
 def test_a_plant_lost_on_ray_stops_the_run_with_a_consistent_checkpoint_that_resumes(tmp_path):
     # In a subprocess with its own local Ray instance and a timeout: the run must stop, and the process exit.
     script = textwrap.dedent(f"""

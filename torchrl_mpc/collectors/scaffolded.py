@@ -126,9 +126,24 @@ def _specs_on_ray(make_env: Callable[[], EnvBase], remote_configs, ray_init_conf
 
     if not ray.is_initialized():
         ray.init(**ray_init_config)
+    for config in remote_configs if isinstance(remote_configs, Sequence) else [remote_configs]:
+        _refuse_unplaceable(config, ray.cluster_resources())
     config = dict(remote_configs[0] if isinstance(remote_configs, Sequence) else remote_configs)
     task = ray.remote(_env_specs).options(**{k: v for k, v in config.items() if k != "concurrency_groups"})
     return _EnvSpecs(*ray.get(task.remote(make_env)))
+
+
+def _refuse_unplaceable(config: dict, cluster: dict) -> None:
+    """Fail now, naming them, when a plant asks for resources the whole cluster lacks (Ray would wait forever)."""
+    wanted = dict(config.get("resources") or {})
+    for option, name in (("num_cpus", "CPU"), ("num_gpus", "GPU")):
+        if config.get(option):
+            wanted[name] = config[option]
+    missing = {name: amount for name, amount in wanted.items() if cluster.get(name, 0) < amount}
+    if missing:
+        raise ValueError(f"a plant asks for Ray resources {missing} that no node of the cluster has (the cluster has "
+                         f"{ {k: v for k, v in cluster.items() if not k.startswith('node:')} }): start a node with them "
+                         "(ray start --resources=...) or change the plants' resources")
 
 
 class ScaffoldedCollector:
