@@ -3,6 +3,10 @@
 A hostile but careful user's checks, at tiny sizes: every interrupted run must resume to exactly the
 parameters, replay rows and counters of an uninterrupted one; every damaged file must be caught and
 named; no file read back may run code; a second process on a run must be refused.
+
+experiments/reliability/README.md maps each case of the hostile user's list (kills, damaged and crafted
+files, NaN/inf, the lock, a full disk, bad settings, the failures found) to the test that covers it, here or
+in the other test files.
 """
 import csv
 import functools

@@ -30,10 +30,10 @@ removed by :meth:`CheckpointStore.clean`. Payloads are serialised with ``torch.s
 
 Large payloads (a replay's chunks) can be given as :class:`DeferredPayload`: each is made, serialised,
 hashed, written and dropped in turn, so a checkpoint holds one chunk's copy at a time beside the replay
-instead of a copy and a serialised copy of all of it. (Held all at once, those copies set the process's
-memory high-water mark at about three times the replay's size at every checkpoint, and with
+instead of a copy and a serialised copy of all of it. (Held all at once, those copies raised the process's
+memory high-water mark with the replay's size at every checkpoint, and with
 :func:`~torchrl_mpc.runtime.configure_cpu_learner`'s malloc settings, which keep freed memory in the heap,
-the resident memory stays there: it grew with the replay at several times the replay's own rate.)
+the resident memory stayed there: ``experiments/reliability/rss_growth.py`` measures it.)
 """
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ class InsufficientDiskSpace(CheckpointError, OSError):
     """Not enough free disk for the next generation; nothing was written (an older checkpoint stays as it was)."""
 
 
-def _write_file(path: Path, data: bytes) -> None:
+def _write_file(path: Path, data: bytes | memoryview) -> None:
     """Write and fsync one file (a seam for the fault-injection tests)."""
     with open(path, "wb") as f:
         f.write(data)
@@ -108,11 +108,14 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def serialize(obj: Any) -> bytes:
-    """``torch.save`` into bytes (tensors are saved as their own storage: callers pass contiguous copies)."""
+def serialize(obj: Any) -> memoryview:
+    """``torch.save`` into memory (tensors are saved as their own storage: callers pass contiguous copies).
+
+    A view of the buffer it was written to, not a ``bytes`` copy of it: one copy less of every chunk a
+    checkpoint writes."""
     buf = io.BytesIO()
     torch.save(obj, buf)
-    return buf.getvalue()
+    return buf.getbuffer()
 
 
 @dataclass
@@ -351,12 +354,12 @@ class CheckpointStore:
         """
         meta = dict(meta or {})
         json.dumps(meta)  # fail before writing anything if it is not JSON
-        blobs: dict[str, bytes | DeferredPayload] = {}
+        blobs: dict[str, bytes | memoryview | DeferredPayload] = {}
         for name, obj in payloads.items():
             if not _safe_name(name):
                 raise ValueError(f"invalid file name {name!r} in a generation: a relative path without '..', "
                                  "other than manifest.json")
-            if not isinstance(obj, (bytes, DeferredPayload)):
+            if not isinstance(obj, (bytes, memoryview, DeferredPayload)):
                 if check:
                     check_finite(obj, where=f"{name} (about to be saved)")
                 obj = serialize(obj)
@@ -447,9 +450,9 @@ class CheckpointStore:
                 shutil.rmtree(self.root / name, ignore_errors=True)
 
 
-def _made(deferred: DeferredPayload, name: str, check: bool) -> bytes:
+def _made(deferred: DeferredPayload, name: str, check: bool) -> bytes | memoryview:
     obj = deferred.make()
-    if isinstance(obj, bytes):
+    if isinstance(obj, (bytes, memoryview)):
         return obj
     if check:
         check_finite(obj, where=f"{name} (about to be saved)")
