@@ -17,8 +17,19 @@ online buffer's storage (every stored key, summed), the growth a filling replay 
     .venv/bin/python experiments/reliability/rss_growth.py --steps 4000 --replay-capacity 1000 --tracemalloc
 
 ``--tracemalloc`` also prints the 15 source lines whose Python allocations grew most between the first
-sample past the warm-up and the last (tensors' storage is not traced by it; RSS is). Last line:
-``slope_bytes_per_step: X after_replay_full: Y replay_row_bytes: Z``.
+sample past the warm-up and the last (tensors' storage is not traced by it; RSS is).
+
+``--synthetic`` isolates the replay and its checkpoints (minutes for tens of thousands of rows, where the
+real loop takes hours on a small machine): rows of the rotation task's layout are written 20 at a time
+into the learner's kind of online replay and committed as checkpoint generations every
+``--checkpoint-every`` rows (0: never), with :func:`~torchrl_mpc.runtime.configure_cpu_learner`'s malloc
+settings as the runners use them (``--no-tune-malloc``: glibc's defaults). ``--all-at-once`` makes every
+chunk's copy before the save, as checkpoints did before they made one chunk at a time:
+
+    .venv/bin/python experiments/reliability/rss_growth.py --synthetic --steps 40000 --warmup 16400
+    .venv/bin/python experiments/reliability/rss_growth.py --synthetic --steps 40000 --warmup 16400 --all-at-once
+
+Last line: ``slope_bytes_per_step: X after_replay_full: Y replay_row_bytes: Z``.
 """
 from __future__ import annotations
 
@@ -66,6 +77,46 @@ def replay_row_bytes(replay) -> int | None:
     return int(sum(t[0].numel() * t.element_size() for t in data.values(True, True)))
 
 
+def synthetic(args) -> tuple[list[dict], int | None]:
+    """Rows into an online replay, a checkpoint generation every ``--checkpoint-every`` rows; RSS samples."""
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_mpc.data import MixedReplayBuffer
+    from torchrl_mpc.persistence import CheckpointStore, DeferredPayload, buffer_payload
+    from torchrl_mpc.runtime import configure_cpu_learner
+
+    if not args.no_tune_malloc:
+        configure_cpu_learner()
+    replay = MixedReplayBuffer(None, offline_ratio=0.0, online_capacity=args.replay_capacity)
+    g = torch.Generator().manual_seed(0)
+
+    def rows(n):  # the rotation task's stored layout: 60 observations, 16 actions
+        return TensorDict({"observation": torch.randn(n, 60, generator=g), "action": torch.randn(n, 16, generator=g),
+                           "episode_id": torch.zeros(n, dtype=torch.int64), "controller": torch.zeros(n, dtype=torch.int64),
+                           "next": {"observation": torch.randn(n, 60, generator=g), "action": torch.randn(n, 16, generator=g),
+                                    "reward": torch.randn(n, 1, generator=g), "done": torch.zeros(n, 1, dtype=torch.bool),
+                                    "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+
+    samples = []
+    with tempfile.TemporaryDirectory(prefix="rss_synthetic_") as tmp:
+        store = CheckpointStore(Path(tmp) / "checkpoint")
+        t0 = time.perf_counter()
+        for steps in range(20, args.steps + 1, 20):
+            replay.extend(rows(20))
+            if args.checkpoint_every and steps % args.checkpoint_every == 0:
+                files, meta = buffer_payload(replay.online_buffer, "replay/online")
+                if args.all_at_once:
+                    files = {k: v.make() if isinstance(v, DeferredPayload) else v for k, v in files.items()}
+                store.save(files, meta=dict(replay=meta))
+                del files
+            if steps % args.every == 0:
+                gc.collect()
+                samples.append(dict(online_steps=steps, rss_bytes=rss_bytes(), replay_rows=len(replay.online_buffer),
+                                    wall_s=round(time.perf_counter() - t0, 2)))
+    return samples, replay_row_bytes(replay)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=4000)
@@ -78,9 +129,15 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", type=Path, default=None, help="JSON results (default: print only)")
     parser.add_argument("--tracemalloc", action="store_true")
     parser.add_argument("--override", action="append", default=[], help="more hydra overrides for train_online.py")
+    parser.add_argument("--synthetic", action="store_true", help="the replay and its checkpoints alone (see above)")
+    parser.add_argument("--no-tune-malloc", action="store_true", help="--synthetic: glibc's malloc defaults")
+    parser.add_argument("--all-at-once", action="store_true", help="--synthetic: every chunk's copy before the save")
     args = parser.parse_args(argv)
-    if args.every % 20 or args.steps % 20:
-        parser.error("--steps and --every must be multiples of the batch (20 steps)")
+    if args.every % 20 or args.steps % 20 or args.checkpoint_every % 20:
+        parser.error("--steps, --every and --checkpoint-every must be multiples of the batch (20 steps)")
+    if args.synthetic:
+        return finish(args, *synthetic(args), overrides=[], top=[], rss0=None, t0=None,
+                      what="replay rows and checkpoint generations alone (--synthetic), RSS every --every rows")
 
     from torchrl_mpc.trainers import online_run
 
@@ -127,19 +184,25 @@ def main(argv=None) -> dict:
             frames = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in stat.traceback[:4])
             top.append(dict(size_diff_bytes=stat.size_diff, count_diff=stat.count_diff, where=frames))
             print(f"{stat.size_diff / 1024:+9.1f} KiB {stat.count_diff:+7d} blocks  {frames}")
-    full_at = args.replay_capacity if args.replay_capacity < args.steps else None
-    result = dict(
-        what="RSS of train_online.py (lockstep, guidance_only, tiny sizes) sampled every --every online steps",
-        steps=args.steps, every=args.every, warmup=args.warmup, replay_capacity=args.replay_capacity,
-        eval_every=args.eval_every, checkpoint_every=args.checkpoint_every, overrides=overrides,
-        rss_before_bytes=rss0, rss_end_bytes=samples[-1]["rss_bytes"] if samples else None,
-        slope_bytes_per_step=slope(samples, args.warmup),
-        slope_after_replay_full_bytes_per_step=slope(samples, max(full_at, args.warmup)) if full_at else None,
-        replay_row_bytes=state.get("row_bytes"), tracemalloc_top=top, samples=samples,
-        wall_s=round(time.perf_counter() - t0, 1), cpu_count=os.cpu_count(), load_average=os.getloadavg(),
-    )
     if tmp is not None:
         tmp.cleanup()
+    return finish(args, samples, state.get("row_bytes"), overrides=overrides, top=top, rss0=rss0, t0=t0,
+                  what="RSS of train_online.py (lockstep, guidance_only, tiny sizes) sampled every --every online steps")
+
+
+def finish(args, samples, row_bytes, *, overrides, top, rss0, t0, what) -> dict:
+    full_at = args.replay_capacity if args.replay_capacity < args.steps else None
+    result = dict(
+        what=what, synthetic=args.synthetic, tune_malloc=not args.no_tune_malloc, all_at_once=args.all_at_once,
+        steps=args.steps, every=args.every, warmup=args.warmup, replay_capacity=args.replay_capacity,
+        eval_every=None if args.synthetic else args.eval_every, checkpoint_every=args.checkpoint_every,
+        overrides=overrides, rss_before_bytes=rss0, rss_end_bytes=samples[-1]["rss_bytes"] if samples else None,
+        slope_bytes_per_step=slope(samples, args.warmup),
+        slope_after_replay_full_bytes_per_step=slope(samples, max(full_at, args.warmup)) if full_at else None,
+        replay_row_bytes=row_bytes, tracemalloc_top=top, samples=samples,
+        wall_s=None if t0 is None else round(time.perf_counter() - t0, 1), cpu_count=os.cpu_count(),
+        load_average=os.getloadavg(), date=time.strftime("%Y-%m-%d %H:%M:%S"),
+    )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")
