@@ -67,3 +67,12 @@ REST_POS = PALM + np.array([-0.02, 0.0, 0.0225])
 @pytest.fixture
 def scripted_hand():
     return ScriptedHand
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("tiny")
+    from example_runs import run
+
+    run("run_all.py", "--scale", "tiny", "--run-dir", str(run_dir))
+    return run_dir

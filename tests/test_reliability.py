@@ -131,7 +131,8 @@ def resume_until_done(run_dir, name):
 
 
 # -- kill -9 inside checkpoint writes and at random moments -----------------------------------------
-@pytest.mark.parametrize("seed", [0, 1, 2])
+# One kill point of each kind in the default run; the other seeds' kill points with -m slow (CI's time budget).
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)])
 def test_kill_inside_a_checkpoint_write_then_resume_is_exact(run_dir, seed):
     kill_at = random.Random(seed).randint(1, 3 + 4 * (TOTAL // 20) - 1)
     proc = train(run_dir, f"write_kill{seed}", check=False, runner=(str(RUNNER), "--kill-at-write", str(kill_at)))
@@ -153,7 +154,7 @@ def test_kill_inside_each_kind_of_generation_write_then_resume_is_exact(run_dir,
     assert_same_run(run_dir, run)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_kill_at_a_random_moment_then_resume_is_exact(run_dir, seed):
     name = f"random_kill{seed}"
     cmd = [sys.executable, str(EXAMPLES / "train_online.py"), f"run_dir={run_dir}", f"run_name={name}",
