@@ -23,7 +23,7 @@ import sys
 
 import torch
 
-__all__ = ["configure_cpu_learner"]
+__all__ = ["configure_cpu_learner", "release_free_memory"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -63,3 +63,24 @@ def configure_cpu_learner(
             ok = False
         applied["tune_malloc"] = ok
     return applied
+
+
+def release_free_memory() -> bool:
+    """Give the heap's free pages back to the OS now (glibc ``malloc_trim(0)``; a no-op elsewhere).
+
+    :func:`configure_cpu_learner` keeps freed memory in the heap, so that the learner's buffers are not
+    page-faulted back at every update; a checkpoint's one-off copies (a replay chunk and its serialised
+    bytes) would then stay resident for the rest of the run. Called after each checkpoint, this hands them
+    back, once per checkpoint. Returns whether memory was released.
+
+    Examples:
+        >>> isinstance(release_free_memory(), bool)
+        True
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.malloc_trim(0))
+    except (OSError, AttributeError):  # not glibc
+        return False

@@ -33,7 +33,8 @@ hashed, written and dropped in turn, so a checkpoint holds one chunk's copy at a
 instead of a copy and a serialised copy of all of it. (Held all at once, those copies raised the process's
 memory high-water mark with the replay's size at every checkpoint, and with
 :func:`~torchrl_mpc.runtime.configure_cpu_learner`'s malloc settings, which keep freed memory in the heap,
-the resident memory stayed there: ``experiments/reliability/rss_growth.py`` measures it.)
+the resident memory stayed there: ``experiments/reliability/rss_growth.py`` measures it.) After each
+commit the freed copies are handed back to the OS (:func:`~torchrl_mpc.runtime.release_free_memory`).
 """
 from __future__ import annotations
 
@@ -54,6 +55,7 @@ from typing import Any
 import torch
 
 from torchrl_mpc.persistence.safe_io import CheckpointError, check_finite, fsync_dir, load_tensors
+from torchrl_mpc.runtime import release_free_memory
 
 __all__ = ["CheckpointStore", "DeferredPayload", "Generation", "InsufficientDiskSpace"]
 
@@ -413,6 +415,8 @@ class CheckpointStore:
             raise
         fsync_dir(self.root)
         self._prune(name)
+        del blobs
+        release_free_memory()  # the copies made for the files are freed: keep them from staying resident
         return Generation(self.root / name, manifest, _sha256(raw))
 
     def _verifies(self, name: str) -> bool | None:
