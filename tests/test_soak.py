@@ -39,7 +39,7 @@ def test_the_async_runner_soaks_flat_and_exits_on_ctrl_c(tmp_path):
     result = json.loads(out.read_text())
     assert not result["died_before_the_end"], result["log_tail"]
     assert result["exited_after_sigint"] and not result["processes_left"], result["log_tail"]
-    assert "checkpoint committed" in result["log_tail"]  # Ctrl-C commits before the exit
+    assert result["committed_on_sigint"], result["log_tail"]  # Ctrl-C commits before the exit
     assert result["steady_from_s"] is not None, "the replay was never full in a checkpoint: no steady phase"
     assert result["memory_flat"], (f"RSS grew {result['rss_growth_steady_mib']:.1f} MiB in the steady phase "
                                    f"(bound {bound} MiB; slope {result['total_rss_slope_mib_per_h']} MiB/h)")

@@ -202,6 +202,7 @@ def main(argv=None) -> dict:
         records_bytes_steady=span("records_bytes"),
         final_checkpoint=final, final_row=last_row(out), samples=samples,
         cpu_count=os.cpu_count(), load_average_end=os.getloadavg(), date=time.strftime("%Y-%m-%d %H:%M:%S"),
+        committed_on_sigint="checkpoint committed" in log_path.read_text(),  # the runner's line after a Ctrl-C
         log_tail=log_path.read_text()[-3000:],
     )
     if tmp is not None:
