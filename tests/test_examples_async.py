@@ -33,7 +33,10 @@ def test_two_plants_on_the_clock_feed_the_async_learner_the_same_replay_rows_as_
     from torchrl_mpc.persistence import CheckpointStore
 
     run_dir = with_tiny_inputs(tiny_run, tmp_path)
-    run("train_async.py", f"run_dir={run_dir}", "online.total_steps=80", "async_learning.plants=2", *TINY_ASYNC)
+    # Publish after every update: on a busy machine the learner may make only one in the plants' 80 steps.
+    every_update = [a for a in TINY_ASYNC if not a.startswith("async_learning.publish_every_updates")]
+    run("train_async.py", f"run_dir={run_dir}", "online.total_steps=80", "async_learning.plants=2", *every_update,
+        "async_learning.publish_every_updates=1")
     out = run_dir / "online" / "full_seed0"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runner"] == "async" and summary["online_steps"] >= 80
@@ -126,8 +129,9 @@ def test_a_failing_learner_stops_the_plants_and_commits_its_checkpoint(tiny_run,
 
     monkeypatch.setattr(utils, "make_learner", failing_learner)
     run_dir = with_tiny_inputs(tiny_run, tmp_path)
+    # The fault comes with the third update; the total only bounds a run whose learner a busy machine starves.
     with pytest.raises(RuntimeError, match="injected learner fault"):
-        train_async.train(_compose(run_dir, "online.total_steps=200"))
+        train_async.train(_compose(run_dir, "online.total_steps=2000"))
     assert not multiprocessing.active_children()  # the plant processes were stopped
     generation = CheckpointStore(run_dir / "online" / "full_seed0" / "checkpoint").load()
     assert generation.meta["counters"]["updates"] == 2  # what the learner did before the fault, committed
