@@ -10,7 +10,7 @@ interleaved blocks so that load from other processes hits both alike. Warm-up up
 median over blocks is reported.
 
 ``--compile`` also times the same learner with its loss under ``torch.compile`` (TorchInductor, CPU):
-on this machine it gave no measurable gain (29-31 ms against 28-34 ms eager), so the learner stays eager.
+it writes both times to the results file; the learner stays eager while compiling buys nothing measurable here.
 
 Roofline: the update's own matmuls (every ``mm``/``bmm``/``baddbmm``/``addmm`` call of one update,
 forward and backward, recorded with their shapes) are timed alone, back to back, on this machine; the
