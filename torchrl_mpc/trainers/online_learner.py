@@ -130,7 +130,7 @@ class OnlineLearner:
         risk_lr: float = 3e-4,
         risk_actor_weight: float = 0.0,
     ):
-        for name, value in dict(actor_lr=actor_lr, critic_lr=critic_lr, alpha_lr=alpha_lr).items():
+        for name, value in dict(actor_lr=actor_lr, critic_lr=critic_lr, alpha_lr=alpha_lr, risk_lr=risk_lr).items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"{name}={value!r} is not allowed: it must be a number > 0")
         for name, value, low in (("actor_warmup_updates", actor_warmup_updates, 0), ("actor_every", actor_every, 1),
@@ -140,8 +140,6 @@ class OnlineLearner:
         if refusal_next_observation not in NEXT_OBSERVATIONS:
             raise ValueError(f"refusal_next_observation={refusal_next_observation!r} is not allowed: it must be one "
                              f"of {NEXT_OBSERVATIONS}")
-        if isinstance(risk_lr, bool) or not isinstance(risk_lr, (int, float)) or not risk_lr > 0:
-            raise ValueError(f"risk_lr={risk_lr!r} is not allowed: it must be a number > 0")
         if isinstance(risk_actor_weight, bool) or not isinstance(risk_actor_weight, (int, float)) \
                 or not risk_actor_weight >= 0:
             raise ValueError(f"risk_actor_weight={risk_actor_weight!r} is not allowed: it must be a number >= 0")
