@@ -398,7 +398,10 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     assert learner.risk_loss.risk_budget == 0.2 and "optim_lagrange" in learner.components()
     shield = utils.make_shield(on, learner.plant_actor, risk_network=learner.plant_risk_network)
     assert shield.record_refused and shield.risk_critic is learner.risk_loss.risk_network
-    assert shield.risk_threshold == 0.3
+    assert shield.risk_threshold == 0.3 and shield.action_ema is None  # the EMA stays off unless asked for
+    smoothed = _compose("shield.enabled=true", "shield.action_ema=0.5")
+    utils.check_safety_config(smoothed)
+    assert utils.make_shield(smoothed, learner.plant_actor, shield.mpc).action_ema == 0.5
     with pytest.raises(ValueError, match="risk critic"):
         utils.make_shield(on, learner.plant_actor, shield.mpc)  # no risk network to warn on
     # a checkpoint written before these settings existed resumes with them off, and only then
@@ -422,6 +425,10 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     (["shield.risk_critic=true", "shield.risk_gamma=1.0"], "a discount in [0, 1)"),
     (["shield.refusal_next_observation=twin"], "predicted or same"),
     (["shield.risk_critic=yes"], "true or false"),
+    (["shield.action_ema=0.5"], "shield.action_ema smooths the actions the shield sends: set shield.enabled=true"),
+    (["shield.enabled=true", "shield.action_ema=0"], "the new action's weight in (0, 1] (1: no smoothing), or null"),
+    (["shield.enabled=true", "shield.action_ema=1.2"], "the new action's weight in (0, 1]"),
+    (["shield.enabled=true", "shield.action_ema=true"], "the new action's weight in (0, 1]"),
 ])
 def test_the_rotation_examples_safety_settings_are_checked(monkeypatch, overrides, message):
     utils = _example_utils(monkeypatch)

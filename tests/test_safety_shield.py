@@ -7,7 +7,7 @@ from tensordict.nn import TensorDictModule
 from torchrl_mpc.collectors import MPC, POLICY
 from torchrl_mpc.envs import DigitalTwin, make_env
 from torchrl_mpc.envs.measured_state import MEASURED_STATE_LAYOUT
-from torchrl_mpc.envs.scene import targets_to_action
+from torchrl_mpc.envs.scene import HOME_QPOS, targets_to_action
 from torchrl_mpc.envs.task import obs_slices
 from torchrl_mpc.modules import SafetyShield, make_allegro_mpc
 
@@ -108,6 +108,11 @@ def test_shield_runs_on_a_batch_of_envs(mpc):
     (dict(twins="hex45"), TypeError, "needs a DigitalTwin"),
     (dict(twins=[]), ValueError, "needs at least one twin"),
     (dict(twins=DigitalTwin("cylinder55")), ValueError, "holds 'cylinder55' but the MPC plans for 'hex45'"),
+    (dict(action_ema=0.0), ValueError, r"action_ema must be None \(no smoothing\) or the new action's weight in \(0, 1\]"),
+    (dict(action_ema=1.5), ValueError, "action_ema must be None"),
+    (dict(action_ema=-0.2), ValueError, "action_ema must be None"),
+    (dict(action_ema=True), ValueError, "action_ema must be None"),
+    (dict(action_ema="0.5"), ValueError, "action_ema must be None"),
 ])
 def test_shield_rejects_bad_settings(mpc, kwargs, error, match):
     with pytest.raises(error, match=match):
@@ -208,3 +213,96 @@ def test_the_mpc_keeps_the_plan_it_sent(mpc):
     assert plan.shape == (mpc.primitives.horizon, 16)
     assert torch.allclose(td["action"], _action(plan[0]), atol=1e-6)
     assert mpc.planned_targets(99) is None
+
+
+# -- the action EMA (issue 29: smoothing the policy's steps, as deployed in-hand policies do) -------------------
+_LAST = MEASURED_STATE_LAYOUT["last_command"]
+GENTLE = _policy(lambda obs: 0.2 * torch.tanh(obs[..., :16]))  # varies with the state, never near a drop
+
+
+def _last_action(td):
+    """The action that commands the plant's last joint command (what the EMA averages with)."""
+    return _action(td["measured_state"][..., _LAST].double().numpy())
+
+
+def test_the_ema_sends_the_average_of_the_policys_action_and_the_last_command(mpc):
+    shield = SafetyShield(GENTLE, mpc, lookahead=3, action_ema=0.3)
+    rollout = _env().rollout(6, shield)
+    assert rollout["controller"].tolist() == [POLICY] * 6
+    proposed = GENTLE(rollout.select("observation").clone())["action"]
+    expected = 0.3 * proposed + 0.7 * _last_action(rollout)
+    assert torch.allclose(rollout["action"], expected, atol=1e-5)
+    assert not torch.allclose(rollout["action"], proposed, atol=1e-3)  # it did smooth
+    # the last command is the previous step's sent action: the recursion a_t = b * p_t + (1 - b) * a_{t-1}
+    assert torch.allclose(rollout["action"][1:], 0.3 * proposed[1:] + 0.7 * rollout["action"][:-1], atol=1e-5)
+
+
+def test_the_ema_restarts_from_the_home_pose_at_a_reset(mpc):
+    env = _env()
+    shield = SafetyShield(GENTLE, mpc, lookahead=3, action_ema=0.5)
+    env.rollout(5, shield)
+    td = shield(env.reset())  # is_init: the hand holds the home pose again
+    home = _action(HOME_QPOS)
+    proposed = GENTLE(td.select("observation").clone())["action"]
+    assert torch.allclose(td["action"], 0.5 * proposed + 0.5 * home, atol=1e-5)
+
+
+def test_the_look_ahead_and_the_risk_critic_judge_the_smoothed_action(mpc, monkeypatch):
+    import torchrl_mpc.modules.safety_shield as shield_module
+
+    sent = []
+    real = shield_module.action_to_targets
+    monkeypatch.setattr(shield_module, "action_to_targets", lambda a: (sent.append(np.array(a)), real(a))[1])
+    seen = []
+
+    def risk(obs, action):
+        seen.append(action.clone())
+        return torch.full((*obs.shape[:-1], 1), -10.0)  # never warns
+
+    critic = TensorDictModule(risk, ["observation", "action"], ["risk_logit"])
+    shield = SafetyShield(HOLD, mpc, lookahead=4, action_ema=0.5, risk_critic=critic)
+    out = shield(_env().reset())
+    home = _action(HOME_QPOS).double().numpy()
+    # HOLD proposes zeros at every step; smoothed from home, the twin gets home/2, home/4, ... (closed loop)
+    assert int(out["controller"]) == POLICY and len(sent) == 4
+    np.testing.assert_allclose(np.stack(sent), [home / 2, home / 4, home / 8, home / 16], atol=1e-6)
+    assert torch.allclose(seen[0], torch.as_tensor(home / 2, dtype=torch.float32)[None], atol=1e-6)
+    assert torch.allclose(out["action"], seen[0], atol=1e-6)  # and the plant gets what was judged
+
+
+def test_the_fallback_is_not_smoothed_and_the_policy_restarts_from_its_last_command(mpc, monkeypatch):
+    from torchrl.envs.utils import step_mdp
+
+    shield = SafetyShield(GENTLE, mpc, lookahead=3, chunk_length=3, action_ema=0.5)
+    calls = []
+    monkeypatch.setattr(shield, "_predicts_drop", lambda *args: calls.append(1) or len(calls) == 1)  # first check only
+    env = _env()
+    td = env.reset()
+    controllers, previous = [], None
+    for _ in range(5):
+        td = shield(td)
+        controllers.append(int(td["controller"]))
+        if controllers[-1] == MPC:  # the MPC's own first planned action, as it planned it
+            assert torch.allclose(td["action"], _action(mpc.planned_targets(0)[0]), atol=1e-5)
+        else:  # averaged with the last command, the MPC's last action on the first step back
+            proposed = GENTLE(td.select("observation").clone())["action"]
+            assert torch.allclose(td["action"], 0.5 * proposed + 0.5 * previous, atol=1e-5)
+            assert torch.allclose(previous, td["observation"][..., _PREV], atol=1e-5)
+        previous = td["action"].clone()
+        td = step_mdp(env.step(td))
+    assert controllers == [MPC, MPC, MPC, POLICY, POLICY]
+
+
+def test_the_ema_is_off_by_default_and_a_weight_of_one_changes_nothing(mpc):
+    def rollout(**kwargs):
+        shield = SafetyShield(GENTLE, mpc, lookahead=3, fallback="hold", **kwargs)
+        return shield, _env().rollout(6, shield)
+
+    default, plain = rollout()
+    assert default.action_ema is None and default.out_keys == rollout(action_ema=None)[0].out_keys
+    proposed = GENTLE(plain.select("observation").clone())["action"]
+    assert torch.equal(plain["action"], proposed)  # the policy's action goes out as it is
+    one, smoothed_by_one = rollout(action_ema=1.0)
+    assert one.out_keys == default.out_keys and set(smoothed_by_one.keys(True)) == set(plain.keys(True))
+    assert torch.equal(smoothed_by_one["action"], plain["action"])
+    assert torch.equal(smoothed_by_one["next", "observation"], plain["next", "observation"])

@@ -103,6 +103,11 @@ def check_safety_config(cfg) -> None:
                          "set shield.risk_critic=true")
     if sh.risk_threshold is not None and not sh.enabled:
         raise ValueError("shield.risk_threshold is the shield's warning: set shield.enabled=true")
+    if sh.get("action_ema") is not None:
+        require(cfg, "shield.action_ema", float, lambda v: 0 < v <= 1,
+                "the new action's weight in (0, 1] (1: no smoothing), or null")
+        if not sh.enabled:
+            raise ValueError("shield.action_ema smooths the actions the shield sends: set shield.enabled=true")
 
 
 def make_buffer(capacity: int, batch_size: int | None = None, sampler=None) -> ReplayBuffer:
@@ -223,7 +228,7 @@ INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async
 # Issue 29's safety learning (config/shield), off as before it existed.
 INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", risk_critic=False,
                             risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_budget=None,
-                            risk_threshold=None)
+                            risk_threshold=None, action_ema=None)
 
 
 def resume_fingerprint(cfg, runner: str = "lockstep") -> dict:

@@ -37,6 +37,14 @@ policy's action the shield did not send, on the steps that started a chunk; zero
 (:class:`~torchrl_mpc.trainers.OnlineLearner` with ``learn_from_refusals``, through
 :func:`~torchrl_mpc.data.refused_transitions`) turns them into failure transitions for the policy; the step
 itself, acted by the fallback, stays the MPC's.
+
+Action smoothing (off by default): with ``action_ema=beta`` the policy's steps send an exponential moving average
+of the commands, ``a_sent = beta * clip(a_policy) + (1 - beta) * a_last``, as deployed in-hand policies do for
+stability (DeXtreme). ``a_last`` is the plant's last command (the measured state's ``last_command``): after a
+fallback chunk the average restarts from the MPC's last action, after a reset from the home pose's. The fallback's
+steps pass through unsmoothed. Every check (the look-ahead, whose later policy steps are smoothed the same way on the
+twin, the drop predictor, the risk critic) judges the smoothed action, the one the plant would receive, and that is
+the action a refusal records.
 """
 from __future__ import annotations
 
@@ -116,6 +124,9 @@ class SafetyShield(TensorDictModuleBase):
             ``None``: no risk warning.
         risk_threshold: the drop probability above which the risk critic warns, in ``(0, 1)``.
         risk_logit_key: where the risk critic writes its logit.
+        action_ema: ``None`` (default): the policy's action is sent as it is; a weight ``beta`` in ``(0, 1]``: the
+            policy's steps send ``beta * action + (1 - beta) * last command`` (1: no smoothing). The fallback's
+            steps are never smoothed.
         record_refused: write ``shield_refused_action`` and ``shield_predicted_observation`` on every step
             (the learner's failure transitions); ``False`` (default) keeps the outputs as they were.
         observation_dim: the policy's observation size (the predicted observation's; 60 for rotation, 61 with
@@ -150,6 +161,7 @@ class SafetyShield(TensorDictModuleBase):
         risk_critic: TensorDictModuleBase | None = None,
         risk_threshold: float = 0.5,
         risk_logit_key="risk_logit",
+        action_ema: float | None = None,
         record_refused: bool = False,
         observation_dim: int = ROTATION_OBS_DIM,
         observation_key="observation",
@@ -190,6 +202,11 @@ class SafetyShield(TensorDictModuleBase):
         if isinstance(risk_threshold, bool) or not isinstance(risk_threshold, (int, float)) \
                 or not 0.0 < risk_threshold < 1.0:
             raise ValueError(f"risk_threshold must be a probability in (0, 1), got {risk_threshold!r}")
+        if action_ema is not None and (isinstance(action_ema, bool) or not isinstance(action_ema, (int, float))
+                                       or not 0.0 < action_ema <= 1.0):
+            raise ValueError(f"action_ema must be None (no smoothing) or the new action's weight in (0, 1] "
+                             f"(1: no smoothing), got {action_ema!r}")
+        self.action_ema = None if action_ema is None else float(action_ema)
         self.policy, self.mpc, self.twins = policy, mpc, twins
         self.drop_predictor = drop_predictor
         self.risk_critic, self.risk_threshold, self.risk_logit_key = risk_critic, float(risk_threshold), risk_logit_key
@@ -266,6 +283,11 @@ class SafetyShield(TensorDictModuleBase):
         obs[_OBS["prev_action"]] = action
         return obs
 
+    def _smoothed(self, actions: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """The commands the EMA sends for the policy's ``actions`` (clipped as the plant would) after ``last``."""
+        beta = self.action_ema
+        return beta * np.clip(actions, -1.0, 1.0) + (1.0 - beta) * last
+
     def _predicts_drop(self, obs: np.ndarray, measured: np.ndarray, action: np.ndarray, device) -> bool:
         """Play the policy forward on every twin from ``measured``, starting with ``action``."""
         return any(self._lookahead(k, measured, action, obs=obs, device=device)[0] < self.lookahead
@@ -307,7 +329,9 @@ class SafetyShield(TensorDictModuleBase):
                 quat = data.qpos[a + 3 : a + 7].copy()
                 td = TensorDict({self.observation_key: torch.as_tensor(obs, dtype=torch.float32, device=device)[None]},
                                 [1], device=device)
-                action = self.policy(td).get(self.action_key)[0].detach().cpu().double().numpy()
+                proposal = self.policy(td).get(self.action_key)[0].detach().cpu().double().numpy()
+                # On the twin as on the plant: the policy's later steps are smoothed from the twin's last command.
+                action = proposal if self.action_ema is None else self._smoothed(proposal, action)
         return self.lookahead, margin
 
     def _predict_observation(self, obs: np.ndarray, measured: np.ndarray, action: np.ndarray) -> np.ndarray:
@@ -361,6 +385,16 @@ class SafetyShield(TensorDictModuleBase):
         obs_np = obs_all.detach().cpu().double().numpy()
         measured_np = flat.get(self.measured_state_key).detach().cpu().double().numpy()
         actions_np = proposed.get(self.action_key).detach().cpu().double().numpy()
+        if self.action_ema is not None:
+            # The average's memory is the plant's last command (the measured state's), not a copy the shield keeps:
+            # after a fallback (or guidance) chunk the fingers track the MPC's last command, and averaging with the
+            # policy's action from before the chunk would pull them back to where they were a chunk ago, at the
+            # moment the grasp is most fragile; after a reset they hold the home pose, and starting there (as the
+            # env's ActionEMA wrapper does) keeps the first command from jumping. It needs no per-env state either,
+            # so batches, is_init and the async runner's plants need nothing more.
+            actions_np = self._smoothed(actions_np, _holding(measured_np))
+            action = proposed.get(self.action_key)
+            proposed.set(self.action_key, torch.as_tensor(actions_np, dtype=action.dtype, device=action.device))
         warns = (self.drop_predictor.warns(torch.as_tensor(measured_np), torch.as_tensor(actions_np)).cpu()
                  if self.drop_predictor is not None else torch.zeros(n, dtype=torch.bool))
         risk = self._risk(proposed) if self.risk_critic is not None else None

@@ -1,7 +1,7 @@
 # The MPC safety shield (torchrl_mpc.modules.SafetyShield): each step the policy is played forward on the twin;
 # when the object would leave the hand, the fallback (by default the MPC) takes over for a chunk.
 enabled: false                # train_online.py, train_async.py: collect behind the shield (its MPC steps are stored as the MPC's);
-                              # evaluate.py: run the consecutive-rotation test a second time behind it
+                              # evaluate.py: run the consecutive-rotation (and time-to-fall) test a second time behind it
 lookahead: 10                 # control steps the policy is played forward on the twin each step (1 s)
 chunk_length: 10              # steps the fallback keeps control once a drop is predicted (1 s)
 fallback: mpc                 # what takes over: mpc (the MPC's chunk), hold (the last joint command held), or
@@ -12,6 +12,10 @@ edge_twin: null               # null: the look-ahead runs on the MPC's nominal t
                               # edges): a second look-ahead on that twin, a drop on either counts
 drop_predictor: null          # null: the twin's look-ahead alone; a DropPredictor file (fit_drop_predictor.py; a
                               # relative path is under online/<run_name>/): where it warns, the fallback takes over
+action_ema: null              # null: the policy's action is sent as it is; a weight beta in (0, 1]: the policy's steps
+                              # send beta * action + (1 - beta) * the last command (an EMA, as DeXtreme smooths; 1: none),
+                              # restarting from the MPC's last command after a chunk; the fallback's steps are not smoothed.
+                              # The look-ahead judges the smoothed action; in training the replay stores it (the plant's)
 # Safety that learns (all off by default: the paper's learner and the measured shield runs are unchanged).
 learn_from_refusals: false    # the shield records the policy's refused action and the twin's outcome, and the learner
                               # stores each as a failure (drop penalty, terminal) beside the MPC's step (needs enabled)
