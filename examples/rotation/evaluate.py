@@ -10,11 +10,15 @@ and, on plants seeded apart from training:
 - optionally ``evaluate.consecutive_rotations`` rotations in a row on a continuous episode (a drop
   resets and is counted, as on a rig), and with ``shield.enabled=true`` the same test again on the same
   plant seed with the policy behind the MPC safety shield (:class:`~torchrl_mpc.modules.SafetyShield`);
+- optionally ``evaluate.time_to_fall_episodes`` fixed-length episodes (``evaluate.time_to_fall_s``, 30 s) on a
+  continuous plant: the time until the first drop, the share that hold the object to the end, rotations and speed
+  (:func:`~torchrl_mpc.evaluation.evaluate_time_to_fall`), and with ``shield.enabled=true`` the same episodes
+  behind the shield, each drop with who was in charge;
 - times the policy's and the MPC's decision latency.
 
 Writes ``final.json`` (``evaluate.output``) next to the checkpoint, and each consecutive test's drops as rows
 (``<output stem>.drops.csv``, behind the shield ``<output stem>.shield.drops.csv``; ``online_step`` counts the
-test's steps). The training curves are drawn by
+test's steps), and the time-to-fall test's as ``<output stem>.time_to_fall[.shield].drops.csv``. The training curves are drawn by
 ``examples/results/plots.py <run_dir>`` (``run_all.py`` does it after this stage).
 
     python examples/rotation/evaluate.py ablation=full evaluate.episodes=20 evaluate.mpc_episodes=20
@@ -32,7 +36,7 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
-from torchrl_mpc.evaluation import LiveView, LiveViewTap, evaluate_consecutive
+from torchrl_mpc.evaluation import LiveView, LiveViewTap, evaluate_consecutive, evaluate_time_to_fall
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.persistence import DropLog, load_learner_state
 from utils import (evaluate_task, make_learner, make_mpc, make_risk_loss, make_shield, make_train_env,
@@ -61,9 +65,20 @@ def evaluate(cfg: DictConfig) -> dict:
     if e.until_successes is not None and not 1 <= e.until_successes <= e.episodes:
         raise ValueError(f"evaluate.until_successes must lie in [1, evaluate.episodes={e.episodes}] "
                          f"(episodes is then the cap on trials), got {e.until_successes}")
-    if cfg.shield.enabled and not e.consecutive_rotations:
-        raise ValueError("shield.enabled=true runs the consecutive-rotation test behind the shield: "
-                         "set evaluate.consecutive_rotations (e.g. 1000)")
+    ttf_episodes, ttf_s = e.time_to_fall_episodes, e.time_to_fall_s
+    if isinstance(ttf_episodes, bool) or not isinstance(ttf_episodes, int) or ttf_episodes < 0:
+        raise ValueError(f"evaluate.time_to_fall_episodes={ttf_episodes!r} is not allowed: it must be an integer >= 0 "
+                         "(0: no time-to-fall test)")
+    if ttf_episodes:
+        if cfg.env.task != "rotation":
+            raise ValueError(f"evaluate.time_to_fall_episodes is a rotation test; env.task is {cfg.env.task!r}")
+        if isinstance(ttf_s, bool) or not isinstance(ttf_s, (int, float)) or ttf_s <= 0 \
+                or abs(round(ttf_s * 10) - ttf_s * 10) > 1e-6:
+            raise ValueError(f"evaluate.time_to_fall_s={ttf_s!r} is not allowed: it must be a duration > 0 s in "
+                             "whole control steps (0.1 s)")
+    if cfg.shield.enabled and not (e.consecutive_rotations or ttf_episodes):
+        raise ValueError("shield.enabled=true runs the consecutive-rotation test (and the time-to-fall test) behind "
+                         "the shield: set evaluate.consecutive_rotations (e.g. 1000) or evaluate.time_to_fall_episodes")
     run = Path(cfg.run_dir) / "online" / cfg.run_name
     ckpt = run / e.checkpoint
     if not ckpt.exists():
@@ -115,6 +130,18 @@ def _evaluate(cfg: DictConfig, run: Path, actor, shield, view) -> dict:
             report = predictor.with_suffix(".json") if predictor is not None else None
             if report is not None and report.exists():  # what the predictor's fit measured on its held-out episodes
                 result["consecutive_shield"]["drop_predictor_report"] = json.loads(report.read_text())
+    if e.time_to_fall_episodes:
+        stem = Path(e.output).stem
+        result["time_to_fall"] = time_to_fall_test(cfg, actor, run / f"{stem}.time_to_fall.drops.csv", view=view)
+        if shield is not None:
+            shield.reset()  # its counters and timings from here on are this test's (the consecutive test's are above)
+            shielded = time_to_fall_test(cfg, shield, run / f"{stem}.time_to_fall.shield.drops.csv", view=view,
+                                         name="time_to_fall_shield")
+            shielded.update(shield=shield_settings(cfg), intervention_rate=shield.intervention_rate,
+                            mpc_share=shield.stats["mpc_steps"] / max(shielded["steps"], 1),
+                            decision_ms_p50=shield.decision_ms(50), decision_ms_p95=shield.decision_ms(95),
+                            decision_ms_max=shield.decision_ms(100), **shield.stats)
+            result["time_to_fall_shield"] = shielded
     if e.mpc_episodes:
         mpc = make_mpc(cfg)
         mpc_env = _tap(make_train_env(cfg, seed_offset=e.seed_offset), view, "eval_mpc")
@@ -142,6 +169,20 @@ def consecutive_test(cfg: DictConfig, policy, drops_csv: Path, view=None, name: 
     start = time.perf_counter()
     out = evaluate_consecutive(env, policy, rotations=e.consecutive_rotations, max_steps=e.consecutive_max_steps,
                                stall_steps=e.consecutive_stall_steps, drop_log=DropLog(drops_csv))
+    out["wall_s"] = time.perf_counter() - start
+    return out
+
+
+def time_to_fall_test(cfg: DictConfig, policy, drops_csv: Path, view=None, name: str = "time_to_fall") -> dict:
+    """``evaluate.time_to_fall_episodes`` episodes of ``evaluate.time_to_fall_s`` on a fresh continuous plant, its
+    seed the same for every policy (and apart from the consecutive test's); each drop is a row of ``drops_csv``."""
+    e = cfg.evaluate
+    steps = round(e.time_to_fall_s * 10)
+    env = _tap(make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + e.seed_offset + 3,
+                        continuous=True, max_episode_steps=steps), view, name)
+    start = time.perf_counter()
+    out = evaluate_time_to_fall(env, policy, episodes=e.time_to_fall_episodes, episode_s=float(e.time_to_fall_s),
+                                drop_log=DropLog(drops_csv))
     out["wall_s"] = time.perf_counter() - start
     return out
 

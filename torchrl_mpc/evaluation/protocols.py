@@ -8,18 +8,32 @@ mean over successful episodes of 360 deg over the time to success.
 
 With ``until_successes=N`` it runs episodes until N of them succeed (``episodes`` is then the cap on
 trials): the paper's extended evaluation reports, e.g., "20 rotations in 28 trials".
+
+:func:`evaluate_time_to_fall` runs fixed-length episodes (30 s by default) on a continuous plant and reports how
+long the object stays in the hand, the measure in-hand rotation papers report beside rotation counts.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from torchrl_mpc.envs.hardware import CONTROL_DT
 from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, controller_label
 from torchrl_mpc.persistence.drop_log import DropLog
 
-__all__ = ["evaluate_rotation", "evaluate_continuous", "evaluate_consecutive", "evaluate_reorientation"]
+__all__ = ["evaluate_rotation", "evaluate_continuous", "evaluate_consecutive", "evaluate_reorientation",
+           "evaluate_time_to_fall"]
+
+
+def _dropped_by(td) -> str:
+    """Who was in charge at the step ``td`` (one step): ``"policy"``, or ``"mpc"`` / ``"hold"`` where the policy
+    writes ``controller`` and ``shield_hold`` as the safety shield does."""
+    controller = td.get(CONTROLLER_KEY, None)
+    return controller_label(POLICY if controller is None else int(controller), bool(td.get("shield_hold", False)))
 
 
 def _run_episodes(env: EnvBase, policy, episodes: int, max_steps: int, until_successes: int | None,
@@ -102,9 +116,7 @@ def evaluate_continuous(env: EnvBase, policy, *, rotations: int, max_steps: int,
             if bool(nxt["done"].any()):
                 dropped = bool(nxt["dropped"])
                 if dropped:
-                    controller = td.get(CONTROLLER_KEY, None)
-                    dropped_by = controller_label(POLICY if controller is None else int(controller),
-                                                  bool(td.get("shield_hold", False)))
+                    dropped_by = _dropped_by(td)
                 break
             if stall_steps is not None and steps - (completed_at[-1] if completed_at else 0) >= stall_steps:
                 stalled = True
@@ -201,4 +213,87 @@ def evaluate_reorientation(env: EnvBase, policy, *, episodes: int = 5, max_steps
         heading_error_deg=float(np.mean(errors)),
         reaching_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0,
         reaching_speed_std_deg_s=float(np.std(speeds)) if speeds else 0.0,
+    )
+
+
+def evaluate_time_to_fall(env: EnvBase, policy, *, episodes: int, episode_s: float = 30.0,
+                          drop_log: DropLog | None = None) -> dict:
+    """Fixed-length policy-only episodes on a continuous plant: how long the object stays in the hand.
+
+    Each of ``episodes`` episodes runs ``episode_s`` seconds (300 control steps at 10 Hz by default) from a reset,
+    or until the object drops; full rotations do not end it (the env must be built with ``continuous=True`` and
+    ``max_episode_steps`` of at least the episode's steps, else the test says so). Per episode: the time to the
+    first drop (the time of the step that dropped it; ``episode_s`` when it never drops), the full rotations, the
+    mean speed while held (the rotation angle before the drop over the time held) and who was in charge at the drop
+    (``"policy"``, or ``"mpc"`` / ``"hold"`` behind the safety shield; ``None`` without a drop).
+
+    Returns ``time_to_fall_mean_s`` and ``time_to_fall_median_s`` (over episodes, the survivors counted at
+    ``episode_s``), ``survival_rate`` (the share of episodes that held the object to the end), ``survived``,
+    ``drops`` and ``drops_by_controller``, ``rotations`` (in all), ``speed_deg_s`` (mean over episodes), the
+    per-episode lists (``times_to_fall_s``, ``rotations_per_episode``, ``speeds_deg_s``, ``dropped_by``),
+    ``episodes``, ``episode_s`` and ``steps``. With a :class:`~torchrl_mpc.persistence.DropLog`, each drop is a
+    row numbered by the test's steps.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_mpc.envs import make_env
+        >>> env = make_env("rotation", gap="nominal", continuous=True, max_episode_steps=10, seed=0)
+        >>> hold = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 16), ["observation"], ["action"])
+        >>> metrics = evaluate_time_to_fall(env, hold, episodes=2, episode_s=1.0)
+        >>> metrics["times_to_fall_s"], metrics["survival_rate"], metrics["steps"]  # held still for the whole second
+        ([1.0, 1.0], 1.0, 20)
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if isinstance(episode_s, bool) or not isinstance(episode_s, (int, float)) or not math.isfinite(episode_s) \
+            or episode_s <= 0:
+        raise ValueError(f"episode_s must be a duration > 0 s, got {episode_s!r}")
+    rate = round(1.0 / CONTROL_DT)  # control steps per second; times are steps / rate (exact tenths, not k * 0.1)
+    n_steps = round(episode_s * rate)
+    if n_steps < 1 or not math.isclose(n_steps / rate, episode_s, rel_tol=0, abs_tol=1e-9):
+        raise ValueError(f"episode_s must be a whole number of control steps ({CONTROL_DT} s each), got {episode_s!r}")
+    times, rotations, speeds, dropped_by, steps = [], [], [], [], 0
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            td = env.rollout(n_steps, policy, break_when_any_done=True)
+            if drop_log is not None:
+                drop_log.add(td, first_online_step=steps)
+            n, nxt = td.shape[-1], td["next"]
+            dropped = bool(nxt["dropped"][-1])
+            if n < n_steps and not dropped:
+                raise ValueError(f"the episode ended after {n} of its {n_steps} steps without a drop: build the env "
+                                 f"with continuous=True (full rotations must not end it) and max_episode_steps >= "
+                                 f"{n_steps}")
+            steps += n
+            # Held until the drop's step: the fall itself twists the object, so the angle is the one before it.
+            # The angle turned is the full rotations and psi (which restarts from 0 after each of them).
+            held_steps = n - 1 if dropped else n
+            angle = (2 * math.pi * int(nxt["rotations"][held_steps - 1]) + float(nxt["psi"][held_steps - 1])
+                     if held_steps else 0.0)
+            times.append(n / rate if dropped else float(episode_s))
+            rotations.append(int(nxt["rotations"].max()))
+            speeds.append(math.degrees(angle) / (held_steps / rate) if held_steps else 0.0)
+            dropped_by.append(_dropped_by(td[-1]) if dropped else None)
+    by_controller = {"policy": 0, "mpc": 0, "hold": 0}
+    for who in dropped_by:
+        if who is not None:
+            by_controller[who] += 1
+    survived = sum(who is None for who in dropped_by)
+    return dict(
+        time_to_fall_mean_s=float(np.mean(times)),
+        time_to_fall_median_s=float(np.median(times)),
+        survival_rate=survived / episodes,
+        survived=survived,
+        drops=episodes - survived,
+        drops_by_controller=by_controller,
+        rotations=int(sum(rotations)),
+        speed_deg_s=float(np.mean(speeds)),
+        times_to_fall_s=[float(t) for t in times],
+        rotations_per_episode=rotations,
+        speeds_deg_s=[float(v) for v in speeds],
+        dropped_by=dropped_by,
+        episodes=episodes,
+        episode_s=float(episode_s),
+        steps=steps,
     )

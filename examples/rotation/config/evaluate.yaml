@@ -22,6 +22,9 @@ evaluate:
   consecutive_rotations: 0    # rotations in a row on one continuous episode, drops reset (paper: 1000)
   consecutive_max_steps: 200000  # cap on that test's env steps (5.6 simulated hours)
   consecutive_stall_steps: 600   # 60 s without a rotation: the run stops as a stall and is reset
+  time_to_fall_episodes: 0    # fixed-length episodes on a continuous plant, timing the first drop (0: skip); with
+                              # shield.enabled=true also behind the shield
+  time_to_fall_s: 30.0        # each one's length (s; in-hand rotation papers report time-to-fall over 30 s)
   checkpoint: checkpoint      # in online/<ablation>_seed<seed>/: the last one (checkpoint/), or snapshot_step12000.pt (20 min)
   output: final.json          # written next to it
   seed_offset: 20000          # evaluation plants are seeded apart from training and periodic evals
