@@ -78,6 +78,7 @@ def test_two_plants_on_ray_feed_the_async_learner(tiny_run, tmp_path):
     (["async_learning.plants=0"], "async_learning.plants"),
     (["async_learning.backend=threads"], "async_learning.backend"),
     (["async_learning.ray_plant_resources={num_cpus:1}"], "async_learning.ray_plant_resources"),  # process plants
+    (["async_learning.mpc_deadline=1.5"], "async_learning.mpc_deadline=1.5 is not allowed"),
 ])
 def test_async_bad_settings_fail_before_any_work(tiny_run, tmp_path, overrides, message):
     run_dir = with_tiny_inputs(tiny_run, tmp_path)
@@ -100,6 +101,19 @@ def test_the_exploration_presets_set_the_online_std_and_entropy_target(tmp_path,
     assert cfg.online.start_std == start_std and cfg.sac.target_entropy == target_entropy
     # A command-line override still wins over the preset (the demo's scale sets online.start_std alone).
     assert _compose(tmp_path, "exploration=low_noise", "online.start_std=0.1").online.start_std == 0.1
+
+
+def test_the_plants_mpc_plans_against_the_tick_unless_told_otherwise(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    import train_async
+
+    # A share of the wall-clock tick (0.1 s / time_scale), so a faster clock gets a shorter budget...
+    share = _compose(tmp_path).async_learning.mpc_deadline
+    assert train_async.plant_mpc_deadline_s(_compose(tmp_path)) == pytest.approx(share * 0.1 / 10)  # time_scale 10
+    assert train_async.plant_mpc_deadline_s(_compose(tmp_path, "env.time_scale=1")) == pytest.approx(share * 0.1)
+    # ... an explicit mpc.deadline_s wins, and null keeps the MPC's fixed budget.
+    assert train_async.plant_mpc_deadline_s(_compose(tmp_path, "mpc.deadline_s=0.05")) == 0.05
+    assert train_async.plant_mpc_deadline_s(_compose(tmp_path, "async_learning.mpc_deadline=null")) is None
 
 
 def test_a_failing_learner_stops_the_plants_and_commits_its_checkpoint(tiny_run, tmp_path, monkeypatch):

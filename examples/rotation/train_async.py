@@ -68,6 +68,11 @@ def check_async_config(cfg: DictConfig, run_dir: Path) -> None:
                 "async_learning.learner_threads", "async_learning.learner_threads_with_mpc"):
         require(cfg, key, int, lambda v: v >= 1, "an integer >= 1")
     require(cfg, "async_learning.learner_nice", int, lambda v: 0 <= v <= 19, "an integer in [0, 19]")
+    deadline = cfg.async_learning.mpc_deadline
+    if deadline is not None and (isinstance(deadline, bool) or not isinstance(deadline, (int, float))
+                                 or not 0 < deadline <= 1):
+        raise ValueError(f"async_learning.mpc_deadline={deadline!r} is not allowed: it must be null (the MPC's fixed "
+                         "budget) or a share of the control tick in (0, 1]")
     require(cfg, "async_learning.utd_warning", float, lambda v: 0 <= v <= 1, "a share in [0, 1]")
     require(cfg, "async_learning.backend", str, lambda v: v in ("process", "ray"), "process or ray")
     resources = cfg.async_learning.ray_plant_resources
@@ -79,6 +84,15 @@ def check_async_config(cfg: DictConfig, run_dir: Path) -> None:
             import ray  # noqa: F401
         except ImportError as err:
             raise ValueError("async_learning.backend=ray needs Ray: pip install -e '.[ray]' (or pip install ray)") from err
+
+
+def plant_mpc_deadline_s(cfg: DictConfig) -> float | None:
+    """The plants' MPC time budget (s): ``mpc.deadline_s`` when set, else ``async_learning.mpc_deadline`` of the
+    wall-clock tick (``0.1 / env.time_scale`` s), else none (the fixed budget)."""
+    if cfg.mpc.deadline_s is not None:
+        return float(cfg.mpc.deadline_s)
+    share = cfg.async_learning.mpc_deadline
+    return None if share is None else float(share) * 0.1 / cfg.env.time_scale
 
 
 def ray_options(cfg: DictConfig) -> dict:
@@ -107,7 +121,8 @@ def train(cfg: DictConfig) -> dict:
         run = make_online_run(cfg, out, learner, generation=generation, dataset_id=dataset_id, runner="async")
 
         # -- the plants: one TorchRL worker process each -----------------------------------------------
-        mpc = make_mpc(cfg)
+        # Against the tick, not a fixed amount of work: the same config stays on time on a slower, busier machine.
+        mpc = make_mpc(cfg, deadline_s=plant_mpc_deadline_s(cfg))
         policy = make_shield(cfg, learner.plant_actor, mpc) if cfg.shield.enabled else learner.plant_actor
         viewer = LiveView(str(cfg.viewer)) if cfg.viewer else None  # off by default
         runner = AsyncRunner(

@@ -29,10 +29,10 @@ def make_train_env(cfg, seed_offset: int = 0, continuous: bool = False, on_clock
                     max_episode_steps=cfg.env.max_steps, **kwargs)
 
 
-def make_mpc(cfg, obj=None) -> MPCPolicy:
+def make_mpc(cfg, obj=None, **overrides) -> MPCPolicy:
     """The MPC of ``config/mpc`` (hydra-instantiated) for the run's task, on the nominal twin of ``obj``
-    (default ``env.obj``), seeded with the run's seed."""
-    return instantiate(cfg.mpc, twin=obj or cfg.env.obj, task=cfg.env.task, seed=cfg.seed)
+    (default ``env.obj``), seeded with the run's seed; ``overrides`` replace config/mpc's settings."""
+    return instantiate(cfg.mpc, twin=obj or cfg.env.obj, task=cfg.env.task, seed=cfg.seed, **overrides)
 
 
 def make_shield(cfg, actor, mpc: MPCPolicy | None = None, risk_network=None) -> SafetyShield:
@@ -224,7 +224,7 @@ RETIRED = dict(online=dict(mpc_anchor_weight=0.0, mpc_anchor_steps=None, actor_d
                optim=dict(actor_warmup_unit="actor_updates"))
 # Settings added since, with the value that behaves as before they existed: a checkpoint without them resumes.
 INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async_learning=dict(async_learning=dict(
-    utd_warning=0.5, backend="process", ray_plant_resources=None)))
+    utd_warning=0.5, backend="process", ray_plant_resources=None, mpc_deadline=None)))
 # Issue 29's safety learning (config/shield), off as before it existed.
 INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", risk_critic=False,
                             risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_budget=None,

@@ -59,6 +59,9 @@ async_learning:               # train_async.py only: plants on the clock in thei
                               # both cores while it plans, and a 2-thread learner beside it made it miss ticks
   learner_nice: 10            # the learner lowers its own scheduling priority once the plants run: on shared
                               # cores the control loop comes first, as a rig's real-time thread would
+  mpc_deadline: 0.7           # with mpc.deadline_s null: the plants' MPC plans for at most this share of the control
+                              # tick, from the tick's start (an anytime CEM: its best plan when the time is up), so
+                              # one config stays on time on a slower or busier machine; null: the fixed budget
   utd_warning: 0.5            # warn at an evaluation when the updates per step since the last one fell below this
                               # share of online.utd (a learner starved by a busy machine; 0: never)
   backend: process            # where the plants run: process (one worker process each, on this machine) or ray (one
