@@ -14,6 +14,7 @@ W=${W_OVERSPEED:?set W_OVERSPEED (the MPC pace chosen on calibration seeds)}
 UTD=${UTD:-1}
 ONLINE_STEPS=${ONLINE_STEPS:-12000}
 SEEDS=${SEEDS:-0}
+SHARED_PRETRAIN=${SHARED_PRETRAIN:-0}  # 1: every online seed starts from seed 0's pretraining (one pretraining of ~30-60 min)
 PY=".venv/bin/python"
 CAL=experiments/plant_fidelity/calibration
 mkdir -p "$RUN_DIR"
@@ -27,9 +28,10 @@ name="${GAP}-paced_pretrained_on_${GAP}"
 [ -f "$CAL/results/pretrained_reach_$name.json" ] || \
   $PY $CAL/pretrained_reach.py "$RUN_DIR/pretrain_bc/learner.pt" --gap "$GAP" --name "$name"
 for seed in $SEEDS; do
-  pretrain_dir=pretrain; [ "$seed" = 0 ] || pretrain_dir=pretrain_seed$seed
-  echo "== pretrain seed $seed $(date)"
-  OMP_NUM_THREADS=1 $PY examples/rotation/pretrain.py "${common[@]}" seed="$seed" pretrain_dir=$pretrain_dir
+  pretrain_dir=pretrain; pretrain_seed=0
+  if [ "$seed" != 0 ] && [ "$SHARED_PRETRAIN" != 1 ]; then pretrain_dir=pretrain_seed$seed; pretrain_seed=$seed; fi
+  echo "== pretrain seed $pretrain_seed ($pretrain_dir) $(date)"
+  OMP_NUM_THREADS=1 $PY examples/rotation/pretrain.py "${common[@]}" seed="$pretrain_seed" pretrain_dir=$pretrain_dir
   echo "== online seed $seed $(date)"
   OMP_NUM_THREADS=1 $PY examples/rotation/train_online.py "${common[@]}" seed="$seed" pretrain_dir=$pretrain_dir \
     online.utd="$UTD" online.actor_every="$UTD" online.total_steps="$ONLINE_STEPS"

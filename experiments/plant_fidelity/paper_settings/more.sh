@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# After chain.sh has collected and pretrained: more online seeds and the ablations on the calibrated plant (issue 28,
+# deliverable 3), each resumable (rerun the same line after a stop: finished runs are skipped, stopped ones resume).
+#   W_OVERSPEED=1 RUN_DIR=/work/runs/fidelity SEEDS="1 2" ABLATIONS="no_pretrain no_guidance" \
+#     bash experiments/plant_fidelity/paper_settings/more.sh
+# Every online seed starts from chain.sh's pretraining (<run_dir>/pretrain, seed 0); the ablations run on seed 0.
+# Then each run's final evaluation: 20 policy-only rotation episodes and 1000 rotations in a row (EVALUATE=1).
+set -euo pipefail
+cd "$(dirname "$0")/../../.."  # the repository root
+RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (the one chain.sh used)}")
+GAP=${GAP:-hardware-v2}
+W=${W_OVERSPEED:?set W_OVERSPEED (as for chain.sh)}
+UTD=${UTD:-1}
+ONLINE_STEPS=${ONLINE_STEPS:-27000}
+SEEDS=${SEEDS:-}
+ABLATIONS=${ABLATIONS:-}
+EVALUATE=${EVALUATE:-0}
+PY=".venv/bin/python"
+common=(env.gap="$GAP" mpc.w_overspeed="$W" run_dir="$RUN_DIR")
+[ -f "$RUN_DIR/pretrain/learner.pt" ] || { echo "no $RUN_DIR/pretrain/learner.pt: run chain.sh first"; exit 1; }
+online() {  # online <ablation> <seed>
+  echo "== online $1 seed $2 $(date)"
+  OMP_NUM_THREADS=1 $PY examples/rotation/train_online.py "${common[@]}" ablation="$1" seed="$2" \
+    online.utd="$UTD" online.actor_every="$UTD" online.total_steps="$ONLINE_STEPS"
+}
+for seed in $SEEDS; do online full "$seed"; done
+for ablation in $ABLATIONS; do online "$ablation" 0; done
+if [ "$EVALUATE" = 1 ]; then
+  for run in "$RUN_DIR"/online/*_seed*; do
+    [ -d "$run/checkpoint" ] && [ ! -f "$run/final.json" ] || continue
+    name=$(basename "$run"); ablation=${name%_seed*}; seed=${name##*_seed}
+    echo "== evaluate $name $(date)"
+    OMP_NUM_THREADS=1 $PY examples/rotation/evaluate.py "${common[@]}" ablation="$ablation" seed="$seed" \
+      evaluate.episodes=20 evaluate.consecutive_rotations=1000
+  done
+fi
+echo "== done $(date)"
