@@ -17,13 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
-from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from torchrl_mpc.persistence import load_learner_state
@@ -32,6 +32,8 @@ from torchrl_mpc.modules import SafetyShield, make_actor
 from torchrl_mpc.modules.safety_shield import FALLBACKS
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "examples" / "rotation"))
+from utils import shield_settings  # noqa: E402  (config/shield as SafetyShield's arguments, as the scripts build it)
 
 
 def main() -> None:
@@ -55,7 +57,7 @@ def main() -> None:
     actor = make_actor(60, 16, num_cells=tuple(cfg.network.num_cells))
     load_learner_state(args.checkpoint, actor=actor)
     mpc = instantiate(cfg.mpc, twin=cfg.env.obj, task=cfg.env.task, seed=cfg.seed)
-    settings = {k: v for k, v in OmegaConf.to_container(cfg.shield).items() if k != "enabled"}
+    settings = shield_settings(cfg)  # the shield's own keys: the learner's (learn_from_refusals, risk_*) are not its
     if args.fallback is not None:
         settings["fallback"] = args.fallback
     if args.drop_predictor is not None:

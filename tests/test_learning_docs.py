@@ -12,11 +12,9 @@ import torchrl_mpc
 
 # Every module of the package, found by walking it: a new module is checked without being listed here.
 MODULES = sorted(m.name for m in pkgutil.walk_packages(torchrl_mpc.__path__, "torchrl_mpc."))
-# Modules with nothing to show in an example: the package indexes (their names are re-exports) and the
-# video writer (it needs a rendering backend; tests/test_examples.py records a video end to end).
+# Modules with nothing to show in an example: the package indexes (their names are re-exports).
 WITHOUT_EXAMPLES = {"torchrl_mpc.collectors", "torchrl_mpc.data", "torchrl_mpc.envs", "torchrl_mpc.evaluation",
-                    "torchrl_mpc.modules", "torchrl_mpc.objectives", "torchrl_mpc.persistence", "torchrl_mpc.trainers",
-                    "torchrl_mpc.envs.video"}
+                    "torchrl_mpc.modules", "torchrl_mpc.objectives", "torchrl_mpc.persistence", "torchrl_mpc.trainers"}
 
 
 @pytest.mark.parametrize("name", MODULES)
@@ -34,3 +32,14 @@ def test_learner_benchmark_quick():
                          capture_output=True, text=True, timeout=600, cwd=root)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1].startswith("update_ms: ")
+
+
+def test_shield_benchmark_runs_on_the_evaluation_config(tmp_path):
+    """benchmarks/shield.py builds its shield from config/shield as the scripts do (its learner keys excluded)."""
+    root = Path(__file__).resolve().parents[1]
+    out_file = tmp_path / "shield.json"
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "shield.py"), "--steps", "3", "--out", str(out_file),
+                          "--checkpoint", str(root / "examples" / "rotation" / "pretrained" / "hex45_seed0.pt")],
+                         capture_output=True, text=True, timeout=600, cwd=root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1].startswith("decision_ms_p50: ") and out_file.exists()
