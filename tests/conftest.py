@@ -1,3 +1,4 @@
+import functools
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -12,6 +13,28 @@ from torchrl_mpc.envs.rotations import quat_from_axis_angle, quat_mul
 PALM = np.array([0.045, 0.0, 0.3111])
 # The object's rest orientation: local z along world -y (see torchrl_mpc/envs/scene.py).
 REST_QUAT = np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])
+
+
+@functools.cache
+def can_render() -> bool:
+    """Whether MuJoCo can open an offscreen context here (``MUJOCO_GL``: egl by default in the tests)."""
+    import mujoco
+
+    try:
+        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
+    except Exception:  # no EGL/OSMesa context on this machine
+        return False
+    return True
+
+
+@pytest.fixture
+def rendering():
+    """Skips the test where MuJoCo cannot render (checked when a test needs it, not when tests are collected)."""
+    if not can_render():
+        pytest.skip("no MuJoCo rendering backend (MUJOCO_GL=egl)")
+
+
+needs_rendering = pytest.mark.usefixtures("rendering")
 
 
 class ScriptedHand(HandInterface):

@@ -19,6 +19,7 @@ from torchrl_mpc.envs import (
     get_preset,
     make_gym_env,
 )
+from conftest import needs_rendering
 from torchrl_mpc.envs.scene import HAND_XML, HOME_QPOS, HandModel
 
 HW = get_preset("hardware-like")
@@ -203,15 +204,18 @@ def test_gymnasium_check_env_passes(env_id):
         check_env(env.unwrapped, skip_render_check=True)
 
 
+@needs_rendering
 def test_render_rgb_array_and_video(tmp_path):
     from torchrl_mpc.envs.video import record_episode
 
     env = ReorientationEnv(gap="nominal", render_mode="rgb_array", render_size=(48, 64), max_episode_steps=4)
     frame = (env.reset(seed=0), env.render())[1]
-    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    # lit, over a floor: a black frame (the old view was a dark hand on a black background) fails
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.mean() > 40 and frame.std() > 10
     home = env.targets_to_action(HOME_QPOS)
     metrics = record_episode(env, lambda obs, info: home, tmp_path / "ep.mp4", seed=0)
-    assert metrics["steps"] == 4 and (tmp_path / "ep.mp4").stat().st_size > 0
+    assert metrics["steps"] == 4 and metrics["episodes"] == 1 and (tmp_path / "ep.mp4").stat().st_size > 0
+    assert "rotations" not in metrics and metrics["strip"] is None  # the reorientation task counts no rotations
     env.close()
 
 

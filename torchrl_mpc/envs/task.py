@@ -61,6 +61,28 @@ def obs_slices() -> dict[str, slice]:
     return out
 
 
+def _default_view():
+    """A free camera framing the hand (palm at z = 0.3 m, fingers towards -x) and the object on it."""
+    import mujoco
+
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+    camera.lookat[:] = (-0.04, 0.0, 0.30)
+    camera.azimuth, camera.elevation, camera.distance = 140.0, -35.0, 0.40
+    return camera
+
+
+def _add_floor(scene) -> None:
+    """A grey floor at z = 0.18 m (the palm is at 0.3 m), drawn into the scene only: the model (the physics) has none."""
+    import mujoco
+
+    if scene.ngeom >= scene.maxgeom:
+        return  # no room left in the scene: the frame goes without a floor
+    mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_PLANE, np.array([4.0, 4.0, 0.05]),
+                        np.array([0.0, 0.0, 0.18]), np.eye(3).ravel(), np.array([0.42, 0.46, 0.5, 1.0], np.float32))
+    scene.ngeom += 1
+
+
 class HandTaskEnv(gym.Env):
     """Base class of the Allegro tasks (see the module docstring for actions and drops).
 
@@ -80,7 +102,9 @@ class HandTaskEnv(gym.Env):
         max_episode_steps: truncation horizon in control steps.
         drop_radius: see the drop rule.
         render_mode: ``None`` or ``"rgb_array"``.
-        render_size: (height, width) of rendered frames.
+        render_size: (height, width) of rendered frames, at most (480, 640), MuJoCo's offscreen buffer.
+        render_camera: ``None``: a view framing the hand and the object from above the thumb's side, over a
+            floor; or the name of a camera of the hand's MJCF (``"front"``, ``"side"``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -103,16 +127,20 @@ class HandTaskEnv(gym.Env):
         max_episode_steps: int = 900,
         drop_radius: float = DROP_RADIUS,
         render_mode: str | None = None,
-        render_size: tuple[int, int] = (240, 320),
+        render_size: tuple[int, int] = (480, 640),
+        render_camera: str | None = None,
     ):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if len(render_size) != 2 or not all(isinstance(n, (int, np.integer)) and n > 0 for n in render_size):
+            raise ValueError(f"render_size must be (height, width) in pixels, got {render_size!r}")
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
         self.hand = hand if hand is not None else MujocoPlant(obj, gap, timestep=physics_timestep, clock=clock,
                                                               time_scale=time_scale)
         self.render_mode = render_mode
-        self.render_size = render_size
+        self.render_size = tuple(int(n) for n in render_size)
+        self.render_camera = render_camera
         self.max_episode_steps = max_episode_steps
         self.drop_radius = drop_radius
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(16,), dtype=np.float32)
@@ -294,10 +322,20 @@ class HandTaskEnv(gym.Env):
         if self._renderer is None or self._renderer_model is not model:
             if self._renderer is not None:
                 self._renderer.close()
+            if self.render_camera is not None and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA,
+                                                                     self.render_camera) < 0:
+                cameras = [model.camera(i).name for i in range(model.ncam)]
+                raise ValueError(f"render_camera={self.render_camera!r} is not a camera of the model: use None "
+                                 f"(the default view) or one of {cameras}")
             self._renderer = mujoco.Renderer(model, *self.render_size)
             self._renderer_model = model
-        self._renderer.update_scene(self.hand.data, camera="front")
-        return self._renderer.render()
+        renderer = self._renderer
+        renderer.update_scene(self.hand.data, camera=self.render_camera or _default_view())
+        _add_floor(renderer.scene)
+        # Software GL (EGL on a CPU-only machine) spends most of a frame's time on shadow passes: none, so that
+        # a minute of video does not slow the evaluation down by minutes.
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        return renderer.render()
 
     def close(self):
         if self._renderer is not None:
