@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -456,7 +457,24 @@ def test_the_demo_writes_its_plot_report_and_video(tiny_run):
     assert "![training curves](curves.png)" in report and "(final_policy.mp4)" in report
     assert (tiny_run / "curves.png").stat().st_size > 0 and (tiny_run / "final_policy.mp4").stat().st_size > 0
     final = json.loads((tiny_run / "online" / "full_seed0" / "final.json").read_text())
-    assert final["video"]["steps"] == 3  # tiny scale: a few frames only
+    video = final["video"]
+    assert video["steps"] == 3 and video["frame_size"] == [480, 640]  # tiny scale: a few frames only
+    assert video["episodes"] == 1 + video["drops"] and video["rotations"] == 0  # 0.3 s is too short for a turn
+    said = f"({video['sim_time_s']:.0f} s (3 steps) of the policy alone: {video['rotations']} full rotation"
+    assert said in report and "![evenly spaced frames of final_policy.mp4](final_policy_strip.png)" in report
+    from PIL import Image
+
+    strip = np.asarray(Image.open(tiny_run / "final_policy_strip.png"))  # all 4 frames (3 steps), half size
+    assert strip.shape == (240, 4 * 320 + 3 * 4, 3) and strip.mean() > 40
+
+
+@pytest.mark.parametrize("override, message", [
+    ("evaluate.video_size=[600,800]", "evaluate.video_size=[600, 800] is not allowed: it must be [height, width]"),
+    ("evaluate.video_strip_frames=-1", "evaluate.video_strip_frames=-1 is not allowed"),
+])
+def test_bad_video_settings_fail_before_any_test(tmp_path, override, message):
+    proc = run("evaluate.py", f"run_dir={tmp_path}", "evaluate.video=v.mp4", override, check=False)  # no run needed
+    assert proc.returncode != 0 and message in proc.stderr + proc.stdout
 
 
 def test_the_main_job_is_the_small_scale_from_the_shipped_learner(monkeypatch, tmp_path):

@@ -14,7 +14,10 @@ and, on plants seeded apart from training:
   continuous plant: the time until the first drop, the share that hold the object to the end, rotations and speed
   (:func:`~torchrl_mpc.evaluation.evaluate_time_to_fall`), and with ``shield.enabled=true`` the same episodes
   behind the shield, each drop with who was in charge;
-- times the policy's and the MPC's decision latency.
+- times the policy's and the MPC's decision latency;
+- with ``evaluate.video`` set, films the policy alone for ``evaluate.video_steps`` steps on a continuous plant
+  (a drop resets and is counted), time, rotations, speed and the controller in charge on every frame, with
+  a strip of evenly spaced frames beside it (``<video stem>_strip.png``).
 
 Writes ``final.json`` (``evaluate.output``) next to the checkpoint, and each consecutive test's drops as rows
 (``<output stem>.drops.csv``, behind the shield ``<output stem>.shield.drops.csv``; ``online_step`` counts the
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import hydra
@@ -79,6 +83,8 @@ def evaluate(cfg: DictConfig) -> dict:
     if cfg.shield.enabled and not (e.consecutive_rotations or ttf_episodes):
         raise ValueError("shield.enabled=true runs the consecutive-rotation test (and the time-to-fall test) behind "
                          "the shield: set evaluate.consecutive_rotations (e.g. 1000) or evaluate.time_to_fall_episodes")
+    if e.video:
+        check_video_settings(e)
     run = Path(cfg.run_dir) / "online" / cfg.run_name
     ckpt = run / e.checkpoint
     if not ckpt.exists():
@@ -187,24 +193,57 @@ def time_to_fall_test(cfg: DictConfig, policy, drops_csv: Path, view=None, name:
     return out
 
 
+def check_video_settings(e) -> None:
+    """Bad ``evaluate.video_*`` settings fail before any test (the video is recorded last)."""
+    def count(value) -> bool:
+        return isinstance(value, int) and not isinstance(value, bool)
+
+    if not (count(e.video_steps) and e.video_steps >= 1):
+        raise ValueError(f"evaluate.video_steps={e.video_steps!r} is not allowed: it must be an integer >= 1 "
+                         "(control steps, 10 a second)")
+    size = list(e.video_size) if isinstance(e.video_size, Sequence) else e.video_size
+    if not (isinstance(size, list) and len(size) == 2 and all(count(n) and n > 0 for n in size)
+            and size[0] <= 480 and size[1] <= 640):
+        raise ValueError(f"evaluate.video_size={size!r} is not allowed: it must be [height, width] in pixels, at "
+                         "most [480, 640] (MuJoCo's offscreen buffer)")
+    if not (count(e.video_strip_frames) and e.video_strip_frames >= 0):
+        raise ValueError(f"evaluate.video_strip_frames={e.video_strip_frames!r} is not allowed: it must be an integer "
+                         ">= 0 (0: no strip)")
+
+
 def record_policy_video(cfg: DictConfig, actor, path: Path, max_steps: int) -> dict:
-    """One policy-only episode (deterministic actor) on a fresh plant, rendered to ``path``."""
+    """``max_steps`` steps of the policy alone (deterministic actor) on a fresh plant, rendered to ``path``.
+
+    On the rotation task the plant is continuous, so the video runs on past full rotations, as the opening minute
+    of a consecutive-rotation test would (at the default 600 steps), a drop reset and counted; each frame shows the
+    time, the rotations, the speed and the controller in charge. A strip of ``evaluate.video_strip_frames`` frames
+    is written beside it (``<stem>_strip.png``) for the report.
+    """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from torchrl_mpc.envs import make_gym_env
     from torchrl_mpc.envs.video import record_episode
 
+    e = cfg.evaluate
+    # On the rotation task the horizon is the video's length: before it only a drop (then a reset) ends an episode
+    # of the continuous task. Reorientation episodes keep theirs (env.max_steps) and follow one another.
+    rotation = cfg.env.task == "rotation"
+    task = dict(continuous=True, max_episode_steps=max_steps) if rotation else dict(max_episode_steps=cfg.env.max_steps)
     env = make_gym_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, render_mode="rgb_array",
-                       max_episode_steps=cfg.env.max_steps)
+                       render_size=tuple(e.video_size), **task)
 
     def policy(obs, info):
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             td = actor(TensorDict({"observation": torch.as_tensor(obs)}, []))
         return td["action"].numpy()
 
-    metrics = record_episode(env, policy, path, seed=cfg.seed + cfg.evaluate.seed_offset + 2, max_steps=max_steps)
-    env.close()
-    return metrics
+    strip = path.with_name(f"{path.stem}_strip.png") if e.video_strip_frames else None
+    try:
+        return record_episode(env, policy, path, seed=cfg.seed + e.seed_offset + 2, max_steps=max_steps,
+                              reset_on_end=True, controller="policy", strip_path=strip,
+                              strip_frames=max(e.video_strip_frames, 1))
+    finally:
+        env.close()
 
 
 @hydra.main(config_path="config", config_name="evaluate", version_base="1.3")

@@ -3,7 +3,7 @@
 Each stage is its own script with its own config (``config/*.yaml``); this runs them in order with
 the overrides of a scale (``config/scales.yaml``: ``small`` for a short demo, ``paper`` for the
 paper's settings) plus your own, prints the headline metrics and writes ``<run_dir>/report.md``
-(headline table, the curves with the MPC's level, a video of the final policy). Stages whose outputs
+(headline table, the curves with the MPC's level, a video of the final policy and a strip of its frames). Stages whose outputs
 exist are resumed or skipped by the stages themselves (the collection keeps its trajectories, training
 its checkpoint).
 
@@ -119,9 +119,28 @@ def main() -> None:
         wall_s=round(time.perf_counter() - start),
         curves=str(Path(run_dir) / "curves.png"),
         video=final.get("video", {}).get("video"),
+        video_strip=final.get("video", {}).get("strip"),
         report=str(write_report(Path(run_dir), run, final, summary, args, start_from)),
     )
     print("\n" + json.dumps(headline, indent=2))
+
+
+def video_lines(run_dir: Path, video: dict) -> list[str]:
+    """The report's lines on the final policy's video (``evaluate.py``'s ``final.json["video"]``) and its strip."""
+    link = Path(video["video"])
+    said = f"{video['sim_time_s']:.0f} s ({video['steps']} steps) of the policy alone"
+    shown = "the simulated time, the controller in charge"
+    if "rotations" in video:  # the rotation task
+        said += (f": {video['rotations']} full rotation{'s' * (video['rotations'] != 1)}, {video['drops']} "
+                 f"drop{'s' * (video['drops'] != 1)}, {video['speed_deg_s']:.1f} deg/s over the whole video")
+        shown += ", the rotations, the speed over the last seconds"
+    else:
+        said += f": {video['drops']} drop{'s' * (video['drops'] != 1)}, {'a' if video['success'] else 'no'} success"
+    lines = [f"Video of the final policy: [{link.name}]({link.relative_to(run_dir)}) ({said}; every frame shows "
+             f"{shown} and the drops so far).", ""]
+    if video.get("strip"):
+        lines += [f"![evenly spaced frames of {link.name}]({Path(video['strip']).relative_to(run_dir)})", ""]
+    return lines
 
 
 def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, start_from) -> Path:
@@ -147,8 +166,7 @@ def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, sta
     ]
     video = final.get("video")
     if video:
-        lines += [f"Video of the final policy: [{Path(video['video']).name}]({Path(video['video']).relative_to(run_dir)})"
-                  f" ({video['steps']} steps, {'a full rotation' if video['success'] else 'no full rotation'}).", ""]
+        lines += video_lines(run_dir, video)
     lines += ["## Go further", "",
               "- the paper's settings: `python examples/rotation/run_all.py --scale paper --run-dir runs/rotation`",
               "- the whole pipeline from scratch: add `--from-scratch`",

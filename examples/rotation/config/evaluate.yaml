@@ -28,8 +28,11 @@ evaluate:
   checkpoint: checkpoint      # in online/<ablation>_seed<seed>/: the last one (checkpoint/), or snapshot_step12000.pt (20 min)
   output: final.json          # written next to it
   seed_offset: 20000          # evaluation plants are seeded apart from training and periodic evals
-  video: null                 # a path (relative to run_dir): an mp4 of one policy-only episode (MUJOCO_GL=egl)
-  video_steps: 300            # at most this many control steps in the video (30 s)
+  video: null                 # a path (relative to run_dir): an mp4 of the policy alone on a continuous plant, drops
+                              # reset and counted; each frame shows time, rotations, speed, controller (MUJOCO_GL=egl)
+  video_steps: 600            # the video's length in control steps (600: a minute of simulated time)
+  video_size: [480, 640]      # [height, width] of its frames, at most [480, 640] (MuJoCo's offscreen buffer)
+  video_strip_frames: 5       # evenly spaced frames in <video stem>_strip.png beside it, shown in report.md (0: none)
 
 hydra:                        # hydra writes nothing: every output goes under run_dir, written by the script
   run:
