@@ -19,6 +19,8 @@ import json
 import sys
 from pathlib import Path
 
+import yaml
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 CAL = HERE / "calibration" / "results"
@@ -35,9 +37,15 @@ PAPER = dict(
     noise="trains with it (std 0.3 head, target entropy -16): 1, 3 and 6 training drops over 45 min (3 seeds)",
     first="7.4 min",
     speed20="55.3 deg/s (saturates after about 15 min)",
+    speed45="saturated after about 15 min (55.3 deg/s at 20)",
+    long="0 drops in 1000 at 55.2 deg/s",
     ppo="100/100 in simulation; on hardware 31.5 deg/s, 20 of 28",
 )
 NOT_RUN = "not run yet"
+# The ablations' published first 5/5 and training drops: the report's data file (read, never retyped).
+FIGURES = yaml.safe_load((ROOT / "examples" / "results" / "config" / "paper_figures.yaml").read_text())["ablations"]
+PAPER["ablations"] = "; ".join(f"{name} {FIGURES[name]['first_5of5_min']} min, {FIGURES[name]['drops']:g} drops"
+                               for name in ("full", "no_pretrain", "no_guidance")) + " (means of 3 seeds)"
 
 
 def load(path: Path) -> dict | None:
@@ -81,22 +89,39 @@ def reach(name: str, row: int) -> str:
 
 
 def online(runs: list[Path]) -> dict[str, str]:
-    """First 5/5 after minute 0, training drops and speed at 20 minutes over the runs that exist."""
+    """First 5/5 after minute 0, training drops, speed at 20 and 45 minutes and the 1000-rotation test (the run's
+    final.json, or the report's consecutive_45min.json) over the runs that exist."""
     runs = [r for r in runs if (r / "evaluations.csv").exists()]
     if not runs:
-        return dict(first=NOT_RUN, drops=NOT_RUN, speed20=NOT_RUN)
-    first, drops, speed20, minutes = [], [], [], []
+        return dict(first=NOT_RUN, drops=NOT_RUN, speed20=NOT_RUN, speed45=NOT_RUN, long=NOT_RUN)
+    first, drops, minutes, long = [], [], [], []
+    speeds = {20: [], 45: []}
     for run in runs:
         rows = rows_of(run / "evaluations.csv")
         hit = next((r for r in rows if float(r["online_minutes"]) > 0 and float(r["success_rate"]) >= 1.0), None)
         first.append("-" if hit is None else f"{float(hit['online_minutes']):.1f}")
         drops.append(int(float(rows[-1]["drops"])))
         minutes.append(float(rows[-1]["online_minutes"]))
-        at20 = [r for r in rows if float(r["online_minutes"]) == 20.0]
-        speed20.append("-" if not at20 else f"{float(at20[0]['rotation_speed_deg_s']):.1f}")
-    label = f"({len(runs)} seed{'s' if len(runs) > 1 else ''}, {min(minutes):.0f} online min)"
+        for at, out in speeds.items():
+            row = [r for r in rows if float(r["online_minutes"]) == float(at)]
+            out.append("-" if not row else f"{float(row[0]['rotation_speed_deg_s']):.1f}")
+        test = (load(run / "final.json") or load(run / "consecutive_45min.json") or {}).get("consecutive")
+        if test:
+            long.append(f"{test['drops']} drops in {test['rotations']} at {test['speed_deg_s']:.1f} deg/s")
+    label = f"({len(runs)} seed{'s' if len(runs) > 1 else ''}, {min(minutes):.0f}-{max(minutes):.0f} online min)"
     return dict(first=f"{', '.join(first)} min {label}", drops=f"{', '.join(map(str, drops))} {label}",
-                speed20=f"{', '.join(speed20)} deg/s {label}")
+                speed20=f"{', '.join(speeds[20])} deg/s {label}", speed45=f"{', '.join(speeds[45])} deg/s {label}",
+                long="; ".join(long) + f" ({len(long)} of the runs)" if long else NOT_RUN)
+
+
+def ablations(root: Path, names=("full", "no_pretrain", "no_guidance")) -> str:
+    """First 5/5 after minute 0 and training drops of each ablation's seed-0 run (the paper's ordering test)."""
+    cells = []
+    for name in names:
+        got = online([root / f"{name}_seed0"])
+        cells.append(f"{name} {got['first'].split(' (')[0]}, {got['drops'].split(' (')[0]} drops"
+                     if got["first"] != NOT_RUN else f"{name} {NOT_RUN}")
+    return "; ".join(cells) + " (seed 0)"
 
 
 def ppo_cell(path: Path) -> str:
@@ -131,6 +156,10 @@ def table() -> str:
          like["drops"] + ", UTD 2", "-", v2["drops"]),
         ("full method, first 5/5 after minute 0", PAPER["first"], like["first"] + ", UTD 2", "-", v2["first"]),
         ("full method, speed at 20 online minutes", PAPER["speed20"], like["speed20"] + ", UTD 2", "-", v2["speed20"]),
+        ("full method, speed at 45 online minutes", PAPER["speed45"], like["speed45"] + ", UTD 2", "-", v2["speed45"]),
+        ("1000 rotations in a row, the policy alone", PAPER["long"], like["long"], "-", v2["long"]),
+        ("ablations: first 5/5 after minute 0, training drops", PAPER["ablations"],
+         ablations(REPORT / "runs" / "grid_utd2") + ", UTD 2", "-", ablations(PAPER_RUNS)),
         ("sim-to-real PPO (our budget: see docs/results.md)", PAPER["ppo"], ppo_cell(REPORT / "ppo" / "final.json"),
          NOT_RUN, NOT_RUN),
     ]
