@@ -21,10 +21,29 @@ the achieved GFLOP/s of those matmuls is reported too.
 Real time: at the paper's update-to-data ratio of 8 and 10 Hz control, the learner must do 80 updates per
 second of robot time, i.e. 12.5 ms per update.
 
+``--device cuda`` (a machine with CUDA; without one it stops at once with a one-line error) times on the GPU,
+each learner from the same weights, in interleaved blocks as on CPU:
+
+- ``eager``: the same full update, fused Adam, no host sync (the losses stay on the device);
+- ``cudagraphs``: that update recorded once as a CUDA graph and replayed (``tensordict.nn.CudaGraphModule``,
+  capturable fused Adam), LeanRL's recipe;
+- ``compiled_cudagraphs``: the update ``torch.compile``'d, then recorded as a CUDA graph (skip with ``--no-compile``);
+- ``stock``: stock ``REDQLoss`` eager on the same GPU, fused Adam;
+- the learner itself (``OnlineLearner.update``: REDQ's schedule, one critic update per call and the actor every 8,
+  from a ``MixedReplayBuffer`` on the device, sampling included) eager, with ``cudagraphs=True`` and with
+  ``compile_update=True, cudagraphs=True``: the updates per second a real-time run can reach;
+- this host's CPU eager update (``--threads`` threads), for the speed-up over the CPU learner.
+
+It prints updates per second and the speed-ups over eager and over stock on the same GPU, and writes
+``benchmarks/results/learner_cuda.json`` (``--out`` elsewhere). ``scripts/gpu_check.sh`` runs it.
+
     python benchmarks/learner.py            # writes benchmarks/results/learner.json
     python benchmarks/learner.py --quick    # a few seconds, for smoke tests
+    python benchmarks/learner.py --device cuda   # writes benchmarks/results/learner_cuda.json
 
-Last line: ``update_ms: X stock_ms: Y speedup: Z roofline_fraction: F``.
+Last line: ``update_ms: X stock_ms: Y speedup: Z roofline_fraction: F``; with ``--device cuda`` followed by
+``compiled_update_ms: C updates_per_s: U speedup_over_eager: E speedup_over_stock: S`` (the fastest GPU
+variant's time and rate, and its speed-ups over the eager update and over stock ``REDQLoss``).
 """
 from __future__ import annotations
 
@@ -55,6 +74,24 @@ from torchrl_mpc.runtime import configure_cpu_learner
 
 REALTIME_MS = 1000.0 / (10 * 8)  # 10 Hz control x update-to-data ratio 8
 OBS_DIM, ACT_DIM = 60, 16
+RESULTS = Path(__file__).parent / "results"
+
+
+def _device(name: str) -> torch.device:
+    """``--device`` as a torch device, or a one-line exit naming what is allowed (CUDA only where it exists)."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        sys.exit(f"benchmarks/learner.py: --device {name!r} is not a device: use cpu, cuda or cuda:N")
+    if device.type not in ("cpu", "cuda"):
+        sys.exit(f"benchmarks/learner.py: --device {name!r} is not supported: use cpu, cuda or cuda:N")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        sys.exit(f"benchmarks/learner.py: --device {name} needs CUDA, but this machine has no usable CUDA device "
+                 f"(torch {torch.__version__}, torch.cuda.is_available() is False): run it on a GPU machine "
+                 "(scripts/gpu_check.sh) or with --device cpu")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        sys.exit(f"benchmarks/learner.py: --device {name}, but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return device
 
 
 def make_batches(n: int, batch_size: int, seed: int = 0) -> list[TensorDict]:
@@ -113,28 +150,38 @@ def _matmul_flops(name, args) -> float:
     return 2.0 * b * m * k * n
 
 
-def roofline(update, batch, *, repeats: int = 20) -> dict:
-    """Time the matmuls of one ``update(batch)`` alone, shape by shape, back to back."""
+def roofline(update, batch, *, repeats: int = 20, device=None) -> dict:
+    """Time the matmuls of one ``update(batch)`` alone, shape by shape, back to back (on ``device``: CPU by default)."""
+    sync = torch.cuda.synchronize if device is not None and torch.device(device).type == "cuda" else _no_sync
     with _RecordMatmuls() as rec:
         update(batch)
     total_s, flops = 0.0, 0.0
     for name, args in rec.calls:
-        tensors = [torch.randn(shape, dtype=dtype) for shape, dtype in (a for a in args if isinstance(a, tuple))]
+        tensors = [torch.randn(shape, dtype=dtype, device=device)
+                   for shape, dtype in (a for a in args if isinstance(a, tuple))]
         op = getattr(torch, name)
         for _ in range(3):
             op(*tensors)
+        sync()
         t0 = time.perf_counter()
         for _ in range(repeats):
             op(*tensors)
+        sync()
         total_s += (time.perf_counter() - t0) / repeats
         flops += _matmul_flops(name, args)
     return dict(matmul_ms=total_s * 1000.0, gflop=flops / 1e9, matmul_gflops=flops / total_s / 1e9,
                 matmul_calls=len(rec.calls))
 
 
-def build_ours(actor, critic, fused: bool, matmul_dtype=None, compile: bool = False):
+def _no_sync() -> None:
+    pass
+
+
+def build_ours(actor, critic, fused: bool, matmul_dtype=None, compile: bool = False, device=None):
     # Paper defaults: gamma .995, alpha .05, target entropy -16, tau .01, l2 critic loss, 2 of 10 targets.
     loss = EnsembleSACLoss(actor, critic, matmul_dtype=matmul_dtype)
+    if device is not None:
+        loss = loss.to(device)
     optim = adam(loss.actor_network_params.values(True, True), loss.qvalue_network_params.values(True, True),
                  [loss.log_alpha], fused)
 
@@ -207,7 +254,7 @@ class _Concat(torch.nn.Module):
         return self.net(torch.cat([observation, action], -1))
 
 
-def build_stock(actor, critic, fused: bool):
+def build_stock(actor, critic, fused: bool, device=None):
     # Ten independent plain critics with the same weights as our ensemble (REDQLoss stacks them itself).
     members = [ValueOperator(_Concat(m), in_keys=["observation", "action"]) for m in critic.module.to_modules()]
     loss = REDQLoss(
@@ -215,6 +262,8 @@ def build_stock(actor, critic, fused: bool):
         loss_function="l2", alpha_init=0.05, min_alpha=1e-6, max_alpha=1e6, target_entropy=-float(ACT_DIM),
     )
     loss.make_value_estimator(gamma=0.995)
+    if device is not None:
+        loss = loss.to(device)
     updater = SoftUpdate(loss, tau=0.01)
     optim = adam(loss.actor_network_params.values(True, True), loss.qvalue_network_params.values(True, True),
                  [loss.log_alpha], fused)
@@ -253,8 +302,9 @@ def _other_busy_fraction(before, after, self_cpu_s: float, wall_s: float) -> flo
     return round(max(0.0, busy - self_cpu_s) / max(total, 1e-9), 3)
 
 
-def time_blocks(updates: dict, batches, *, warmup: int, blocks: int, block_len: int) -> dict:
-    """Per-update ms for each learner: interleaved blocks, median over blocks."""
+def time_blocks(updates: dict, batches, *, warmup: int, blocks: int, block_len: int, sync=_no_sync) -> dict:
+    """Per-update ms for each learner: interleaved blocks, median over blocks. ``sync`` waits for the device
+    (``torch.cuda.synchronize``) before each block's clock starts and stops; on CPU there is nothing to wait for."""
     per_block = {name: [] for name in updates}
     i = 0
     for fn in updates.values():
@@ -263,10 +313,12 @@ def time_blocks(updates: dict, batches, *, warmup: int, blocks: int, block_len: 
             i += 1
     for _ in range(blocks):
         for name, fn in updates.items():
+            sync()
             t0 = time.perf_counter()
             for _ in range(block_len):
                 fn(batches[i % len(batches)])
                 i += 1
+            sync()
             per_block[name].append((time.perf_counter() - t0) * 1000.0 / block_len)
     return {
         name: {
@@ -292,8 +344,18 @@ def main(argv=None) -> dict:
                         help="skip torchrl_mpc.runtime.configure_cpu_learner (malloc thresholds, denormal flush)")
     parser.add_argument("--quick", action="store_true", help="tiny run for smoke tests (numbers not meaningful)")
     parser.add_argument("--compile", action="store_true", help="also time the loss under torch.compile (slow start)")
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "learner.json")
+    parser.add_argument("--device", default="cpu",
+                        help="cpu (default) or cuda[:N]: the GPU path (eager, CUDA graphs, compiled + CUDA graphs, stock)")
+    parser.add_argument("--no-compile", action="store_true",
+                        help="--device cuda: skip the torch.compile variants (they compile for about a minute)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default: benchmarks/results/learner.json, or learner_cuda.json with --device cuda")
     args = parser.parse_args(argv)
+    device = _device(args.device)  # a CUDA device without CUDA stops here, before any work
+    if args.out is None:
+        args.out = RESULTS / ("learner.json" if device.type == "cpu" else "learner_cuda.json")
+    if device.type == "cuda":
+        return main_cuda(args, device)
     if args.quick:
         args.warmup, args.blocks, args.block_len = 2, 2, 2
     # Same process for every learner, so the process settings apply to stock REDQLoss too.
@@ -377,5 +439,208 @@ def main(argv=None) -> dict:
     return result
 
 
+# -- the GPU path ---------------------------------------------------------------------------------------------
+def build_graphed(actor, critic, device, *, compile: bool):
+    """The full update recorded as a CUDA graph (``compile``: of its ``torch.compile``'d form), LeanRL's way:
+    the step (zero_grad, loss, backward, Adam) in one function; capturable Adam where the graph records its step
+    (a compiled step leaves that to the compiler); the Polyak update eager inside the recorded function."""
+    from tensordict.nn import CudaGraphModule
+
+    loss = EnsembleSACLoss(actor, critic).to(device)
+    groups = [
+        {"params": list(loss.actor_network_params.values(True, True)), "lr": 3e-4},
+        {"params": list(loss.qvalue_network_params.values(True, True)), "lr": 3e-5},
+        {"params": [loss.log_alpha], "lr": 1e-4},
+    ]
+    optim = torch.optim.Adam(groups, capturable=True) if compile else torch.optim.Adam(groups, fused=True,
+                                                                                        capturable=True)
+
+    def step(batch):
+        optim.zero_grad(set_to_none=True)
+        out = loss(batch)
+        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+        total.backward()
+        optim.step()
+        return TensorDict(loss=total.detach())
+
+    core = torch.compile(step) if compile else step
+
+    def update(batch):
+        out = core(batch)
+        loss.update_target_params()
+        return out
+
+    graphed = CudaGraphModule(update, warmup=3 if compile else 2, in_keys=[], out_keys=[], device=device)
+    keys = list(loss.in_keys)
+    return lambda batch: graphed(batch.select(*keys))
+
+
+def fake_replay(device, *, batch_size: int, rows: int, seed: int = 0):
+    """A ``MixedReplayBuffer`` on ``device``: ``rows`` random offline (MPC) rows, as many online, 30/70 mixed."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    from torchrl_mpc.data import MixedReplayBuffer
+
+    offline = ReplayBuffer(storage=LazyTensorStorage(rows))
+    offline.extend(make_batches(1, rows, seed=seed)[0])
+    replay = MixedReplayBuffer(offline, offline_ratio=0.3, batch_size=batch_size, online_capacity=4 * rows,
+                               device=device)
+    replay.extend(make_batches(1, rows, seed=seed + 1)[0])
+    return replay
+
+
+def build_learner(actor, critic, replay, device, *, compile_update: bool, cudagraphs: bool):
+    """The online learner as the training scripts build it (paper settings, REDQ's schedule: the actor every 8
+    critic updates); each call is one ``OnlineLearner.update()``, sampling from the replay on the device included."""
+    from torchrl_mpc.trainers import OnlineLearner
+
+    learner = OnlineLearner(actor, EnsembleSACLoss(actor, critic), replay, actor_lr=3e-4, critic_lr=3e-5, alpha_lr=1e-4,
+                            actor_warmup_updates=200_000, actor_every=8, utd=8, device=device,
+                            compile_update=compile_update, cudagraphs=cudagraphs)
+    return lambda _batch: learner.update()
+
+
+def _try_warm(updates: dict, names, batches, *, calls: int, errors: dict, prefix: str = "") -> None:
+    """Run each named update ``calls`` times (compiling and capturing it); drop it from ``updates`` if that fails."""
+    for name in [n for n in names if n in updates]:
+        try:
+            for i in range(calls):
+                updates[name](batches[i % len(batches)])
+            torch.cuda.synchronize()
+        except Exception as err:  # reported in the results and by the exit status, the other variants still timed
+            errors[prefix + name] = f"{type(err).__name__}: {err}"[:2000]
+            del updates[name]
+
+
+def _rate(ms: float) -> float:
+    return round(1000.0 / ms, 1)
+
+
+def main_cuda(args, device: torch.device) -> dict:
+    """``--device cuda``: the same full update eager, as CUDA graphs and compiled + CUDA graphs, stock ``REDQLoss``,
+    the learner's own update, all on one GPU; this host's CPU eager update for reference."""
+    if args.quick:
+        args.warmup, args.blocks, args.block_len = 3, 2, 5
+    else:  # a GPU update is ~100x shorter than a CPU one: longer blocks for the same clock resolution
+        args.warmup, args.block_len = max(args.warmup, 20), max(args.block_len, 50)
+    compile_too = not args.no_compile
+    torch.manual_seed(0)
+    torch.cuda.manual_seed_all(0)
+    actor = make_actor(OBS_DIM, ACT_DIM)
+    critic = make_critic(OBS_DIM, ACT_DIM)
+
+    def fresh():
+        return copy.deepcopy(actor).to(device), copy.deepcopy(critic).to(device)
+
+    learners = {
+        "eager": build_ours(*fresh(), True, device=device),
+        "cudagraphs": build_graphed(*fresh(), device, compile=False),
+        "stock": build_stock(*fresh(), True, device=device),
+    }
+    if compile_too:
+        learners["compiled_cudagraphs"] = build_graphed(*fresh(), device, compile=True)
+    batches = [b.to(device) for b in make_batches(8, args.batch_size)]
+    errors = {}
+    # Each recorded variant warms up, compiles and captures first, alone: one that fails is reported and left out,
+    # and the others are still timed (this path is what scripts/gpu_check.sh checks).
+    _try_warm(learners, ("cudagraphs", "compiled_cudagraphs"), batches, calls=4, errors=errors)
+    t_compile = time.perf_counter()
+    timings = time_blocks(learners, batches, warmup=args.warmup, blocks=args.blocks, block_len=args.block_len,
+                          sync=torch.cuda.synchronize)
+    full_wall_s = time.perf_counter() - t_compile
+    # The learner: its own update (critic every call, actor every 8), sampling from the replay on the device.
+    replay_rows = 2_000 if args.quick else 20_000
+    modes = {"eager": dict(compile_update=False, cudagraphs=False), "cudagraphs": dict(compile_update=False, cudagraphs=True)}
+    if compile_too:
+        modes["compiled_cudagraphs"] = dict(compile_update=True, cudagraphs=True)
+    learner_updates = {name: build_learner(*fresh(), fake_replay(device, batch_size=args.batch_size, rows=replay_rows),
+                                           device, **options) for name, options in modes.items()}
+    # Past both steps' capture: the actor step runs every 8th update.
+    _try_warm(learner_updates, ("cudagraphs", "compiled_cudagraphs"), [None], calls=32, errors=errors, prefix="learner_")
+    # Warm-up past the learner's first actor updates (every 8th call) and the graphs' capture of both steps.
+    learner_timings = time_blocks(learner_updates, [None], warmup=max(args.warmup, 24), blocks=args.blocks,
+                                  block_len=max(args.block_len, 16) // 8 * 8, sync=torch.cuda.synchronize)
+    # This host's CPU learner, eager, as the CPU benchmark times it (fewer blocks: it is ~100x slower).
+    tuning = {} if args.no_tune else configure_cpu_learner()
+    torch.set_num_threads(args.threads)
+    cpu_update = build_ours(copy.deepcopy(actor), copy.deepcopy(critic), not args.no_fused_adam)
+    cpu_timing = time_blocks({"cpu": cpu_update}, make_batches(4, args.batch_size), warmup=2 if args.quick else 5,
+                             blocks=2 if args.quick else 5, block_len=2 if args.quick else 5)["cpu"]
+    roof = roofline(learners["eager"], batches[0], repeats=3 if args.quick else 20, device=device)
+
+    ms = {name: t["median_ms"] for name, t in timings.items()}
+    eager, stock = ms["eager"], ms["stock"]
+    graphed = ms.get("cudagraphs")
+    compiled = ms.get("compiled_cudagraphs")
+    fastest = min((n for n in ms if n != "stock"), key=ms.get)
+    best = ms[fastest]
+    learner_ms = {name: t["median_ms"] for name, t in learner_timings.items()}
+    learner_best = min(learner_ms, key=learner_ms.get)
+    result = {
+        "device": str(device),
+        "gpu": torch.cuda.get_device_name(device),
+        "update_ms": round(eager, 4),
+        "stock_ms": round(stock, 4),
+        "speedup": round(stock / eager, 3),
+        "roofline_fraction": round(roof["matmul_ms"] / eager, 3),
+        "roofline": {k: round(v, 4) for k, v in roof.items()},
+        "cudagraphs_update_ms": None if graphed is None else round(graphed, 4),
+        "compiled_update_ms": None if compiled is None else round(compiled, 4),
+        "fastest": fastest,
+        "fastest_update_ms": round(best, 4),
+        "updates_per_s": _rate(best),
+        "updates_per_s_by_variant": {name: _rate(v) for name, v in ms.items()},
+        "speedup_over_eager": round(eager / best, 3),
+        "speedup_over_stock": round(stock / best, 3),
+        "learner_update_ms": {name: round(v, 4) for name, v in learner_ms.items()},
+        "learner_updates_per_s": {name: _rate(v) for name, v in learner_ms.items()},
+        "learner_fastest": learner_best,
+        "learner_speedup_over_eager": round(learner_ms["eager"] / learner_ms[learner_best], 3),
+        "cpu_update_ms": round(cpu_timing["median_ms"], 3),
+        "cpu_threads": args.threads,
+        "speedup_over_cpu_eager": round(cpu_timing["median_ms"] / best, 3),
+        "learner_speedup_over_cpu_eager": round(cpu_timing["median_ms"] / learner_ms[learner_best], 3),
+        "realtime_budget_ms": REALTIME_MS,
+        "realtime_updates_per_s": 1000.0 / REALTIME_MS,
+        "full_update_wall_s": round(full_wall_s, 1),
+        "compile": compile_too,
+        "errors": errors,
+        "batch_size": args.batch_size,
+        "tf32_matmul": torch.backends.cuda.matmul.allow_tf32,
+        "process_tuning": tuning,
+        "quick": args.quick,
+        "timings": timings,
+        "learner_timings": learner_timings,
+        "cpu_timing": cpu_timing,
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "what": "updates per second of a full online update (actor + 10 critics + alpha + Adam + Polyak), paper "
+                "sizes, on one GPU: eager, CUDA graphs, compiled + CUDA graphs, stock REDQLoss; and the learner's own "
+                "update (critic every call, actor every 8) from a replay on the GPU",
+    }
+    if not args.quick:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        os.replace(tmp, args.out)
+    print(json.dumps({k: v for k, v in result.items() if not k.endswith("timings") and k != "cpu_timing"}, indent=2))
+    for name, value in ms.items():
+        print(f"{name}: {value:.3f} ms per full update, {_rate(value):.0f} updates/s")
+    for name, value in learner_ms.items():
+        print(f"learner {name}: {value:.3f} ms per OnlineLearner.update(), {_rate(value):.0f} updates/s "
+              f"(real time at UTD 8 and 10 Hz: {1000.0 / REALTIME_MS:.0f})")
+    print(f"this host's CPU eager update ({args.threads} threads): {cpu_timing['median_ms']:.1f} ms; the fastest GPU "
+          f"variant ({fastest}) is {cpu_timing['median_ms'] / best:.1f}x its rate")
+    for name, error in errors.items():
+        print(f"WARNING: {name} failed and was not timed: {error}")
+    compiled_text = "null" if compiled is None else f"{compiled:.4f}"
+    print(f"update_ms: {eager:.4f} stock_ms: {stock:.4f} speedup: {stock / eager:.2f} "
+          f"roofline_fraction: {roof['matmul_ms'] / eager:.2f} compiled_update_ms: {compiled_text} "
+          f"updates_per_s: {_rate(best):.0f} speedup_over_eager: {eager / best:.2f} speedup_over_stock: {stock / best:.2f}")
+    return result
+
 if __name__ == "__main__":
-    sys.exit(0 if main() else 1)
+    result = main()
+    sys.exit(1 if not result or result.get("errors") else 0)

@@ -59,6 +59,32 @@ def _soak(d):
             measured, f"RSS growth <= {d['bound_mib']:g} MiB in the steady phase, flat replay, a clean exit")
 
 
+def _learner_cuda(d):
+    rates, errors = d["learner_updates_per_s"], d.get("errors") or {}
+
+    def variant(label, name, value):
+        if name in errors:  # the benchmark records a variant that failed to compile or capture, and times the rest
+            return f"{label} failed ({errors[name].split(':')[0]})"
+        return None if value is None else f"{label} {value:.3f} ms"
+
+    variants = [f"eager {d['update_ms']:.3f} ms", variant("CUDA graphs", "cudagraphs", d["cudagraphs_update_ms"]),
+                variant("compiled + CUDA graphs", "compiled_cudagraphs", d["compiled_update_ms"])]
+    return (f"`learner.py --device cuda`: {d['what']}, batch {d['batch_size']}, on {d['gpu']}",
+            ", ".join(v for v in variants if v) + f"; fastest "
+            f"({d['fastest'].replace('_', ' ')}) {d['updates_per_s']:.0f} updates/s, {d['speedup_over_eager']:.2f}x "
+            f"eager, {d['speedup_over_stock']:.2f}x stock `REDQLoss` ({d['stock_ms']:.3f} ms); the learner's update "
+            + ", ".join(f"{name.replace('_', ' ')} {rate:.0f}/s" for name, rate in rates.items())
+            + f"; this host's CPU eager update {d['cpu_update_ms']:.1f} ms ({d['cpu_threads']} threads), "
+            f"{d['speedup_over_cpu_eager']:.1f}x slower than the fastest GPU variant",
+            f">= 5x the eager CPU update rate; >= {d['realtime_updates_per_s']:g} updates/s (UTD 8 at 10 Hz)")
+
+
+def _realtime_cuda(d):
+    what, measured, target = RULES["realtime"](d)
+    return (what.replace("`realtime.py`", "`realtime.py --override learner.device=cuda` (scripts/gpu_check.sh)", 1),
+            measured, target)
+
+
 RULES = {
     "fresh_clone": _fresh_clone,
     "soak": _soak,
@@ -102,6 +128,8 @@ RULES = {
         "; ".join(f"{k.replace('_', ' ')} {v['ours_ms']:.2f} vs stock {v['stock_ms']:.2f} ms ({v['stock_over_ours']:.2f}x)"
                   for k, v in d.items() if isinstance(v, dict)), "-"),
     **dict.fromkeys(("shield", "shield_hold", "shield_safer", "shield_predictor"), _shield),
+    "learner_cuda": _learner_cuda,
+    "realtime_cuda": _realtime_cuda,
 }
 
 

@@ -72,3 +72,24 @@ def test_a_soak_result_gets_its_row(tmp_path):
     assert "for 2 h, then Ctrl-C" in row and "+3.2 MiB over the steady phase (from 1800 s" in row
     assert "3 policy and 40 MPC misses in 500000 steps" in row and "exit 6.5 s after Ctrl-C" in row
     assert "RSS growth <= 64 MiB" in row
+
+
+def test_a_gpu_learner_result_gets_its_row(tmp_path):
+    """learner_cuda.json (benchmarks/learner.py --device cuda, written by scripts/gpu_check.sh) has a row rule."""
+    results = shutil.copytree(ROOT / "benchmarks" / "results", tmp_path / "results")
+    gpu = dict(what="updates per second of a full online update", batch_size=256, gpu="A GPU", update_ms=2.5,
+               cudagraphs_update_ms=0.75, compiled_update_ms=0.5, fastest="compiled_cudagraphs", updates_per_s=2000.0,
+               speedup_over_eager=5.0, speedup_over_stock=8.0, stock_ms=4.0, cpu_update_ms=60.0, cpu_threads=2,
+               speedup_over_cpu_eager=120.0, realtime_updates_per_s=80.0,
+               learner_updates_per_s=dict(eager=500.0, cudagraphs=1500.0), torch="2.13.0", cpu_count=16)
+    (results / "learner_cuda.json").write_text(json.dumps(gpu))
+    out = tmp_path / "benchmarks.md"
+    assert summarise(results, out).returncode == 0
+    row = next(line for line in out.read_text().splitlines() if line.startswith("| [`learner_cuda.json`]"))
+    assert "on A GPU" in row and "compiled + CUDA graphs 0.500 ms" in row and "2000 updates/s, 5.00x eager" in row
+    assert "8.00x stock `REDQLoss` (4.000 ms)" in row and "the learner's update eager 500/s, cudagraphs 1500/s" in row
+    assert ">= 5x the eager CPU update rate; >= 80 updates/s" in row
+    gpu.update(compiled_update_ms=None, errors={"compiled_cudagraphs": "RuntimeError: captured while compiling"})
+    (results / "learner_cuda.json").write_text(json.dumps(gpu))
+    assert summarise(results, out).returncode == 0
+    assert "CUDA graphs 0.750 ms, compiled + CUDA graphs failed (RuntimeError)" in out.read_text()

@@ -258,6 +258,38 @@ def learner_device(cfg) -> torch.device:
     return device
 
 
+def learner_options(cfg) -> dict:
+    """``learner.compile``/``learner.cudagraphs`` as :class:`~torchrl_mpc.trainers.OnlineLearner` keywords, checked
+    (booleans; CUDA graphs only on a CUDA device; neither with the risk critic, which they do not cover)."""
+    from omegaconf import OmegaConf
+
+    options = {}
+    for key, keyword in (("learner.compile", "compile_update"), ("learner.cudagraphs", "cudagraphs")):
+        value = OmegaConf.select(cfg, key, default=False)
+        if not isinstance(value, bool):
+            raise ValueError(f"{key}={value!r} is not allowed: it must be true or false")
+        options[keyword] = value
+    device = learner_device(cfg)
+    if options["cudagraphs"] and device.type != "cuda":
+        raise ValueError(f"learner.cudagraphs=true records the update as CUDA graphs: it needs learner.device=cuda "
+                         f"(got learner.device={str(cfg.learner.device)!r}); use learner.cudagraphs=false on CPU")
+    if (options["compile_update"] or options["cudagraphs"]) and cfg.shield.risk_critic:
+        raise ValueError("learner.compile and learner.cudagraphs cover the SAC update only: turn them off with "
+                         "shield.risk_critic=true")
+    return options
+
+
+def replay_device(cfg) -> torch.device | None:
+    """Where the replay's rows live: ``learner.device`` with ``learner.replay_on_device`` (off CPU), else as built."""
+    from omegaconf import OmegaConf
+
+    on_device = OmegaConf.select(cfg, "learner.replay_on_device", default=False)
+    if not isinstance(on_device, bool):
+        raise ValueError(f"learner.replay_on_device={on_device!r} is not allowed: it must be true or false")
+    device = learner_device(cfg)
+    return device if on_device and device.type != "cpu" else None
+
+
 def refuse_added_keys(cfg) -> None:
     """Refuse ``+key=value`` on the command line: hydra adds such a key silently, so a typo
     (``+chekpoint_every_steps=5``) would run with the setting it meant to change left as it was."""
@@ -308,7 +340,8 @@ def check_train_config(cfg, run_dir: Path) -> None:
     refuse_added_keys(cfg)
     check_env_config(cfg)
     check_safety_config(cfg)
-    learner_device(cfg)
+    learner_options(cfg)
+    replay_device(cfg)
     ChunkSchedule(p0=cfg.schedule.p0, ramp_steps=cfg.schedule.ramp_steps, chunk_length=cfg.schedule.chunk_length)
     o, a = cfg.online, cfg.ablation
     require(cfg, "online.offline_ratio", float, lambda v: 0.0 <= v < 1.0, "a number in [0, 1)")
@@ -383,7 +416,7 @@ def make_replay(cfg, offline):
     a, o = cfg.ablation, cfg.online
     return MixedReplayBuffer(offline if a.replay else None, offline_ratio=o.offline_ratio if a.replay else 0.0,
                              batch_size=o.batch_size, online_capacity=o.replay_capacity,
-                             min_online=None if a.replay else o.learning_starts)
+                             min_online=None if a.replay else o.learning_starts, device=replay_device(cfg))
 
 
 def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
@@ -401,7 +434,7 @@ def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
                          actor_every=o.actor_every, utd=o.utd, device=learner_device(cfg),
                          learn_from_refusals=bool(sh.enabled and sh.learn_from_refusals),
                          refusal_next_observation=sh.refusal_next_observation, risk_loss=risk, risk_lr=sh.risk_lr,
-                         risk_actor_weight=sh.risk_actor_weight)
+                         risk_actor_weight=sh.risk_actor_weight, **learner_options(cfg))
 
 
 def make_schedule(cfg):

@@ -53,6 +53,22 @@ def _layout(td: TensorDictBase, keys) -> dict:
     return {key: (td.get(key).shape[td.batch_dims:], td.get(key).dtype) for key in keys}
 
 
+def _on_device(buffer: ReplayBuffer, device: torch.device) -> ReplayBuffer:
+    """``buffer`` if its storage is on ``device`` already, else a copy of its rows on a ``LazyTensorStorage`` there."""
+    storage = buffer.storage
+    if torch.device(getattr(storage, "device", "cpu")) == device:
+        return buffer
+    sampler = getattr(buffer, "_sampler", None)
+    if type(sampler) is not RandomSampler:
+        raise ValueError(f"device={str(device)!r} copies the offline buffer onto the device with a RandomSampler, but "
+                         f"it samples with {type(sampler).__name__}: build it on the device yourself")
+    n = len(buffer)
+    copy = ReplayBuffer(storage=LazyTensorStorage(max(n, 1), device=device), sampler=RandomSampler())
+    if n:
+        copy.extend(buffer[:n])
+    return copy
+
+
 class MixedReplayBuffer:
     """A fixed offline buffer and a growing online buffer, sampled in an exact ratio with a source tag.
 
@@ -100,6 +116,15 @@ class MixedReplayBuffer:
             leaves), e.g. :data:`torchrl_mpc.keys.TRANSITION_KEYS`. Declare them when the offline buffer
             holds more than the learner needs, or when there is no offline buffer and the online data
             should still hold a fixed set. Defaults to ``None``: the offline buffer's keys.
+        device (torch.device or str, optional): keep every row on this device, e.g. a CUDA learner's: the
+            default online buffer's ``LazyTensorStorage`` is built there, and the offline buffer's rows are
+            copied once onto a ``LazyTensorStorage`` there (a new ``ReplayBuffer`` with a ``RandomSampler``,
+            which :attr:`offline_buffer` then is; its source is left as it was). :meth:`sample` then draws the
+            indices, gathers the rows and writes the tags on the device, so a GPU learner's batch is never
+            copied from the host; :meth:`extend` copies collected (CPU) batches over. Checkpoints hold the
+            rows as CPU tensors whatever the device (:func:`~torchrl_mpc.persistence.buffer_payload`). Not with
+            ``online_buffer`` (build its storage on the device yourself). Defaults to ``None``: the storages as
+            given (the default online one on CPU, as the paper's CPU learner has it).
 
     Examples:
         >>> import torch
@@ -139,6 +164,7 @@ class MixedReplayBuffer:
         min_online: int | None = None,
         source_key: NestedKey = "source",
         keys: Sequence[NestedKey] | None = None,
+        device: torch.device | str | None = None,
     ):
         if not isinstance(offline_ratio, (int, float)) or not 0.0 <= offline_ratio < 1.0:
             raise ValueError(f"offline_ratio must lie in [0, 1) (0 disables offline replay), got {offline_ratio!r}")
@@ -150,10 +176,20 @@ class MixedReplayBuffer:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if min_online is not None and min_online < 1:
             raise ValueError(f"min_online must be >= 1 or None, got {min_online}")
+        if device is not None:
+            device = torch.device(device)
+            if online_buffer is not None:
+                raise ValueError(f"device={str(device)!r} builds the online buffer on that device: give online_buffer "
+                                 "or device, not both (a given buffer's storage is where it was built)")
+            if offline_buffer is not None:
+                offline_buffer = _on_device(offline_buffer, device)
         if online_buffer is None:
             if online_capacity < 1:
                 raise ValueError(f"online_capacity must be >= 1, got {online_capacity}")
-            online_buffer = ReplayBuffer(storage=LazyTensorStorage(online_capacity), sampler=RandomSampler())
+            storage = LazyTensorStorage(online_capacity) if device is None else LazyTensorStorage(online_capacity,
+                                                                                                   device=device)
+            online_buffer = ReplayBuffer(storage=storage, sampler=RandomSampler())
+        self.device = device
         self._offline = offline_buffer
         self._online = online_buffer
         self.offline_ratio = float(offline_ratio)
@@ -282,12 +318,13 @@ class MixedReplayBuffer:
         parts, tags = [], []
         # Both sides are cut to the stored keys: with declared keys the offline buffer may hold more (for
         # instance the "index" entry of a TensorDictReplayBuffer).
+        # The tags are made where the rows are (the default device for a CPU storage, as before).
         if n_offline:
             parts.append(self._offline.sample(n_offline).select(*stored))
-            tags.append(torch.full((n_offline,), OFFLINE, dtype=torch.long))
+            tags.append(torch.full((n_offline,), OFFLINE, dtype=torch.long, device=parts[-1].device))
         if n_online:
             parts.append(self._online.sample(n_online).select(*stored))
-            tags.append(torch.full((n_online,), ONLINE, dtype=torch.long))
+            tags.append(torch.full((n_online,), ONLINE, dtype=torch.long, device=parts[-1].device))
         if len(parts) == 1:
             out = parts[0]
         else:

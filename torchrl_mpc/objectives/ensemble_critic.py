@@ -98,6 +98,19 @@ class EnsembleCriticLoss(LossModule):
             params = {k: v[members] for k, v in params.items()}
         return params
 
+    def _draw_members(self) -> torch.Tensor:
+        """``sub_sample_len`` distinct members at random, for a target.
+
+        On CPU ``torch.randperm`` from the CPU generator, as always. On an accelerator the draw stays on the
+        device (uniform keys, sorted): an index made on the host would be copied over at every update, a
+        copy that waits for the device, and inside a CUDA graph a host draw would be frozen at its captured
+        value (the graph replays the device's random generator, not the host's).
+        """
+        device = next(iter(self._param_dict(False).values())).device
+        if device.type == "cpu":
+            return torch.randperm(self.num_qvalue_nets)[: self.sub_sample_len]
+        return torch.rand(self.num_qvalue_nets, device=device).argsort()[: self.sub_sample_len]
+
     def _critic_input(self, tensordict: TensorDictBase, action: torch.Tensor, *, next: bool) -> torch.Tensor:
         """Critic input rows ``[N, in]``: the critic's in_keys, with ``action`` at the action key."""
         action_key = self.tensor_keys.action

@@ -275,7 +275,7 @@ class EnsembleSACLoss(EnsembleCriticLoss):
     def target_value(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The soft TD target :math:`y` (flat ``[N]``), from 2 target critics drawn at random."""
         next_action, next_log_prob = self._sample_policy(tensordict, next=True)
-        members = torch.randperm(self.num_qvalue_nets)[: self.sub_sample_len]
+        members = self._draw_members()
         x = self._critic_input(tensordict, next_action, next=True)
         q_next = self._ensemble.forward_members(x, self._critic_params(target=True, members=members),
                                                 matmul_dtype=self.matmul_dtype)

@@ -200,7 +200,7 @@ class SoftSARSALoss(EnsembleCriticLoss):
         valid = valid.reshape(-1).bool() | terminated
         next_action = get_entry(tensordict, self.tensor_keys.next_action)
         next_log_prob = self.bc_log_prob(tensordict, next_action)
-        members = torch.randperm(self.num_qvalue_nets)[: self.sub_sample_len]
+        members = self._draw_members()
         x = self._critic_input(tensordict, next_action, next=True)
         q_next = self._ensemble.forward_members(
             x, self._critic_params(target=True, members=members), matmul_dtype=self.matmul_dtype

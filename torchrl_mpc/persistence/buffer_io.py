@@ -41,13 +41,17 @@ def _rows(buffer: ReplayBuffer):
     return data, n
 
 
+def _cpu_copy(rows: torch.Tensor) -> torch.Tensor:
+    return rows.clone() if rows.device.type == "cpu" else rows.to("cpu")
+
+
 def buffer_payload(buffer: ReplayBuffer, prefix: str, *, chunk_rows: int = CHUNK_ROWS) -> tuple[dict, dict]:
     """The files and metadata that hold ``buffer``'s filled rows in storage order.
 
     Returns ``(files, meta)``: ``files`` maps ``"<prefix>/chunk-00000.pt"``... to
     :class:`~torchrl_mpc.persistence.generations.DeferredPayload` s of flat dicts of tensors (each a copy, so
     ``torch.save`` does not write the whole storage, made only when the store writes that chunk: one
-    chunk's copy at a time); ``meta`` holds the ring state and keys. Pass both to
+    chunk's copy at a time, on CPU even from a device storage); ``meta`` holds the ring state and keys. Pass both to
     :meth:`CheckpointStore.save` (merged with other files) right away, before the buffer changes, and
     ``meta`` back to :func:`restore_buffer`.
     """
@@ -65,7 +69,8 @@ def buffer_payload(buffer: ReplayBuffer, prefix: str, *, chunk_rows: int = CHUNK
     row_bytes = sum(flat.get(k)[0].numel() * flat.get(k).element_size() for k in keys)
 
     def chunk(start: int, stop: int) -> dict:
-        return {k: flat.get(k)[start:stop].clone() for k in keys}
+        # Copies (not views of the storage), always on CPU: a device storage's checkpoint loads on any machine.
+        return {k: _cpu_copy(flat.get(k)[start:stop]) for k in keys}
 
     for i, start in enumerate(range(0, n, chunk_rows)):
         stop = min(start + chunk_rows, n)

@@ -457,9 +457,15 @@ class AsyncRunner:
                     self._arrived.clear()
                     counters["learner_wait_s"] += time.perf_counter() - t0
                     continue
+                # While the learner records a CUDA graph no other thread may use the GPU: the feeder's replay
+                # writes (under the lock) wait for those few updates.
+                recording = learner.recording
                 with self._lock:
                     batch = learner.replay.sample()
-                learner.update(batch)
+                    if recording:
+                        learner.update(batch)
+                if not recording:
+                    learner.update(batch)
                 if counters["updates"] % self.publish_every == 0:
                     learner.sync_plant_actor()
                     if publisher is not None:  # sent by its thread: the learner goes on meanwhile

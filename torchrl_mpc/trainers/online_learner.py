@@ -14,6 +14,13 @@ the online replay beside each batch), and a risk critic (``risk_loss``, a
 :class:`~torchrl_mpc.objectives.RiskCriticLoss`) updated with every critic update, which can also penalise the
 actor (``risk_actor_weight``) and which the shield can warn on (:attr:`OnlineLearner.plant_risk_network`).
 
+On a GPU (``device="cuda"``): fused Adam, target members drawn on the device, losses kept as device tensors
+(:attr:`~OnlineLearner.last_losses` reads them), and two opt-in speed-ups of the update, both off by default:
+``compile_update`` (``torch.compile``) and ``cudagraphs`` (the update recorded as CUDA graphs and replayed; CUDA
+only), LeanRL's recipe (:mod:`~torchrl_mpc.trainers.compiled_update`). Keep the replay on the device too
+(``MixedReplayBuffer(device=...)``) so that a sampled batch is never copied from the host. The CPU learner is
+untouched by all of it. The GPU path is unverified until ``scripts/gpu_check.sh`` has run on a machine with CUDA.
+
 It knows nothing of the clock or of processes: the drivers (:class:`~torchrl_mpc.trainers.LockstepRunner`,
 :class:`~torchrl_mpc.trainers.AsyncRunner`) decide when it records, learns and saves.
 """
@@ -42,6 +49,7 @@ from torchrl_mpc.persistence import (
     restore_buffer,
     save_learner_state,
 )
+from torchrl_mpc.trainers.compiled_update import CompiledUpdate, check_cudagraphs_device
 from torchrl_mpc.trainers.fingerprint import check_fingerprint
 from torchrl_mpc.trainers.rng_state import rng_state, set_rng_state
 
@@ -49,6 +57,7 @@ __all__ = ["ONLINE_EPISODE_OFFSET", "OnlineLearner"]
 
 ONLINE_EPISODE_OFFSET = 1_000_000  # online episode ids start here (offline ids are 0..N-1)
 REPLAY_PREFIX = "replay/online"    # the online buffer's chunk files inside a checkpoint generation
+_ADAM_IMPL = ("foreach", "fused", "capturable")  # how an Adam steps: this learner's choice, not its checkpoint's
 # What every run counts; the drivers add their own keys (next evaluation, wall time, ...) to the same dict,
 # so that one checkpoint holds them all.
 COUNTERS = ("online_steps", "updates", "actor_updates", "drops", "mpc_drops", "episodes", "mpc_steps",
@@ -86,6 +95,13 @@ class OnlineLearner:
             (:meth:`RiskCriticLoss.actor_penalty <torchrl_mpc.objectives.RiskCriticLoss.actor_penalty>`); ``0``
             (default) leaves the actor's loss as SAC's, unless the risk loss has a ``risk_budget``: then its
             Lagrange multiplier is added to the weight and learned with each actor update (Adam, ``risk_lr``).
+        compile_update (bool): ``torch.compile`` the update's two steps (critic; actor + temperature), LeanRL's
+            way (:class:`~torchrl_mpc.trainers.compiled_update.CompiledUpdate`). The first updates compile (slow).
+            Not with ``risk_loss``. Defaults to ``False`` (eager).
+        cudagraphs (bool): record the update's steps as CUDA graphs and replay them (with ``compile_update``: the
+            compiled steps), so that one update costs a few launches instead of a few hundred; every sampled
+            batch must have the replay's batch size. Needs a CUDA ``device`` (a ``ValueError`` elsewhere). Not with
+            ``risk_loss``. Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -129,6 +145,8 @@ class OnlineLearner:
         risk_loss=None,
         risk_lr: float = 3e-4,
         risk_actor_weight: float = 0.0,
+        compile_update: bool = False,
+        cudagraphs: bool = False,
     ):
         for name, value in dict(actor_lr=actor_lr, critic_lr=critic_lr, alpha_lr=alpha_lr, risk_lr=risk_lr).items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
@@ -145,6 +163,13 @@ class OnlineLearner:
             raise ValueError(f"risk_actor_weight={risk_actor_weight!r} is not allowed: it must be a number >= 0")
         if risk_actor_weight > 0 and risk_loss is None:
             raise ValueError(f"risk_actor_weight={risk_actor_weight} penalises the actor by a risk critic: give risk_loss")
+        for name, value in dict(compile_update=compile_update, cudagraphs=cudagraphs).items():
+            if not isinstance(value, bool):
+                raise ValueError(f"{name}={value!r} is not allowed: it must be True or False")
+        check_cudagraphs_device(cudagraphs, device)
+        if (compile_update or cudagraphs) and risk_loss is not None:
+            raise ValueError("compile_update and cudagraphs cover the SAC update only, not the risk critic: "
+                             "use them with risk_loss=None, or the eager update with a risk critic")
         self.learn_from_refusals, self.refusal_reward = bool(learn_from_refusals), float(refusal_reward)
         self.refusal_next_observation = refusal_next_observation
         self.risk_actor_weight = float(risk_actor_weight)
@@ -153,10 +178,11 @@ class OnlineLearner:
         self.actor_every, self.utd = actor_every, utd
         # The plants act with a CPU copy of the actor; on a CPU learner it is the actor itself.
         self.plant_actor = self.actor if self.device.type == "cpu" else copy.deepcopy(self.actor).cpu()
+        self.compile_update, self.cudagraphs = compile_update, cudagraphs
         self.optimizers = dict(
-            actor=torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=actor_lr),
-            critic=torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=critic_lr),
-            alpha=torch.optim.Adam([loss.log_alpha], lr=alpha_lr),
+            actor=self._adam(loss.actor_network_params.values(True, True), actor_lr, in_graph=False),
+            critic=self._adam(loss.qvalue_network_params.values(True, True), critic_lr, in_graph=True),
+            alpha=self._adam([loss.log_alpha], alpha_lr, in_graph=True),
         )
         self.risk_loss = risk_loss.to(self.device) if risk_loss is not None else None
         # What the shield on the plants warns with: the risk network itself on a CPU learner, else a CPU copy.
@@ -167,17 +193,48 @@ class OnlineLearner:
                 self.optimizers["lagrange"] = torch.optim.Adam([risk_loss.log_lagrange], lr=risk_lr)
             network = self.risk_loss.risk_network
             self.plant_risk_network = network if self.device.type == "cpu" else copy.deepcopy(network).cpu()
+        # How each optimiser steps (fused, capturable, foreach) is this learner's, not its checkpoint's: restore()
+        # puts these back after loading a state written elsewhere (a GPU learner's checkpoint on a CPU one, say).
+        self._optimizer_impl = {name: [{k: g[k] for k in _ADAM_IMPL} for g in opt.param_groups]
+                                for name, opt in self.optimizers.items()}
         warmup = max(actor_warmup_updates, 1)
         self.actor_warmup = torch.optim.lr_scheduler.LambdaLR(self.optimizers["actor"],
                                                               lambda k: min(1.0, (k + 1) / warmup))
         self.counters: dict[str, Any] = dict.fromkeys(COUNTERS, 0)
-        self.last_losses = dict(loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"),
-                                alpha=float("nan"))
+        # Floats on CPU; 0-dim device tensors elsewhere, read by last_losses (reading one waits for the device).
+        self._last_losses: dict[str, float | torch.Tensor] = dict(
+            loss_actor=float("nan"), loss_qvalue=float("nan"), loss_alpha=float("nan"), alpha=float("nan"))
         if risk_loss is not None:
-            self.last_losses.update(loss_risk=float("nan"), risk_penalty=float("nan"))
+            self._last_losses.update(loss_risk=float("nan"), risk_penalty=float("nan"))
             if risk_loss.risk_budget is not None:
-                self.last_losses.update(lagrange=float("nan"))
+                self._last_losses.update(lagrange=float("nan"))
+        self._value = _item if self.device.type == "cpu" else _detached
+        self.compiled = (CompiledUpdate(self.loss, self.optimizers, compile=compile_update, cudagraphs=cudagraphs,
+                                        device=self.device) if compile_update or cudagraphs else None)
         self._traj_offset = 0
+
+    def _adam(self, params, lr: float, *, in_graph: bool) -> torch.optim.Adam:
+        """Adam as this learner steps it: PyTorch's default on CPU (the paper's learner, unchanged); fused on CUDA;
+        capturable where a CUDA graph records its step (compiled steps leave that to the compiler, as LeanRL does)."""
+        params = list(params)
+        if self.device.type != "cuda":
+            return torch.optim.Adam(params, lr=lr)
+        if in_graph and self.compile_update:
+            return torch.optim.Adam(params, lr=lr, capturable=self.cudagraphs)
+        return torch.optim.Adam(params, lr=lr, fused=True, capturable=in_graph and self.cudagraphs)
+
+    @property
+    def recording(self) -> bool:
+        """Whether the next updates may record CUDA graphs (``cudagraphs=True``, before the capture and after a
+        restore): meanwhile no other thread may use the GPU, so a driver that writes the replay from another
+        thread keeps those writes out of these updates (:class:`~torchrl_mpc.trainers.AsyncRunner` does)."""
+        return self.compiled is not None and self.compiled.recording
+
+    @property
+    def last_losses(self) -> dict[str, float]:
+        """The latest value of each loss (``nan`` before the first update), as floats. On an accelerator the
+        updates keep them as device tensors and this reads them: it waits for the device, once per call."""
+        return {name: float(value) for name, value in self._last_losses.items()}
 
     # -- collected data ---------------------------------------------------------------------------------
     def new_collector(self) -> None:
@@ -225,20 +282,23 @@ class OnlineLearner:
         return transitions
 
     # -- learning ---------------------------------------------------------------------------------------
-    def update(self, batch: TensorDictBase | None = None) -> dict[str, float]:
+    def update(self, batch: TensorDictBase | None = None) -> dict[str, float | torch.Tensor]:
         """One critic update (from ``batch``, or a fresh sample of the replay); every ``actor_every``-th
-        also updates the actor and the temperature. Returns the losses (kept in :attr:`last_losses`)."""
+        also updates the actor and the temperature. Returns the losses (kept for :attr:`last_losses`): floats
+        on CPU, 0-dim device tensors on an accelerator (no update waits for the device to read them)."""
         if batch is None:
             batch = self.replay.sample()
         batch = batch.to(self.device)
-        loss, optimizers = self.loss, self.optimizers
+        if self.compiled is not None:
+            return self._update_compiled(batch)
+        loss, optimizers, value = self.loss, self.optimizers, self._value
         loss_q, _ = loss.qvalue_loss(batch)
         optimizers["critic"].zero_grad(set_to_none=True)
         loss_q.backward()
         optimizers["critic"].step()
         loss.update_target_params()
         self.counters["updates"] += 1
-        out = dict(loss_qvalue=loss_q.item())
+        out = dict(loss_qvalue=value(loss_q))
         risk = self.risk_loss
         if risk is not None:
             loss_risk, _ = risk.risk_loss(batch)
@@ -246,7 +306,7 @@ class OnlineLearner:
             loss_risk.backward()
             optimizers["risk"].step()
             risk.update_target_params()
-            out.update(loss_risk=loss_risk.item())
+            out.update(loss_risk=value(loss_risk))
         if self.counters["updates"] % self.actor_every == 0:
             loss_pi, meta = loss.actor_loss(batch)
             loss_alpha, _ = loss.alpha_loss(meta["log_prob"])
@@ -258,7 +318,7 @@ class OnlineLearner:
                 # The risk critic's parameters are detached in the penalty: it moves the actor only.
                 penalty, _ = risk.actor_penalty(batch, meta["action"])
                 total = total + (self.risk_actor_weight + risk.lagrange) * penalty
-                out.update(risk_penalty=penalty.item())
+                out.update(risk_penalty=value(penalty))
                 if constrained:  # the multiplier grows while the actor is riskier than the budget
                     loss_lagrange, _ = risk.lagrange_loss(penalty)
                     optimizers["lagrange"].zero_grad(set_to_none=True)
@@ -268,11 +328,25 @@ class OnlineLearner:
             optimizers["alpha"].step()
             if constrained:
                 optimizers["lagrange"].step()
-                out.update(lagrange=risk.lagrange.item())
+                out.update(lagrange=value(risk.lagrange))
             self.actor_warmup.step()
             self.counters["actor_updates"] += 1
-            out.update(loss_actor=loss_pi.item(), loss_alpha=loss_alpha.item(), alpha=loss.alpha.item())
-        self.last_losses.update(out)
+            out.update(loss_actor=value(loss_pi), loss_alpha=value(loss_alpha), alpha=value(loss.alpha))
+        self._last_losses.update(out)
+        return out
+
+    def _update_compiled(self, batch: TensorDictBase) -> dict[str, float | torch.Tensor]:
+        """:meth:`update` through :attr:`compiled` (the same schedule and steps, compiled and/or graph-replayed)."""
+        counters, value = self.counters, self._value
+        out = dict(loss_qvalue=value(self.compiled.critic(batch)["loss_qvalue"]))
+        counters["updates"] += 1
+        if counters["updates"] % self.actor_every == 0:
+            losses = self.compiled.actor(batch)
+            self.optimizers["actor"].step()  # eager: its learning rate follows the warm-up
+            self.actor_warmup.step()
+            counters["actor_updates"] += 1
+            out.update({name: value(losses[name]) for name in ("loss_actor", "loss_alpha", "alpha")})
+        self._last_losses.update(out)
         return out
 
     def learn(self, steps: int) -> dict[str, float]:
@@ -282,6 +356,19 @@ class OnlineLearner:
                 self.update()
             self.sync_plant_actor()
         return dict(self.last_losses)
+
+    def _own_optimizer_impl(self) -> None:
+        """Put back how this learner's optimisers step after a load (which takes the saved groups' flags), and
+        move each step counter where that implementation keeps it (the device when fused or capturable)."""
+        for name, optimizer in self.optimizers.items():
+            for group, impl in zip(optimizer.param_groups, self._optimizer_impl[name]):
+                group.update(impl)
+                on_device = bool(impl.get("fused")) or bool(impl.get("capturable"))
+                for param in group["params"]:
+                    state = optimizer.state.get(param, {})
+                    step = state.get("step")
+                    if torch.is_tensor(step):
+                        state["step"] = step.to(param.device if on_device else "cpu")
 
     def sync_plant_actor(self) -> None:
         """Copy the learned weights into :attr:`plant_actor` (nothing to do on a CPU learner)."""
@@ -323,6 +410,9 @@ class OnlineLearner:
         state = generation.load(LEARNER_FILE)
         check_fingerprint(state.get("config", {}), fingerprint, source, retired=retired, introduced=introduced)
         rest = apply_learner_state(state, source=str(source), **self.components(), **(extra or {}))
+        self._own_optimizer_impl()
+        if self.compiled is not None:
+            self.compiled.reset()  # the graphs hold the optimisers' replaced state tensors
         self.counters.update(rest["counters"])
         for key in COUNTERS:  # a checkpoint of an older run may lack a counter that is new
             self.counters.setdefault(key, 0)
@@ -342,3 +432,11 @@ class OnlineLearner:
         risk = dict(risk_loss=self.risk_loss) if self.risk_loss is not None else {}
         save_learner_state(path, actor=self.actor, sac_loss=self.loss, **risk, config=dict(fingerprint),
                            counters=dict(self.counters))
+
+
+def _item(value: torch.Tensor) -> float:
+    return value.item()
+
+
+def _detached(value: torch.Tensor) -> torch.Tensor:
+    return value.detach()

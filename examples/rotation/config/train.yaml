@@ -72,6 +72,12 @@ async_learning:               # train_async.py only: plants on the clock in thei
 learner:
   device: cpu                 # cpu | cuda | cuda:N: networks, losses, optimisers and sampled batches live here;
                               # the plant's actor is a CPU copy, refreshed after every batch of updates
+  replay_on_device: true      # the replay's rows on learner.device, so a CUDA learner samples without a host copy
+                              # (online.replay_capacity rows in the device's memory); no effect with device=cpu
+  compile: false              # torch.compile the update's steps (slow first updates; not with shield.risk_critic)
+  cudagraphs: false           # record the update as CUDA graphs and replay them (CUDA only: an error with device=cpu;
+                              # not with shield.risk_critic). The GPU path is unverified until scripts/gpu_check.sh
+                              # has run on a machine with CUDA (docs/guide.md, "The learner on a GPU")
 
 checkpoint_every_steps: 600   # online steps between checkpoint generations (1 simulated minute)
 snapshot_steps: [12000]       # also keep the learner as it was at these online steps (20 min: extended evaluation)
