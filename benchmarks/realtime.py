@@ -96,6 +96,7 @@ def main(argv=None) -> dict:
         achieved_utd=round(realtime["achieved_utd"], 3),
         mpc_p95_ms=round(realtime["mpc_plan_ms_p95"], 2),
         mpc_p50_ms=round(realtime["mpc_plan_ms_p50"], 2),
+        mpc_deadline_ms=None if realtime.get("mpc_deadline_s") is None else round(1e3 * realtime["mpc_deadline_s"], 1),
         policy_miss_pct=round(realtime["policy_miss_pct"], 3),
         mpc_miss_pct=round(realtime["mpc_miss_pct"], 3),
         misses_policy=realtime["misses_policy"], misses_mpc=realtime["misses_mpc"],

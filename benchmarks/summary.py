@@ -85,6 +85,12 @@ def _realtime_cuda(d):
             measured, target)
 
 
+def _realtime_shield(d):
+    what, measured, target = RULES["realtime"](d)
+    return (what.replace("`realtime.py`", "`realtime.py --override shield.enabled=true` (the policy's steps behind the "
+                         "MPC safety shield)", 1), measured, target)
+
+
 RULES = {
     "fresh_clone": _fresh_clone,
     "soak": _soak,
@@ -130,6 +136,7 @@ RULES = {
     **dict.fromkeys(("shield", "shield_hold", "shield_safer", "shield_predictor"), _shield),
     "learner_cuda": _learner_cuda,
     "realtime_cuda": _realtime_cuda,
+    "realtime_shield": _realtime_shield,
 }
 
 
@@ -162,15 +169,17 @@ def load_table(results: Path) -> list[str]:
              "and none by the policy). The raw MuJoCo rate is the plant's model stepped alone before the run: the "
              "machine's speed.", "",
              "| results file | CPU-bound processes beside it | raw MuJoCo (x real time) | load average before | "
-             "ticks missed | policy misses | MPC misses (MPC steps) | MPC plan p50 / p95 | achieved UTD (target) | "
-             "UTD warnings | drops |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "MPC deadline | ticks missed | policy misses | MPC misses (MPC steps) | MPC plan p50 / p95 | achieved UTD "
+             "(target) | UTD warnings | drops |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for path in paths:
         d = json.loads(path.read_text())
         load_avg = d.get("load_average_before")
         lines.append("| " + " | ".join([
             f"[`{path.name}`](../benchmarks/results/{path.name})", str(d.get("load_processes", 0)),
             _cell(d, "raw_mujoco_realtime_factor", "{:g}x"), "not recorded" if load_avg is None else f"{load_avg[0]:g}",
+            # a file without the key predates the deadline's record; null: the fixed budget
+            "not recorded" if "mpc_deadline_ms" not in d else _cell(d, "mpc_deadline_ms", "{:g} ms", "none"),
             f"{d['deadline_miss_pct']:g} %", str(d["misses_policy"]), f"{d['misses_mpc']} ({d['mpc_steps']})",
             f"{d['mpc_p50_ms']:.0f} / {d['mpc_p95_ms']:.0f} ms", f"{d['achieved_utd']:.2f} ({d['target_utd']})",
             _cell(d, "utd_warnings"), str(d["drops"])]) + " |")

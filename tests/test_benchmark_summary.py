@@ -47,7 +47,7 @@ def test_the_load_table_puts_the_idle_and_the_loaded_run_side_by_side(tmp_path):
     results = shutil.copytree(ROOT / "benchmarks" / "results", tmp_path / "results")
     loaded = json.loads((results / "realtime.json").read_text())
     loaded.update(load_processes=1, raw_mujoco_realtime_factor=54.3, load_average_before=[1.5, 1.0, 0.5],
-                  deadline_miss_pct=0.731, misses_policy=0, utd_warnings=3)
+                  deadline_miss_pct=0.731, misses_policy=0, utd_warnings=3, mpc_deadline_ms=70.0)
     (results / "realtime_load1.json").write_text(json.dumps(loaded))
     out = tmp_path / "benchmarks.md"
     assert summarise(results, out).returncode == 0
@@ -56,7 +56,17 @@ def test_the_load_table_puts_the_idle_and_the_loaded_run_side_by_side(tmp_path):
     table = text.split("## Real time, idle and under load")[1].split("\n\n")[2].splitlines()
     assert [row.split(" | ")[0] for row in table[2:]] == ["| [`realtime.json`](../benchmarks/results/realtime.json)",
                                                           "| [`realtime_load1.json`](../benchmarks/results/realtime_load1.json)"]
-    assert "| 1 | 54.3x | 1.5 | 0.731 % | 0 |" in table[3] and table[3].split(" | ")[-2] == "3"
+    assert "| 1 | 54.3x | 1.5 | 70 ms | 0.731 % | 0 |" in table[3] and table[3].split(" | ")[-2] == "3"
+
+
+def test_a_shielded_real_time_run_gets_its_row_outside_the_load_table(tmp_path):
+    results = shutil.copytree(ROOT / "benchmarks" / "results", tmp_path / "results")
+    (results / "realtime_shield.json").write_text((results / "realtime.json").read_text())
+    out = tmp_path / "benchmarks.md"
+    assert summarise(results, out).returncode == 0
+    text = out.read_text()
+    main, load = text.split("## Real time, idle and under load")
+    assert "`realtime.py --override shield.enabled=true`" in main and "realtime_shield.json" not in load
 
 
 def test_a_soak_result_gets_its_row(tmp_path):

@@ -512,6 +512,7 @@ class AsyncRunner:
             achieved_utd=counters["updates"] / steps, target_utd=self.run_.learner.utd,
             updates=counters["updates"], publishes=counters["publishes"],
             mpc_plan_ms_p50=float(np.nanpercentile(plan, 50)), mpc_plan_ms_p95=float(np.nanpercentile(plan, 95)),
+            mpc_deadline_s=getattr(self.mpc.mpc, "deadline_s", None),  # the plants' plan budget (None: fixed work)
             staleness_updates_p50=float(np.nanpercentile(stale, 50)),
             staleness_updates_p95=float(np.nanpercentile(stale, 95)),
             learner_wait_s=counters["learner_wait_s"], eval_s=counters["eval_s"], cpu_share=cpu_share,
