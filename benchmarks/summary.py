@@ -52,7 +52,9 @@ def _soak(d):
                 + (f"; {row['misses_policy']} policy and {row['misses_mpc']} MPC misses in {row['online_steps']} steps, "
                    f"{row['updates']} updates" if row else "")
                 + f"; exit {d['exit_after_sigint_s']:g} s after Ctrl-C" + ("" if d["exited_after_sigint"] else " (did not exit)")
-                + (f", processes left {d['processes_left']}" if d["processes_left"] else ""))
+                + (f", processes left {d['processes_left']}" if d["processes_left"] else "")
+                # other work on the machine: a busy one starves the niced learner and the 10 ms ticks
+                + (f"; load average {d['load_average_end'][0]:.1f} at the end" if d.get("load_average_end") else ""))
     return (f"`soak.py` (experiments/reliability): `train_async.py` at tiny sizes on the wall clock (time scale "
             f"{d['time_scale']:g}, replay of {d['replay_capacity']:,} rows) for "
             + (f"{d['seconds'] / 3600:.3g} h" if d["seconds"] >= 3600 else f"{d['seconds'] / 60:.3g} min") + ", then Ctrl-C",

@@ -148,8 +148,11 @@ def main(argv=None) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     samples: list[dict] = []
     with log_path.open("w") as log:
+        # Unbuffered: the runner's own lines (the stop after Ctrl-C, the checkpoint) reach the log as they happen,
+        # so a run killed after the 120 s shows how far its stop got.
         proc = subprocess.Popen([sys.executable, str(SCRIPT), *overrides], cwd=SCRIPT.parent, stdout=log,
-                                stderr=subprocess.STDOUT, start_new_session=True)
+                                stderr=subprocess.STDOUT, start_new_session=True,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
         t0 = time.monotonic()
         try:
             while proc.poll() is None and (t := time.monotonic() - t0) < args.seconds:
@@ -204,6 +207,9 @@ def main(argv=None) -> dict:
         cpu_count=os.cpu_count(), load_average_end=os.getloadavg(), date=time.strftime("%Y-%m-%d %H:%M:%S"),
         committed_on_sigint="checkpoint committed" in log_path.read_text(),  # the runner's line after a Ctrl-C
         log_tail=log_path.read_text()[-3000:],
+        # the runner's own lines (warnings, the stop after Ctrl-C, the checkpoint), the progress bar left out
+        runner_lines=[line[line.index("AsyncRunner:"):].strip() for line in
+                      log_path.read_text().replace("\r", "\n").splitlines() if "AsyncRunner:" in line][-20:],
     )
     if tmp is not None:
         tmp.cleanup()
