@@ -14,7 +14,6 @@ MPC paced to the paper's (``mpc.w_overspeed`` chosen on calibration seeds, see c
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -27,6 +26,9 @@ CAL = HERE / "calibration" / "results"
 PAPER_RUNS = HERE / "paper_settings" / "results"
 REPORT = ROOT / "experiments" / "report"
 DOC = ROOT / "docs" / "fidelity.md"
+sys.path.insert(0, str(ROOT / "examples" / "results"))
+from result_tables import read_rows, run_figures  # noqa: E402  (the report's reading of a run's curve)
+
 PACED_W = 1.0  # the pace weight chosen on the calibration seeds (calibration/README.md, "Pacing the MPC")
 
 # The paper's hardware figures (shared/notes/paper-settings.md, "Observables the paper publishes").
@@ -50,11 +52,6 @@ PAPER["ablations"] = "; ".join(f"{name} {FIGURES[name]['first_5of5_min']} min, {
 
 def load(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
-
-
-def rows_of(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def sensitivity(path: Path, variant: str) -> str | None:
@@ -88,29 +85,33 @@ def reach(name: str, row: int) -> str:
     return f"{r['mean_reach_deg']} deg, {r['full_rotations']}/{r['episodes']} full, {r['drops']} drops"
 
 
+def run_cells(run: Path) -> dict:
+    """One run's cells: first 5/5 after minute 0, training drops and online minutes (the report's ``run_figures``),
+    the speed at 20 and 45 minutes, and the 1000-rotation test (its final.json, or the report's
+    consecutive_45min.json)."""
+    figures = run_figures(run)
+    rows = read_rows(run / "evaluations.csv")
+    first = figures["first_5of5_min"]
+    test = (load(run / "final.json") or load(run / "consecutive_45min.json") or {}).get("consecutive")
+    return dict(first="-" if first is None else f"{first:.1f}", drops=int(figures["drops_total"]),
+                minutes=figures["online_minutes"],
+                **{f"speed{at}": next((f"{r['rotation_speed_deg_s']:.1f}" for r in rows if r["online_minutes"] == at), "-")
+                   for at in (20, 45)},
+                long=None if not test else
+                f"{test['drops']} drops in {test['rotations']} at {test['speed_deg_s']:.1f} deg/s")
+
+
 def online(runs: list[Path]) -> dict[str, str]:
-    """First 5/5 after minute 0, training drops, speed at 20 and 45 minutes and the 1000-rotation test (the run's
-    final.json, or the report's consecutive_45min.json) over the runs that exist."""
-    runs = [r for r in runs if (r / "evaluations.csv").exists()]
-    if not runs:
+    """:func:`run_cells` over the runs that exist, each cell a list over them with how many and how long."""
+    cells = [run_cells(r) for r in runs if (r / "evaluations.csv").exists()]
+    if not cells:
         return dict(first=NOT_RUN, drops=NOT_RUN, speed20=NOT_RUN, speed45=NOT_RUN, long=NOT_RUN)
-    first, drops, minutes, long = [], [], [], []
-    speeds = {20: [], 45: []}
-    for run in runs:
-        rows = rows_of(run / "evaluations.csv")
-        hit = next((r for r in rows if float(r["online_minutes"]) > 0 and float(r["success_rate"]) >= 1.0), None)
-        first.append("-" if hit is None else f"{float(hit['online_minutes']):.1f}")
-        drops.append(int(float(rows[-1]["drops"])))
-        minutes.append(float(rows[-1]["online_minutes"]))
-        for at, out in speeds.items():
-            row = [r for r in rows if float(r["online_minutes"]) == float(at)]
-            out.append("-" if not row else f"{float(row[0]['rotation_speed_deg_s']):.1f}")
-        test = (load(run / "final.json") or load(run / "consecutive_45min.json") or {}).get("consecutive")
-        if test:
-            long.append(f"{test['drops']} drops in {test['rotations']} at {test['speed_deg_s']:.1f} deg/s")
-    label = f"({len(runs)} seed{'s' if len(runs) > 1 else ''}, {min(minutes):.0f}-{max(minutes):.0f} online min)"
-    return dict(first=f"{', '.join(first)} min {label}", drops=f"{', '.join(map(str, drops))} {label}",
-                speed20=f"{', '.join(speeds[20])} deg/s {label}", speed45=f"{', '.join(speeds[45])} deg/s {label}",
+    minutes = [c["minutes"] for c in cells]
+    label = f"({len(cells)} seed{'s' if len(cells) > 1 else ''}, {min(minutes):.0f}-{max(minutes):.0f} online min)"
+    joined = lambda key: ", ".join(str(c[key]) for c in cells)  # noqa: E731
+    long = [c["long"] for c in cells if c["long"]]
+    return dict(first=f"{joined('first')} min {label}", drops=f"{joined('drops')} {label}",
+                speed20=f"{joined('speed20')} deg/s {label}", speed45=f"{joined('speed45')} deg/s {label}",
                 long="; ".join(long) + f" ({len(long)} of the runs)" if long else NOT_RUN)
 
 
@@ -118,9 +119,12 @@ def ablations(root: Path, names=("full", "no_pretrain", "no_guidance")) -> str:
     """First 5/5 after minute 0 and training drops of each ablation's seed-0 run (the paper's ordering test)."""
     cells = []
     for name in names:
-        got = online([root / f"{name}_seed0"])
-        cells.append(f"{name} {got['first'].split(' (')[0]}, {got['drops'].split(' (')[0]} drops"
-                     if got["first"] != NOT_RUN else f"{name} {NOT_RUN}")
+        run = root / f"{name}_seed0"
+        if not (run / "evaluations.csv").exists():
+            cells.append(f"{name} {NOT_RUN}")
+            continue
+        c = run_cells(run)
+        cells.append(f"{name} {c['first']} min, {c['drops']} drops")
     return "; ".join(cells) + " (seed 0)"
 
 

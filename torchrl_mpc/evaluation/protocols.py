@@ -36,6 +36,15 @@ def _dropped_by(td) -> str:
     return controller_label(POLICY if controller is None else int(controller), bool(td.get("shield_hold", False)))
 
 
+def _drops_by_controller(dropped_by) -> dict[str, int]:
+    """Count drop labels (:func:`_dropped_by`'s; ``None``: no drop) per controller, every controller listed."""
+    counts = {"policy": 0, "mpc": 0, "hold": 0}
+    for who in dropped_by:
+        if who is not None:
+            counts[who] += 1
+    return counts
+
+
 def _run_episodes(env: EnvBase, policy, episodes: int, max_steps: int, until_successes: int | None,
                   drop_log: DropLog | None = None, online_step: int = 0):
     """Deterministic policy-only episodes (until ``until_successes`` succeed, if given); returns the
@@ -162,16 +171,14 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
     """
     if rotations < 1 or max_steps < 1:
         raise ValueError(f"need rotations >= 1 and max_steps >= 1, got {rotations} and {max_steps}")
-    durations, drops, stalls, steps, per_run = [], 0, 0, 0, []
-    by_controller = {"policy": 0, "mpc": 0, "hold": 0}
+    durations, drops, stalls, steps, per_run, dropped_by = [], 0, 0, 0, [], []
     while len(durations) < rotations and steps < max_steps:
         run = evaluate_continuous(env, policy, rotations=rotations - len(durations), max_steps=max_steps - steps,
                                   stall_steps=stall_steps, drop_log=drop_log, first_step=steps)
         per_run.append(run["rotations"])
         steps += run["steps"]
         drops += run["dropped"]
-        if run["dropped_by"] is not None:
-            by_controller[run["dropped_by"]] += 1
+        dropped_by.append(run["dropped_by"])
         stalls += run["stalled"]
         durations += run["rotation_durations_s"]
         if not (run["dropped"] or run["stalled"]) and run["rotations"] == 0:
@@ -188,7 +195,7 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
         rotation_durations_s=[float(d) for d in durations],
         rotation_completed_at_s=[float(t) for t in times],
         rotations_per_run=per_run,  # where in a run the drops come: before the first rotation, or after
-        drops_by_controller=by_controller,
+        drops_by_controller=_drops_by_controller(dropped_by),
         target_rotations=rotations,
     )
 
@@ -275,10 +282,7 @@ def evaluate_time_to_fall(env: EnvBase, policy, *, episodes: int, episode_s: flo
             rotations.append(int(nxt["rotations"].max()))
             speeds.append(math.degrees(angle) / (held_steps / rate) if held_steps else 0.0)
             dropped_by.append(_dropped_by(td[-1]) if dropped else None)
-    by_controller = {"policy": 0, "mpc": 0, "hold": 0}
-    for who in dropped_by:
-        if who is not None:
-            by_controller[who] += 1
+    by_controller = _drops_by_controller(dropped_by)
     survived = sum(who is None for who in dropped_by)
     return dict(
         time_to_fall_mean_s=float(np.mean(times)),
