@@ -68,11 +68,9 @@ def check_async_config(cfg: DictConfig, run_dir: Path) -> None:
                 "async_learning.learner_threads", "async_learning.learner_threads_with_mpc"):
         require(cfg, key, int, lambda v: v >= 1, "an integer >= 1")
     require(cfg, "async_learning.learner_nice", int, lambda v: 0 <= v <= 19, "an integer in [0, 19]")
-    deadline = cfg.async_learning.mpc_deadline
-    if deadline is not None and (isinstance(deadline, bool) or not isinstance(deadline, (int, float))
-                                 or not 0 < deadline <= 1):
-        raise ValueError(f"async_learning.mpc_deadline={deadline!r} is not allowed: it must be null (the MPC's fixed "
-                         "budget) or a share of the control tick in (0, 1]")
+    if cfg.async_learning.mpc_deadline is not None:
+        require(cfg, "async_learning.mpc_deadline", float, lambda v: 0 < v <= 1,
+                "null (the MPC's fixed budget) or a share of the control tick in (0, 1]")
     require(cfg, "async_learning.utd_warning", float, lambda v: 0 <= v <= 1, "a share in [0, 1]")
     require(cfg, "async_learning.backend", str, lambda v: v in ("process", "ray"), "process or ray")
     resources = cfg.async_learning.ray_plant_resources
