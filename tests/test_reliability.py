@@ -213,29 +213,39 @@ def _committed_steps(out: Path) -> int:
         return 0  # none yet, or one being written
 
 
-@pytest.mark.parametrize("signal_to", [pytest.param("process", marks=pytest.mark.slow), "group"])
-def test_ctrl_c_stops_the_async_runner_which_commits_and_exits(run_dir, signal_to):
-    # "group": what a terminal's Ctrl-C does (SIGINT to the runner and its plant workers at once).
-    name = f"ctrl_c_{signal_to}"
+def _as_a_terminal_job():
+    """A terminal's foreground job gets SIGINT at its default; pytest itself may run as a background job (SIGINT
+    ignored, inherited across exec), and Ctrl-C would then never reach the runner."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.mark.parametrize("signal_to, signum", [pytest.param("process", signal.SIGINT, marks=pytest.mark.slow),
+                                               ("group", signal.SIGINT), ("process", signal.SIGTERM)])
+def test_ctrl_c_or_sigterm_stops_the_async_runner_which_commits_and_exits(run_dir, signal_to, signum):
+    # "group": what a terminal's Ctrl-C does (SIGINT to the runner and its plant workers at once). SIGTERM to the
+    # runner: `kill`, or a service manager's stop.
+    name = f"stop_{signal_to}_{signum.name}"
     out = Path(run_dir) / "online" / name
     proc = subprocess.Popen([sys.executable, str(EXAMPLES / "train_async.py"), f"run_dir={run_dir}",
                              f"run_name={name}", "online.total_steps=100000", *ASYNC], cwd=EXAMPLES,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                            preexec_fn=_as_a_terminal_job)
     try:
         deadline = time.time() + 180
         while _committed_steps(out) == 0 and proc.poll() is None and time.time() < deadline:
             time.sleep(0.2)  # a checkpoint past step 0: the plants stream and the learner learns
         time.sleep(1.0)
         assert proc.poll() is None, proc.communicate()[0][-3000:]
-        (os.killpg(proc.pid, signal.SIGINT) if signal_to == "group" else proc.send_signal(signal.SIGINT))
+        (os.killpg(proc.pid, signum) if signal_to == "group" else proc.send_signal(signum))
         output, _ = proc.communicate(timeout=120)  # it exits: no hang in the weight-sync scheme's __del__
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-            raise AssertionError(f"train_async.py did not exit within 120 s of SIGINT ({signal_to})")
+            raise AssertionError(f"train_async.py did not exit within 120 s of {signum.name} ({signal_to})")
     assert proc.returncode != 0, output[-3000:]  # interrupted: not a success
-    assert "stopping the plants after KeyboardInterrupt" in output and "checkpoint committed" in output, output[-3000:]
+    stopped = "KeyboardInterrupt" if signum == signal.SIGINT else "StopRequested: SIGTERM received"
+    assert f"stopping the plants after {stopped}" in output and "checkpoint committed" in output, output[-3000:]
     generation = CheckpointStore(out / "checkpoint").load()
     assert generation.meta["replay"]["length"] == generation.meta["counters"]["online_steps"] > 0
     with RunLock(out):  # released

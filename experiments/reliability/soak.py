@@ -17,7 +17,9 @@ drop rows. The verdict: ``memory_flat`` when the total RSS (learner and plants) 
 ``--bound-mib`` MiB from the first sample of the steady phase to the last (false without a steady phase); the
 least-squares slope over it is reported as MiB per hour.
 ``exited_after_sigint`` says whether the runner exited within 120 s of the SIGINT, ``processes_left`` which
-processes of its session were still alive 20 s after that.
+processes of its session were still alive 20 s after that. The runner starts with SIGINT at its default, as a
+terminal's foreground job has it, even when the soak itself runs in the background (whose jobs a shell starts
+with SIGINT ignored); ``sigint_ignored_in_runner`` reads the runner's disposition from the kernel to confirm it.
 
     .venv/bin/python experiments/reliability/soak.py --seconds 7200 --out benchmarks/results/soak.json
     .venv/bin/python experiments/reliability/soak.py --seconds 120 --replay-capacity 2000 --out /tmp/soak.json
@@ -77,6 +79,21 @@ def descendants(pid: int) -> list[int]:
             found.append(child)
             todo.append(child)
     return found
+
+
+def _as_a_terminal_job():
+    """Ctrl-C reaches a terminal's foreground job; a soak started as a background job (``nohup soak.py &``) would
+    pass on its ignored SIGINT, and the SIGINT at the end would then never reach the runner."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _sigint_ignored(pid: int) -> bool | None:
+    """From the kernel's view of the process: bit 1 of ``SigIgn`` is SIGINT (signal 2)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return bool(int(next(line for line in f if line.startswith("SigIgn:")).split()[1], 16) & 0x2)
+    except (OSError, StopIteration, ValueError):
+        return None
 
 
 def _tree_bytes(path: Path) -> int:
@@ -152,7 +169,7 @@ def main(argv=None) -> dict:
         # so a run killed after the 120 s shows how far its stop got.
         proc = subprocess.Popen([sys.executable, str(SCRIPT), *overrides], cwd=SCRIPT.parent, stdout=log,
                                 stderr=subprocess.STDOUT, start_new_session=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=_as_a_terminal_job)
         t0 = time.monotonic()
         try:
             while proc.poll() is None and (t := time.monotonic() - t0) < args.seconds:
@@ -164,6 +181,7 @@ def main(argv=None) -> dict:
                                     processes=1 + len(children), **checkpoint_state(out), **last_row(out)))
                 time.sleep(max(0.0, sample_every - (time.monotonic() - t0 - t)))
             died_early = proc.poll() is not None
+            sigint_ignored = _sigint_ignored(proc.pid)
             if not died_early:
                 os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C: the runner and its plant workers
             t_stop = time.monotonic()
@@ -195,7 +213,8 @@ def main(argv=None) -> dict:
         seconds=args.seconds, sample_every_s=sample_every, warmup_s=warmup, bound_mib=args.bound_mib,
         time_scale=args.time_scale, plants=args.plants, replay_capacity=args.replay_capacity,
         checkpoint_every=args.checkpoint_every, eval_every=args.eval_every, overrides=overrides,
-        died_before_the_end=died_early, returncode=proc.returncode, exited_after_sigint=exited,
+        died_before_the_end=died_early, returncode=proc.returncode, sigint_ignored_in_runner=sigint_ignored,
+        exited_after_sigint=exited,
         exit_after_sigint_s=round(exit_s, 1), processes_left=left,
         rss_growth_steady_mib=growth, memory_flat=growth is not None and growth <= args.bound_mib,
         steady_from_s=steady_from,

@@ -57,6 +57,7 @@ from torchrl_mpc.envs import PLANT_ID_KEY
 from torchrl_mpc.keys import CONTROLLER_KEY, MPC, WEIGHTS_VERSION_KEY
 from torchrl_mpc.persistence import CheckpointError, NonFiniteError, save_buffer, write_json
 from torchrl_mpc.trainers.online_run import OnlineRun
+from torchrl_mpc.trainers.stop_signals import stop_on_sigterm
 
 __all__ = ["AsyncRunner", "MPCActivity", "PlantStats"]
 
@@ -398,7 +399,13 @@ class AsyncRunner:
                   "busy for this UTD; expect slower learning, or lower online.utd, or free the cores")
 
     def run(self) -> dict:
-        """Run to ``total_steps`` and return the summary (with a ``realtime`` section; also ``realtime.json``)."""
+        """Run to ``total_steps`` and return the summary (with a ``realtime`` section; also ``realtime.json``).
+
+        Ctrl-C or SIGTERM stops the plants, commits a checkpoint and re-raises (``KeyboardInterrupt``)."""
+        with stop_on_sigterm("AsyncRunner"):
+            return self._run()
+
+    def _run(self) -> dict:
         run, learner = self.run_, self.run_.learner
         counters = learner.counters
         for key in ("publishes", "learner_wait_s", "eval_s", "thread_switches"):
