@@ -171,6 +171,31 @@ def test_kill_at_a_random_moment_then_resume_is_exact(run_dir, seed):
     assert_same_run(run_dir, name)
 
 
+PRETRAIN = ["pretrain.bc_steps=10", "pretrain.sarsa_steps=10", "pretrain.batch_size=32", "network.num_cells=[16,16]",
+            "pretrain.checkpoint_every=5"]
+
+
+def test_a_pretraining_killed_inside_a_checkpoint_resumes_to_the_same_learner(run_dir):
+    # Killed inside the third checkpoint's commit (step 15, in the Soft-SARSA phase): the rerun goes on from step 10.
+    args = [f"run_dir={run_dir}", *PRETRAIN]
+    stage("pretrain.py", *args, "pretrain_dir=pretrain_uninterrupted")
+    killed = stage("pretrain.py", *args, "pretrain_dir=pretrain_killed", runner=(str(RUNNER),
+                   "--kill-at-file", "CURRENT", "3"), check=False)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    assert not (Path(run_dir) / "pretrain_killed" / "learner.pt").exists()
+    changed = stage("pretrain.py", *args, "pretrain_dir=pretrain_killed", "pretrain.sarsa_lr=1e-3", check=False)
+    assert changed.returncode != 0 and "sarsa_lr" in changed.stderr, changed.stderr[-2000:]  # not another run's
+    resumed = stage("pretrain.py", *args, "pretrain_dir=pretrain_killed")
+    assert "pretraining resumed at step 10 of 20" in resumed.stdout, resumed.stdout[-2000:]
+    load = lambda name: dict(flat(torch.load(Path(run_dir) / name / "learner.pt", weights_only=True)))  # noqa: E731
+    mine, ref = load("pretrain_killed"), load("pretrain_uninterrupted")
+    assert mine.keys() == ref.keys()
+    differ = [k for k in ref if not (torch.equal(mine[k], ref[k]) if isinstance(ref[k], torch.Tensor)
+                                     else mine[k] == ref[k])]
+    assert not differ, f"the resumed pretraining differs from the uninterrupted one in {differ[:8]}"
+    assert not (Path(run_dir) / "pretrain_killed" / "checkpoint").exists()  # done: only learner.pt is kept
+
+
 def test_a_collection_killed_inside_a_write_resumes_without_splitting_an_episode(tmp_path):
     args = [f"run_dir={tmp_path}", "collect.num_trajectories=2", "collect.max_attempts=4", "mpc.horizon=2",
             "mpc.num_samples=4", "mpc.num_elites=2"]

@@ -9,29 +9,49 @@ targets and temperature live in the online SAC loss, so the online stage starts 
 Writes ``<run_dir>/<pretrain_dir>/learner.pt`` (actor, SAC loss state; ``pretrain_dir`` is ``pretrain``
 by default, e.g. ``pretrain_seed1`` for another seed's pretraining on the same MPC data) and the logs.
 
+Resumable: every ``pretrain.checkpoint_every`` steps (BC and Soft-SARSA counted together) the actor, the SAC
+loss, both optimisers, the random states and the step are committed as a checkpoint generation in
+``<pretrain_dir>/checkpoint`` (crash-safe, as the online stage's); rerunning the same command after a stop goes
+on from there and gives the same ``learner.pt`` as an uninterrupted run (the CSV logs may repeat the rows after
+the last checkpoint). The generations are removed once ``learner.pt`` is written.
+
     python examples/rotation/pretrain.py pretrain.bc_steps=12000 pretrain.sarsa_steps=50000
 """
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torchrl.data import ReplayBuffer
 from tqdm import tqdm
 
 from torchrl_mpc.data import ReturnWeightedEpisodeSampler
-from torchrl_mpc.persistence import RunLock, load_learner_file, read_json, save_learner_state
 from torchrl_mpc.objectives import BCPretrainLoss, SoftSARSALoss
+from torchrl_mpc.persistence import (
+    CheckpointStore,
+    RunLock,
+    apply_learner_state,
+    learner_state,
+    load_learner_file,
+    read_json,
+    save_learner_state,
+)
+from torchrl_mpc.trainers import check_fingerprint, rng_state, set_rng_state
 from utils import fingerprint, load_mpc_buffer, make_learner, make_logger, require, write_json
+
+STATE_FILE = "pretrain.pt"
+#: Settings that do not change what is learned: a resumed pretraining may change them.
+FREE = ("log_every", "checkpoint_every")
 
 
 def pretrain(cfg: DictConfig) -> dict:
     for name in ("bc_steps", "sarsa_steps"):
         require(cfg, f"pretrain.{name}", int, lambda v: v >= 0, "an integer >= 0")
-    for name in ("batch_size", "log_every"):
+    for name in ("batch_size", "log_every", "checkpoint_every"):
         require(cfg, f"pretrain.{name}", int, lambda v: v >= 1, "an integer >= 1")
     out = Path(cfg.run_dir) / cfg.pretrain_dir
     with RunLock(out):
@@ -51,41 +71,78 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
     torch.manual_seed(cfg.seed)
     actor, sac_loss = make_learner(cfg)
     logger = make_logger(cfg, out, "pretrain")
-    start = time.perf_counter()
 
-    # -- behaviour cloning (return-weighted episodes) --------------------------------------------
-    sampler = ReturnWeightedEpisodeSampler(episode_key="episode_id", return_key="episode_return",
-                                           temperature=p.return_temperature, top_k=p.top_k)
-    bc_data = ReplayBuffer(storage=mpc_data.storage, sampler=sampler, batch_size=p.batch_size)
+    bc_data = ReplayBuffer(storage=mpc_data.storage, batch_size=p.batch_size, sampler=ReturnWeightedEpisodeSampler(
+        episode_key="episode_id", return_key="episode_return", temperature=p.return_temperature, top_k=p.top_k))
     bc_loss = BCPretrainLoss(actor, action_eps=p.action_eps, std=p.bc_std)
     bc_optim = torch.optim.Adam(bc_loss.parameters(), lr=p.bc_lr)
-    for step in tqdm(range(p.bc_steps), desc="BC", unit="step"):
-        loss = bc_loss(bc_data.sample())["loss_bc"]
-        bc_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        bc_optim.step()
-        if step % p.log_every == 0 or step == p.bc_steps - 1:
-            logger.log_scalar("loss_bc", loss.item(), step=step)
-
-    # -- Soft-SARSA on the recorded next actions -------------------------------------------------
     sarsa_data = ReplayBuffer(storage=mpc_data.storage, batch_size=p.batch_size)
     sarsa = SoftSARSALoss(sac_loss, actor_network=actor, alpha_eff=p.alpha_eff, action_eps=p.action_eps)
     critic_optim = torch.optim.Adam(sarsa.parameters(), lr=p.sarsa_lr)
-    for step in tqdm(range(p.sarsa_steps), desc="Soft-SARSA", unit="step"):
-        td = sarsa(sarsa_data.sample())
-        critic_optim.zero_grad(set_to_none=True)
-        td["loss_qvalue"].backward()
-        critic_optim.step()
-        sarsa.update_target_params()
-        if step % p.log_every == 0 or step == p.sarsa_steps - 1:
-            logger.log_scalar("loss_sarsa", td["loss_qvalue"].item(), step=p.bc_steps + step)
-            logger.log_scalar("q_mean", td["state_action_value"].mean().item(), step=p.bc_steps + step)
+
+    # -- where a stopped pretraining left off --------------------------------------------------------
+    store = CheckpointStore(out / "checkpoint")
+    settings = dict(fingerprint(cfg), seed=cfg.seed, mpc_dataset=dataset_id,
+                    pretrain={k: v for k, v in OmegaConf.to_container(p).items() if k not in FREE})
+    components = dict(actor=actor, sac_loss=sac_loss, optim_bc=bc_optim, optim_critic=critic_optim)
+    first, wall_before = 0, 0.0
+    if not cfg.resume and store.exists():
+        shutil.rmtree(store.root)  # resume=false: pretrain again from step 0
+    if store.exists():
+        generation = store.load()
+        state = generation.load(STATE_FILE)
+        check_fingerprint(state["config"], settings, generation.path)
+        rest = apply_learner_state(state, source=str(generation.path), **components)
+        set_rng_state(rest["rng"])
+        first, wall_before = rest["step"], rest["wall_s"]
+        print(f"pretraining resumed at step {first} of {p.bc_steps + p.sarsa_steps} from {generation.path}")
+    start = time.perf_counter()
+
+    def checkpoint(done: int) -> None:
+        store.save({STATE_FILE: learner_state(**components, step=done, rng=rng_state(), config=settings,
+                                              wall_s=wall_before + time.perf_counter() - start)},
+                   meta=dict(step=done))
+
+    # -- behaviour cloning (return-weighted episodes), then Soft-SARSA on the recorded next actions ---------
+    total = p.bc_steps + p.sarsa_steps
+    bc_bar = tqdm(total=p.bc_steps, initial=min(first, p.bc_steps), desc="BC", unit="step")
+    sarsa_bar = None
+    for step in range(first, total):
+        if step < p.bc_steps:
+            loss = bc_loss(bc_data.sample())["loss_bc"]
+            bc_optim.zero_grad(set_to_none=True)
+            loss.backward()
+            bc_optim.step()
+            bc_bar.update()
+            if step % p.log_every == 0 or step == p.bc_steps - 1:
+                logger.log_scalar("loss_bc", loss.item(), step=step)
+        else:
+            if sarsa_bar is None:
+                bc_bar.close()
+                sarsa_bar = tqdm(total=p.sarsa_steps, initial=step - p.bc_steps, desc="Soft-SARSA", unit="step")
+            td = sarsa(sarsa_data.sample())
+            critic_optim.zero_grad(set_to_none=True)
+            td["loss_qvalue"].backward()
+            critic_optim.step()
+            sarsa.update_target_params()
+            sarsa_bar.update()
+            k = step - p.bc_steps
+            if k % p.log_every == 0 or k == p.sarsa_steps - 1:
+                logger.log_scalar("loss_sarsa", td["loss_qvalue"].item(), step=step)
+                logger.log_scalar("q_mean", td["state_action_value"].mean().item(), step=step)
+        if (step + 1) % p.checkpoint_every == 0 and step + 1 < total:
+            checkpoint(step + 1)
+    for bar in (bc_bar, sarsa_bar):
+        if bar is not None:
+            bar.close()
 
     save_learner_state(out / "learner.pt", actor=actor, sac_loss=sac_loss,
                        config=fingerprint(cfg), mpc_dataset=dataset_id)
-    summary = dict(bc_steps=p.bc_steps, sarsa_steps=p.sarsa_steps, wall_s=time.perf_counter() - start,
+    summary = dict(bc_steps=p.bc_steps, sarsa_steps=p.sarsa_steps, wall_s=wall_before + time.perf_counter() - start,
                    transitions=len(mpc_data), mpc_dataset=dataset_id)
     write_json(out / "summary.json", summary)
+    if store.root.exists():
+        shutil.rmtree(store.root)  # learner.pt holds the result: the generations were only for a resume
     return summary
 
 

@@ -24,6 +24,7 @@ pretrain:
   sarsa_lr: 3.0e-5            # Adam learning rate of the critics (no warm-up)
   alpha_eff: 0.02             # fixed entropy temperature of the Soft-SARSA backup
   log_every: 500              # steps between metric rows
+  checkpoint_every: 2000      # steps between crash-safe checkpoints (<pretrain_dir>/checkpoint): a rerun resumes
 
 logger:
   backend: csv                # csv | wandb (offline mode, no account needed)
