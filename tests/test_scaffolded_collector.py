@@ -149,3 +149,37 @@ def test_every_step_carries_its_own_controller_outputs():
     assert (batch["mpc_plan_ms"][by_mpc] > 0).all() and (batch["mpc_plan_ms"][~by_mpc] == 0).all()
     loc = batch["loc"][~by_mpc]
     assert (loc[1:] != loc[:-1]).any(-1).all()  # a fresh loc every policy step
+
+
+FAILING_START = """
+import functools
+from torchrl_mpc.collectors import ChunkSchedule, ScaffoldedCollector
+from torchrl_mpc.envs import make_env
+from torchrl_mpc.modules import make_actor, make_allegro_mpc
+
+def lost_plant():
+    raise OSError("plant 1: the hand's driver is not connected")
+
+if __name__ == "__main__":
+    plants = [functools.partial(make_env, "rotation", gap="nominal", seed=0), lost_plant]
+    mpc = make_allegro_mpc("hex45", horizon=2, num_samples=4, num_elites=2, iterations=1, seed=0)
+    try:
+        schedule = ChunkSchedule(p0=0.5, ramp_steps=40, chunk_length=5)
+        ScaffoldedCollector(plants, make_actor(60, 16, num_cells=(16,)), mpc, schedule,
+                            frames_per_batch=20, total_frames=400, seed=0, backend="process", sync=False)
+    except OSError as err:
+        print("refused:", str(err).splitlines()[0])
+"""
+
+
+def test_plants_that_fail_to_start_leave_a_process_that_exits(tmp_path):
+    # The weight-sync scheme made for the workers used to be left to the interpreter's exit, whose __del__ then
+    # waited for ever on a queue: a run whose plant could not start (or was Ctrl-C'd while starting) never exited.
+    import subprocess
+    import sys
+
+    script = tmp_path / "failing_start.py"
+    script.write_text(FAILING_START)
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=150)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "refused: plant 1: the hand's driver is not connected", proc.stdout

@@ -28,7 +28,7 @@ def test_sigterm_raises_stop_requested_in_the_block_and_the_default_comes_back()
     proc = run(SNIPPET)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines() == ["stopped: StopRequested True SIGTERM received", "restored: True"]
-    assert "SIGINT is ignored" not in proc.stdout
+    assert "SIGINT is ignored" not in proc.stderr
 
 
 def test_a_second_sigterm_ends_the_process_at_once():
@@ -61,5 +61,26 @@ def test_a_handler_installed_by_someone_else_is_kept():
 def test_an_ignored_sigint_is_reported_with_the_way_to_stop():
     proc = run(SNIPPET, sigint=signal.SIG_IGN)  # as a shell's `cmd &` starts it
     assert proc.returncode == 0, proc.stderr
-    assert "probe: SIGINT is ignored in this process" in proc.stdout and "(SIGTERM) stops it" in proc.stdout
+    assert "probe: SIGINT is ignored in this process" in proc.stderr and "(SIGTERM) stops it" in proc.stderr
     assert "stopped: StopRequested True" in proc.stdout
+
+
+def test_an_interrupt_hidden_behind_a_clean_up_error_is_still_an_interrupt():
+    # A Ctrl-C while TorchRL starts its workers surfaces as the RuntimeError of its clean-up.
+    from torchrl_mpc.trainers.asynchronous import interrupted
+
+    def failing_clean_up():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("Converting a tensordict to boolean value is not permitted")  # noqa: B904 - as TorchRL does
+
+    try:
+        failing_clean_up()
+    except RuntimeError as err:
+        hidden = err
+    assert interrupted(hidden) and interrupted(KeyboardInterrupt()) and interrupted(StopIteration()) is False
+    try:
+        raise ValueError("a plant could not be built") from OSError("no display")
+    except ValueError as err:
+        assert not interrupted(err)

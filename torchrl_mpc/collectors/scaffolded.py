@@ -238,8 +238,18 @@ class ScaffoldedCollector:
         self._create_env_fn, self._frames_per_batch = create_env_fn, frames_per_batch
         self._collector_kwargs = dict(selector, **collector_kwargs)
         self._acting = _WeightsOnly(self.policy) if backend == "ray" else self.policy  # what TorchRL runs
-        self.collector = Collector(create_env_fn, self._acting, frames_per_batch=frames_per_batch,
-                                   total_frames=total_frames, **self._collector_kwargs)
+        try:
+            self.collector = Collector(create_env_fn, self._acting, frames_per_batch=frames_per_batch,
+                                       total_frames=total_frames, **self._collector_kwargs)
+        except BaseException:
+            # A start that failed (a plant that cannot be built, a Ctrl-C while the workers spawn) leaves the
+            # schemes made above to the interpreter's exit, where their __del__ waits for ever on a queue.
+            for scheme in (self._collector_kwargs.get("weight_sync_schemes") or {}).values():
+                try:
+                    scheme.shutdown()
+                except Exception:  # noqa: S110 - already failing: the start's own error is the one to see
+                    pass
+            raise
         self.controller_steps = torch.zeros(2, dtype=torch.int64)  # POLICY, MPC steps in the yielded batches
         if backend == "ray":
             # TorchRL connects a Ray scheme on the first publish; doing it now sends the initial weights before

@@ -414,16 +414,14 @@ class AsyncRunner:
         self._last_eval = (counters["online_steps"], counters["updates"])
         remaining = max(self.total_steps - counters["online_steps"], self.frames_per_batch)
         on_ray = self.backend == "ray"
-        collector = ScaffoldedCollector(
-            self.plants, self.policy, self.mpc, self.schedule, frames_per_batch=self.frames_per_batch,
-            # Ray's plants run until this runner stops them (after the last publish reached them): a Ray
-            # collector that has its frames stops its actors at once, a publish in flight or not.
-            total_frames=2**62 if on_ray else -(-remaining // self.frames_per_batch) * self.frames_per_batch,
-            seed=self.seed + counters["online_steps"], backend=self.backend, sync=False,
-            # A resumed run goes on where the schedule was: each plant has run its share of the steps.
-            schedule_step=counters["online_steps"] // len(self.plants), weights_version=counters["updates"],
-            **(dict(backend_options=dict(self.ray_options)) if on_ray else {}),
-        )
+        try:
+            collector = self._start_plants(remaining, on_ray)
+        except BaseException as err:
+            if not interrupted(err):
+                raise
+            print("AsyncRunner: stopped while the plants were starting: nothing was collected since the last "
+                  "checkpoint; rerun the same command to resume")
+            raise KeyboardInterrupt("while the plants were starting") from None  # TorchRL's clean-up error is noise
         learner.new_collector()
         publisher = _Publisher(collector, self._published) if on_ray else None
         processes = [("learner", os.getpid())] + [(f"plant{i}", pid) for i, pid in
@@ -503,6 +501,20 @@ class AsyncRunner:
         write_json(run.out / "realtime.json", realtime)
         return run.finish(runner="async", realtime=realtime)
 
+    def _start_plants(self, remaining: int, on_ray: bool) -> ScaffoldedCollector:
+        """The plants' collector: one worker process (or Ray actor) per plant, started here."""
+        counters = self.run_.learner.counters
+        return ScaffoldedCollector(
+            self.plants, self.policy, self.mpc, self.schedule, frames_per_batch=self.frames_per_batch,
+            # Ray's plants run until this runner stops them (after the last publish reached them): a Ray
+            # collector that has its frames stops its actors at once, a publish in flight or not.
+            total_frames=2**62 if on_ray else -(-remaining // self.frames_per_batch) * self.frames_per_batch,
+            seed=self.seed + counters["online_steps"], backend=self.backend, sync=False,
+            # A resumed run goes on where the schedule was: each plant has run its share of the steps.
+            schedule_step=counters["online_steps"] // len(self.plants), weights_version=counters["updates"],
+            **(dict(backend_options=dict(self.ray_options)) if on_ray else {}),
+        )
+
     def realtime_summary(self, cpu_share: dict, wall_s: float) -> dict:
         counters, stats = self.run_.learner.counters, self.stats
         steps = max(counters["online_steps"], 1)
@@ -548,6 +560,29 @@ class AsyncRunner:
             path = Path(self.run_.out) / "replay_at_failure"
             save_buffer(self.run_.learner.replay.online_buffer, path)
             print(f"AsyncRunner: the learner could not be checkpointed ({save_err}); the online replay is in {path}")
+
+
+def interrupted(err: BaseException) -> bool:
+    """Whether ``err`` is, or was raised while handling, a ``KeyboardInterrupt``: a Ctrl-C inside TorchRL's worker
+    start-up surfaces as the error of its clean-up (a ``RuntimeError`` from a tensordict's ``__exit__``).
+
+    Examples:
+        >>> try:
+        ...     try:
+        ...         raise KeyboardInterrupt
+        ...     except KeyboardInterrupt:
+        ...         raise RuntimeError("clean-up failed")
+        ... except RuntimeError as err:
+        ...     interrupted(err), interrupted(ValueError())
+        (True, False)
+    """
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
 
 
 def _stop_after_batches_in_flight(collector: ScaffoldedCollector) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 
@@ -42,7 +43,7 @@ def stop_on_sigterm(who: str) -> Iterator[None]:
     if sigint_ignored():
         print(f"{who}: SIGINT is ignored in this process (a shell starts its background jobs so), so Ctrl-C will "
               f"not stop it; `kill {os.getpid()}` (SIGTERM) stops it the same way: plants stopped, checkpoint "
-              "committed")
+              "committed", file=sys.stderr)
     previous = signal.getsignal(signal.SIGTERM)
     if previous is not signal.SIG_DFL:
         yield
