@@ -99,3 +99,28 @@ def test_an_episode_ticks_from_the_first_command_after_a_reset():
     td = first.clone()
     td.set("action", torch.zeros(16))
     assert int(env.step(td)["next"]["missed_ticks"]) == 1  # from then on the clock runs
+
+
+def test_a_plant_too_slow_for_the_clock_falls_behind_it_instead_of_catching_up_without_end():
+    # A command 12 ticks late on a plant that may simulate 3 of them: the world runs 3 (plus the command's own
+    # tick), the other 9 are counted as slipped, once warned, and the next on-time command misses nothing.
+    plant = MujocoPlant("hex45", gap="nominal", seed=0, clock="wall", time_scale=TIME_SCALE, max_catch_up_ticks=3)
+    plant.reset(HOME_QPOS)
+    plant.send_joint_targets(HOME_QPOS)
+    plant.wait_for_next_tick()
+    t0 = plant.time
+    time.sleep(12.5 * TICK)
+    with pytest.warns(RuntimeWarning, match="could not keep up with the wall clock"):
+        plant.send_joint_targets(HOME_QPOS)
+    missed = plant.missed_ticks
+    plant.wait_for_next_tick()
+    assert missed >= 12 and plant.slipped_ticks == missed - 3
+    assert plant.time - t0 == pytest.approx(4 * 0.1)  # 3 caught-up ticks and the command's own
+    plant.send_joint_targets(HOME_QPOS)
+    assert plant.missed_ticks == 0  # back on the clock: the slipped ticks are not owed
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.5, True])
+def test_a_bad_catch_up_cap_is_refused(bad):
+    with pytest.raises(ValueError, match="max_catch_up_ticks must be an integer >= 1"):
+        MujocoPlant("hex45", gap="nominal", clock="wall", max_catch_up_ticks=bad)

@@ -10,6 +10,7 @@ import abc
 import collections
 import math
 import time
+import warnings
 
 import mujoco
 import numpy as np
@@ -106,6 +107,11 @@ class MujocoPlant(HandInterface):
             many ticks the last command missed; :meth:`wait_for_next_tick` blocks until the tick ends.
         time_scale: wall-clock mode only: how much faster than real time the world runs (1 = real time;
             4 gives 25 ms ticks, so that long experiments fit a small machine). Must be > 0.
+        max_catch_up_ticks: wall-clock mode only: the most missed ticks one command's arrival simulates (50 by
+            default, 5 s of the world at ``time_scale`` 1). A real world runs its missed ticks for free; this
+            one computes them, and on a machine too busy to simulate a tick within a tick the catch-up of each
+            command would last longer than the last one's, without end. Past the cap the simulated world falls
+            behind the clock instead: :attr:`slipped_ticks` counts the ticks it never ran, with one warning.
 
     The simulator state is hidden from task code on purpose; :meth:`sim_state` exposes it for debugging.
 
@@ -127,6 +133,7 @@ class MujocoPlant(HandInterface):
         settle_s: float = 0.5,
         clock: str = "lockstep",
         time_scale: float = 1.0,
+        max_catch_up_ticks: int = 50,
     ):
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
@@ -134,6 +141,10 @@ class MujocoPlant(HandInterface):
             raise ValueError(f"time_scale must be a number > 0 (1 = real time), got {time_scale!r}")
         self.clock, self.time_scale = clock, float(time_scale)
         self.tick_wall_s = self.control_dt / self.time_scale  # wall seconds per tick (wall clock)
+        if not isinstance(max_catch_up_ticks, int) or isinstance(max_catch_up_ticks, bool) or max_catch_up_ticks < 1:
+            raise ValueError(f"max_catch_up_ticks must be an integer >= 1, got {max_catch_up_ticks!r}")
+        self.max_catch_up_ticks = max_catch_up_ticks
+        self.slipped_ticks = 0  # ticks of the wall clock the simulated world never ran (since construction)
         self._boundary = 0.0  # monotonic time at which the last completed tick ended
         self._missed = 0
         self.object = get_object(obj)
@@ -201,8 +212,16 @@ class MujocoPlant(HandInterface):
             # Ticks that ended while the controller was still computing ran with the previous targets.
             late = time.monotonic() - self._boundary
             self._missed = max(0, math.floor(late / self.tick_wall_s))
-            for _ in range(self._missed):
+            simulated = min(self._missed, self.max_catch_up_ticks)
+            for _ in range(simulated):
                 self._tick()
+            if simulated < self._missed:
+                if not self.slipped_ticks:
+                    warnings.warn(f"the simulated plant could not keep up with the wall clock: a command came "
+                                  f"{self._missed} ticks late and only {simulated} were simulated (the world fell "
+                                  f"behind the clock; slipped_ticks counts it): the machine is too busy for "
+                                  f"time_scale {self.time_scale:g}", RuntimeWarning, stacklevel=2)
+                self.slipped_ticks += self._missed - simulated
             self._boundary += self._missed * self.tick_wall_s
         self._pending.append(np.array(targets, dtype=float))
 
