@@ -102,21 +102,27 @@ def test_an_episode_ticks_from_the_first_command_after_a_reset():
 
 
 def test_a_plant_too_slow_for_the_clock_falls_behind_it_instead_of_catching_up_without_end():
-    # A command 12 ticks late on a plant that may simulate 3 of them: the world runs 3 (plus the command's own
-    # tick), the other 9 are counted as slipped, once warned, and the next on-time command misses nothing.
-    plant = MujocoPlant("hex45", gap="nominal", seed=0, clock="wall", time_scale=TIME_SCALE, max_catch_up_ticks=3)
-    plant.reset(HOME_QPOS)
-    plant.send_joint_targets(HOME_QPOS)
-    plant.wait_for_next_tick()
-    t0 = plant.time
-    time.sleep(12.5 * TICK)
-    with pytest.warns(RuntimeWarning, match="could not keep up with the wall clock"):
+    # A command 12 ticks late on a plant that may simulate 3 of them: the world runs those 3 with the targets held
+    # (missed_ticks, what a recording replays) and the command's own tick; the other 9 or more are counted as
+    # slipped, once warned, and the next on-time command misses nothing. A pause of the test process itself
+    # (the cores are shared) can make that next command late: such an attempt is repeated.
+    for _attempt in range(3):
+        plant = MujocoPlant("hex45", gap="nominal", seed=0, clock="wall", time_scale=TIME_SCALE, max_catch_up_ticks=3)
+        plant.reset(HOME_QPOS)
         plant.send_joint_targets(HOME_QPOS)
-    missed = plant.missed_ticks
-    plant.wait_for_next_tick()
-    assert missed >= 12 and plant.slipped_ticks == missed - 3
-    assert plant.time - t0 == pytest.approx(4 * 0.1)  # 3 caught-up ticks and the command's own
-    plant.send_joint_targets(HOME_QPOS)
+        plant.wait_for_next_tick()
+        t0 = plant.time
+        time.sleep(12.5 * TICK)
+        with pytest.warns(RuntimeWarning, match="could not keep up with the wall clock"):
+            plant.send_joint_targets(HOME_QPOS)
+        missed, slipped = plant.missed_ticks, plant.slipped_ticks
+        plant.wait_for_next_tick()
+        ran = plant.time - t0
+        plant.send_joint_targets(HOME_QPOS)
+        if plant.missed_ticks == 0:
+            break
+    assert missed == 3 and slipped >= 9
+    assert ran == pytest.approx((missed + 1) * 0.1)  # the world ran what missed_ticks says, and no more
     assert plant.missed_ticks == 0  # back on the clock: the slipped ticks are not owed
 
 

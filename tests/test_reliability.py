@@ -184,7 +184,8 @@ def test_a_pretraining_killed_inside_a_checkpoint_resumes_to_the_same_learner(ru
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     assert not (Path(run_dir) / "pretrain_killed" / "learner.pt").exists()
     changed = stage("pretrain.py", *args, "pretrain_dir=pretrain_killed", "pretrain.sarsa_lr=1e-3", check=False)
-    assert changed.returncode != 0 and "sarsa_lr" in changed.stderr, changed.stderr[-2000:]  # not another run's
+    assert changed.returncode != 0, changed.stderr[-2000:]  # another pretraining's steps are not resumed
+    assert "other settings (pretrain.sarsa_lr=3e-05 there, 0.001 here)" in changed.stderr, changed.stderr[-2000:]
     resumed = stage("pretrain.py", *args, "pretrain_dir=pretrain_killed")
     assert "pretraining resumed at step 10 of 20" in resumed.stdout, resumed.stdout[-2000:]
     load = lambda name: dict(flat(torch.load(Path(run_dir) / name / "learner.pt", weights_only=True)))  # noqa: E731
@@ -245,10 +246,11 @@ def _as_a_terminal_job():
 
 
 @pytest.mark.parametrize("signal_to, signum", [pytest.param("process", signal.SIGINT, marks=pytest.mark.slow),
-                                               ("group", signal.SIGINT), ("process", signal.SIGTERM)])
+                                               ("group", signal.SIGINT), ("process", signal.SIGTERM),
+                                               pytest.param("group", signal.SIGTERM, marks=pytest.mark.slow)])
 def test_ctrl_c_or_sigterm_stops_the_async_runner_which_commits_and_exits(run_dir, signal_to, signum):
     # "group": what a terminal's Ctrl-C does (SIGINT to the runner and its plant workers at once). SIGTERM to the
-    # runner: `kill`, or a service manager's stop.
+    # runner: `kill`; to the group: systemd's default stop (every process of the unit).
     name = f"stop_{signal_to}_{signum.name}"
     out = Path(run_dir) / "online" / name
     proc = subprocess.Popen([sys.executable, str(EXAMPLES / "train_async.py"), f"run_dir={run_dir}",

@@ -84,3 +84,20 @@ def test_an_interrupt_hidden_behind_a_clean_up_error_is_still_an_interrupt():
         raise ValueError("a plant could not be built") from OSError("no display")
     except ValueError as err:
         assert not interrupted(err)
+
+
+def test_after_disarming_a_sigterm_ends_the_process_at_once():
+    # A stop has begun (Ctrl-C, an error): a service manager's SIGTERM must not interrupt it with a second request.
+    proc = run(textwrap.dedent("""
+        import os, signal, time
+        from torchrl_mpc.trainers import disarm_sigterm, stop_on_sigterm
+        with stop_on_sigterm("probe"):
+            try:
+                raise KeyboardInterrupt  # Ctrl-C
+            except KeyboardInterrupt:
+                disarm_sigterm()
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(5)
+        print("survived")
+    """))
+    assert proc.returncode == -signal.SIGTERM and "survived" not in proc.stdout, (proc.returncode, proc.stdout)

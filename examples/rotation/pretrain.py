@@ -40,7 +40,7 @@ from torchrl_mpc.persistence import (
     read_json,
     save_learner_state,
 )
-from torchrl_mpc.trainers import check_fingerprint, rng_state, set_rng_state
+from torchrl_mpc.trainers import rng_state, set_rng_state
 from utils import fingerprint, load_mpc_buffer, make_learner, make_logger, require, write_json
 
 STATE_FILE = "pretrain.pt"
@@ -58,13 +58,38 @@ def pretrain(cfg: DictConfig) -> dict:
         return _pretrain(cfg, out)
 
 
+def _settings(cfg: DictConfig, dataset_id: str) -> dict:
+    """What decides the pretrained learner, flat (``pretrain.sarsa_lr``, ``network.num_cells``, ...), so that a
+    mismatch names the setting."""
+    pretrain = {k: v for k, v in OmegaConf.to_container(cfg.pretrain).items() if k not in FREE}
+    nested = dict(fingerprint(cfg), pretrain=pretrain, seed=cfg.seed, mpc_dataset=dataset_id)
+    flat = {}
+    for group, value in nested.items():
+        items = value.items() if isinstance(value, dict) else [(None, value)]
+        flat.update({group if name is None else f"{group}.{name}": v for name, v in items})
+    return flat
+
+
+def _check_settings(saved: dict, mine: dict, source: Path) -> None:
+    differ = [k for k in sorted(set(saved) | set(mine)) if saved.get(k) != mine.get(k)]
+    if differ:
+        shown = "; ".join(f"{k}={saved.get(k)!r} there, {mine.get(k)!r} here" for k in differ[:4])
+        raise ValueError(f"{source} comes from a pretraining with other settings ({shown}): rerun with its "
+                         "settings, or resume=false to pretrain again from step 0, or use another pretrain_dir")
+
+
 def _pretrain(cfg: DictConfig, out: Path) -> dict:
     p = cfg.pretrain
+    store = CheckpointStore(out / "checkpoint")
     if cfg.resume and (out / "learner.pt").exists() and (out / "summary.json").exists():
-        saved = load_learner_file(out / "learner.pt")["config"]
-        if saved != fingerprint(cfg):
-            raise ValueError(f"{out / 'learner.pt'} was pretrained with {saved}, this run has {fingerprint(cfg)}: "
-                             "use another pretrain_dir, or resume=false to pretrain again")
+        saved = load_learner_file(out / "learner.pt")
+        if "settings" in saved:  # written by this script
+            _check_settings(saved["settings"], _settings(cfg, load_mpc_buffer(cfg.run_dir)[1]), out / "learner.pt")
+        elif saved["config"] != fingerprint(cfg):  # a shipped learner (run_all.py's start_from): its networks
+            raise ValueError(f"{out / 'learner.pt'} was pretrained with {saved['config']}, this run has "
+                             f"{fingerprint(cfg)}: use another pretrain_dir, or resume=false to pretrain again")
+        if store.root.exists():
+            shutil.rmtree(store.root)  # a stop between learner.pt and this removal left them: nothing to resume
         print(f"{out / 'learner.pt'} exists: pretraining skipped (resume=false pretrains again)")
         return read_json(out / "summary.json", what="pretraining summary")
     mpc_data, dataset_id = load_mpc_buffer(cfg.run_dir)
@@ -81,17 +106,15 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
     critic_optim = torch.optim.Adam(sarsa.parameters(), lr=p.sarsa_lr)
 
     # -- where a stopped pretraining left off --------------------------------------------------------
-    store = CheckpointStore(out / "checkpoint")
-    settings = dict(fingerprint(cfg), seed=cfg.seed, mpc_dataset=dataset_id,
-                    pretrain={k: v for k, v in OmegaConf.to_container(p).items() if k not in FREE})
+    settings = _settings(cfg, dataset_id)
     components = dict(actor=actor, sac_loss=sac_loss, optim_bc=bc_optim, optim_critic=critic_optim)
     first, wall_before = 0, 0.0
     if not cfg.resume and store.exists():
-        shutil.rmtree(store.root)  # resume=false: pretrain again from step 0
+        shutil.rmtree(store.root)  # resume=false asks for a fresh pretraining: an old step must not be picked up
     if store.exists():
         generation = store.load()
         state = generation.load(STATE_FILE)
-        check_fingerprint(state["config"], settings, generation.path)
+        _check_settings(state["settings"], settings, generation.path)
         rest = apply_learner_state(state, source=str(generation.path), **components)
         set_rng_state(rest["rng"])
         first, wall_before = rest["step"], rest["wall_s"]
@@ -99,7 +122,7 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
     start = time.perf_counter()
 
     def checkpoint(done: int) -> None:
-        store.save({STATE_FILE: learner_state(**components, step=done, rng=rng_state(), config=settings,
+        store.save({STATE_FILE: learner_state(**components, step=done, rng=rng_state(), settings=settings,
                                               wall_s=wall_before + time.perf_counter() - start)},
                    meta=dict(step=done))
 
@@ -137,7 +160,7 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
             bar.close()
 
     save_learner_state(out / "learner.pt", actor=actor, sac_loss=sac_loss,
-                       config=fingerprint(cfg), mpc_dataset=dataset_id)
+                       config=fingerprint(cfg), mpc_dataset=dataset_id, settings=settings)
     summary = dict(bc_steps=p.bc_steps, sarsa_steps=p.sarsa_steps, wall_s=wall_before + time.perf_counter() - start,
                    transitions=len(mpc_data), mpc_dataset=dataset_id)
     write_json(out / "summary.json", summary)

@@ -238,23 +238,26 @@ class ScaffoldedCollector:
         self._create_env_fn, self._frames_per_batch = create_env_fn, frames_per_batch
         self._collector_kwargs = dict(selector, **collector_kwargs)
         self._acting = _WeightsOnly(self.policy) if backend == "ray" else self.policy  # what TorchRL runs
+        self.controller_steps = torch.zeros(2, dtype=torch.int64)  # POLICY, MPC steps in the yielded batches
         try:
             self.collector = Collector(create_env_fn, self._acting, frames_per_batch=frames_per_batch,
                                        total_frames=total_frames, **self._collector_kwargs)
+            if backend == "ray":
+                # TorchRL connects a Ray scheme on the first publish; doing it now sends the initial weights before
+                # any plant acts (and the plants start from the learner's weights, not their pickled copy's).
+                self.collector.update_policy_weights_()
         except BaseException:
             # A start that failed (a plant that cannot be built, a Ctrl-C while the workers spawn) leaves the
-            # schemes made above to the interpreter's exit, where their __del__ waits for ever on a queue.
-            for scheme in (self._collector_kwargs.get("weight_sync_schemes") or {}).values():
+            # workers and the schemes made above to the interpreter's exit, where a scheme's __del__ waits for
+            # ever on a queue.
+            started = self.__dict__.get("collector")
+            for stop in ([started.shutdown] if started is not None else []) + [
+                    scheme.shutdown for scheme in (self._collector_kwargs.get("weight_sync_schemes") or {}).values()]:
                 try:
-                    scheme.shutdown()
+                    stop()
                 except Exception:  # noqa: S110 - already failing: the start's own error is the one to see
                     pass
             raise
-        self.controller_steps = torch.zeros(2, dtype=torch.int64)  # POLICY, MPC steps in the yielded batches
-        if backend == "ray":
-            # TorchRL connects a Ray scheme on the first publish; doing it now sends the initial weights before
-            # any plant acts (and the plants start from the learner's weights, not their pickled copy's).
-            self.collector.update_policy_weights_()
 
     def restart(self, total_frames: int = -1) -> None:
         """Start over from a fresh episode for ``total_frames`` more steps (``-1``: until the caller stops

@@ -111,7 +111,8 @@ class MujocoPlant(HandInterface):
             default, 5 s of the world at ``time_scale`` 1). A real world runs its missed ticks for free; this
             one computes them, and on a machine too busy to simulate a tick within a tick the catch-up of each
             command would last longer than the last one's, without end. Past the cap the simulated world falls
-            behind the clock instead: :attr:`slipped_ticks` counts the ticks it never ran, with one warning.
+            behind the clock instead: :attr:`missed_ticks` counts the ticks it ran (at most the cap),
+            :attr:`slipped_ticks` those it never ran, with one warning.
 
     The simulator state is hidden from task code on purpose; :meth:`sim_state` exposes it for debugging.
 
@@ -211,18 +212,20 @@ class MujocoPlant(HandInterface):
         elif self.clock == "wall":
             # Ticks that ended while the controller was still computing ran with the previous targets.
             late = time.monotonic() - self._boundary
-            self._missed = max(0, math.floor(late / self.tick_wall_s))
-            simulated = min(self._missed, self.max_catch_up_ticks)
-            for _ in range(simulated):
+            passed = max(0, math.floor(late / self.tick_wall_s))  # ticks of the clock the command came after
+            # missed_ticks is what the world ran with the previous targets held (what a recording replays and
+            # the step's control period covers); past the cap the rest never ran at all.
+            self._missed = min(passed, self.max_catch_up_ticks)
+            for _ in range(self._missed):
                 self._tick()
-            if simulated < self._missed:
+            if self._missed < passed:
                 if not self.slipped_ticks:
                     warnings.warn(f"the simulated plant could not keep up with the wall clock: a command came "
-                                  f"{self._missed} ticks late and only {simulated} were simulated (the world fell "
+                                  f"{passed} ticks late and only {self._missed} were simulated (the world fell "
                                   f"behind the clock; slipped_ticks counts it): the machine is too busy for "
                                   f"time_scale {self.time_scale:g}", RuntimeWarning, stacklevel=2)
-                self.slipped_ticks += self._missed - simulated
-            self._boundary += self._missed * self.tick_wall_s
+                self.slipped_ticks += passed - self._missed
+            self._boundary += passed * self.tick_wall_s
         self._pending.append(np.array(targets, dtype=float))
 
     def _tick(self) -> None:

@@ -57,7 +57,7 @@ from torchrl_mpc.envs import PLANT_ID_KEY
 from torchrl_mpc.keys import CONTROLLER_KEY, MPC, WEIGHTS_VERSION_KEY
 from torchrl_mpc.persistence import CheckpointError, NonFiniteError, save_buffer, write_json
 from torchrl_mpc.trainers.online_run import OnlineRun
-from torchrl_mpc.trainers.stop_signals import stop_on_sigterm
+from torchrl_mpc.trainers.stop_signals import disarm_sigterm, stop_on_sigterm
 
 __all__ = ["AsyncRunner", "MPCActivity", "PlantStats"]
 
@@ -422,20 +422,22 @@ class AsyncRunner:
             print("AsyncRunner: stopped while the plants were starting: nothing was collected since the last "
                   "checkpoint; rerun the same command to resume")
             raise KeyboardInterrupt("while the plants were starting") from None  # TorchRL's clean-up error is noise
-        learner.new_collector()
-        publisher = _Publisher(collector, self._published) if on_ray else None
-        processes = [("learner", os.getpid())] + [(f"plant{i}", pid) for i, pid in
-                                                  enumerate(_worker_pids(collector, self.backend))]
-        threads = self.threads if on_ray else self.threads_with_mpc
-        torch.set_num_threads(threads)
-        if self.nice:
-            os.nice(self.nice)  # after the workers started (they inherit the priority at spawn)
-        cpu0 = {name: None if pid is None else _cpu_seconds(pid) for name, pid in processes}
-        wall0 = time.perf_counter()
+        # From here on the plants run: whatever stops the learner (an error, Ctrl-C, SIGTERM) stops them too.
+        publisher = None
         feeder = threading.Thread(target=self._feed, args=(collector,), name="plant-feed", daemon=True)
-        feeder.start()
-        seen = counters["online_steps"]
         try:
+            learner.new_collector()
+            publisher = _Publisher(collector, self._published) if on_ray else None
+            processes = [("learner", os.getpid())] + [(f"plant{i}", pid) for i, pid in
+                                                      enumerate(_worker_pids(collector, self.backend))]
+            threads = self.threads if on_ray else self.threads_with_mpc
+            torch.set_num_threads(threads)
+            if self.nice:
+                os.nice(self.nice)  # after the workers started (they inherit the priority at spawn)
+            cpu0 = {name: None if pid is None else _cpu_seconds(pid) for name, pid in processes}
+            wall0 = time.perf_counter()
+            feeder.start()
+            seen = counters["online_steps"]
             while True:
                 failure = self._failure or (publisher.failure if publisher is not None else [])
                 if failure:
@@ -547,12 +549,14 @@ class AsyncRunner:
                      publisher: _Publisher | None = None) -> None:
         """The learner failed or a plant was lost: stop the plants (they hold their last targets), keep what was
         learned and collected."""
+        disarm_sigterm()  # stopping already: a service manager's SIGTERM now ends the process, as it expects
         print(f"AsyncRunner: stopping the plants after {type(err).__name__}: {err}")
         if publisher is not None:
             publisher.close(timeout=10)  # a lost plant never takes its publish: do not wait long for it
         self._stopping.set()
         _shutdown(collector)
-        feeder.join(timeout=10)
+        if feeder.ident is not None:  # started
+            feeder.join(timeout=10)
         try:
             self._checkpoint()
             print("AsyncRunner: checkpoint committed; rerun the same command to resume")

@@ -21,21 +21,43 @@ class StopRequested(KeyboardInterrupt):
 
 
 def sigint_ignored() -> bool:
-    """Whether Ctrl-C reaches this process as ``KeyboardInterrupt`` (it does not when SIGINT was inherited ignored)."""
+    """Whether SIGINT is ignored in this process, so that Ctrl-C never reaches it as ``KeyboardInterrupt`` (a shell
+    starts its background jobs so, and they pass it on to what they run).
+
+    Examples:
+        >>> if sigint_ignored():
+        ...     print("stop it with kill (SIGTERM): Ctrl-C does not reach it")
+    """
     return signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+
+
+def _request_stop(signum, frame):
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # one request: the next SIGTERM is the default, immediate end
+    raise StopRequested(f"{signal.Signals(signum).name} received")
+
+
+def disarm_sigterm() -> None:
+    """From here on SIGTERM ends the process at once: call it when a stop has begun (by Ctrl-C, an error or a first
+    SIGTERM), so a service manager's SIGTERM does not interrupt the stop itself with a second ``StopRequested``."""
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is _request_stop:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 @contextlib.contextmanager
 def stop_on_sigterm(who: str) -> Iterator[None]:
-    """Within the block, the first SIGTERM raises :class:`StopRequested` in the main thread; a second one ends the
-    process at once, as SIGTERM does by default (a service manager's stop that must not wait for the commit).
+    """Within the block, the first SIGTERM raises :class:`StopRequested` in the main thread; a second one, or one
+    after :func:`disarm_sigterm`, ends the process at once, as SIGTERM does by default (a service manager's stop
+    that must not wait for the commit).
 
     Leaves a SIGTERM handler someone else installed alone, and does nothing outside the main thread (Python runs
-    signal handlers only there). Says so when SIGINT is ignored, since Ctrl-C then cannot stop the run.
+    signal handlers only there). Says so on stderr when SIGINT is ignored, since Ctrl-C then cannot stop the run.
 
     Examples:
-        >>> with stop_on_sigterm("my runner"):
-        ...     pass  # run the loop here: ``kill <pid>`` now stops it through ``except KeyboardInterrupt``
+        >>> try:
+        ...     with stop_on_sigterm("my runner"):
+        ...         pass  # the loop: `kill <pid>` raises StopRequested in it (tests/test_stop_signals.py sends one)
+        ... except KeyboardInterrupt:  # Ctrl-C's path, SIGTERM's too: stop the plants, commit, re-raise
+        ...     raise
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -48,12 +70,7 @@ def stop_on_sigterm(who: str) -> Iterator[None]:
     if previous is not signal.SIG_DFL:
         yield
         return
-
-    def request_stop(signum, frame):
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # one request: the next SIGTERM is the default, immediate end
-        raise StopRequested(f"{signal.Signals(signum).name} received")
-
-    signal.signal(signal.SIGTERM, request_stop)
+    signal.signal(signal.SIGTERM, _request_stop)
     try:
         yield
     finally:
