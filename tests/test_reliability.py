@@ -245,10 +245,11 @@ def _as_a_terminal_job():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-@pytest.mark.parametrize("signal_to, signum", [pytest.param("process", signal.SIGINT, marks=pytest.mark.slow),
-                                               ("group", signal.SIGINT), ("process", signal.SIGTERM),
-                                               pytest.param("group", signal.SIGTERM, marks=pytest.mark.slow)])
-def test_ctrl_c_or_sigterm_stops_the_async_runner_which_commits_and_exits(run_dir, signal_to, signum):
+@pytest.mark.parametrize("signal_to, name", [pytest.param("process", "SIGINT", marks=pytest.mark.slow),
+                                             ("group", "SIGINT"), ("process", "SIGTERM"),
+                                             pytest.param("group", "SIGTERM", marks=pytest.mark.slow)])
+def test_ctrl_c_or_sigterm_stops_the_async_runner_which_commits_and_exits(run_dir, signal_to, name):
+    signum = getattr(signal, name)
     # "group": what a terminal's Ctrl-C does (SIGINT to the runner and its plant workers at once). SIGTERM to the
     # runner: `kill`; to the group: systemd's default stop (every process of the unit).
     name = f"stop_{signal_to}_{signum.name}"
