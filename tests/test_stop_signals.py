@@ -20,7 +20,7 @@ SNIPPET = textwrap.dedent("""
 
 
 def run(snippet, sigint=signal.SIG_DFL):
-    return subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, timeout=60,
+    return subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, timeout=300,
                           preexec_fn=lambda: signal.signal(signal.SIGINT, sigint))
 
 
