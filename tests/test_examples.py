@@ -280,7 +280,8 @@ def test_pretraining_is_skipped_when_its_learner_exists(tiny_run):
     proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny)
     assert "pretraining skipped" in proc.stdout
     proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny[:-1], "network.num_cells=[16,16]", check=False)
-    assert proc.returncode != 0 and "was pretrained with" in proc.stderr + proc.stdout
+    assert proc.returncode != 0  # the setting that differs is named
+    assert "other settings (network.num_cells=[32, 32] there, [16, 16] here)" in proc.stderr + proc.stdout, proc.stderr
 
 
 def test_resuming_with_other_env_settings_is_refused(tiny_run):

@@ -25,8 +25,8 @@ def sigint_ignored() -> bool:
     starts its background jobs so, and they pass it on to what they run).
 
     Examples:
-        >>> if sigint_ignored():
-        ...     print("stop it with kill (SIGTERM): Ctrl-C does not reach it")
+        >>> isinstance(sigint_ignored(), bool)  # True in a shell's background job (`cmd &`), False in a terminal's
+        True
     """
     return signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
