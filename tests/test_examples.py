@@ -281,7 +281,8 @@ def test_pretraining_is_skipped_when_its_learner_exists(tiny_run):
     assert "pretraining skipped" in proc.stdout
     proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny[:-1], "network.num_cells=[16,16]", check=False)
     assert proc.returncode != 0  # the setting that differs is named
-    assert "other settings (network.num_cells=[32, 32] there, [16, 16] here)" in proc.stderr + proc.stdout, proc.stderr
+    named = "written with network.num_cells=[32, 32], this run has network.num_cells=[16, 16]"
+    assert named in proc.stderr + proc.stdout, proc.stderr
 
 
 def test_resuming_with_other_env_settings_is_refused(tiny_run):

@@ -47,6 +47,7 @@ from torchrl_mpc.persistence import (
     save_buffer,
 )
 from torchrl_mpc.persistence.generations import _sha256
+from torchrl_mpc.trainers.stop_signals import restore_default_sigint
 
 ROOT = Path(__file__).parents[1]
 EXAMPLES = ROOT / "examples" / "rotation"
@@ -185,7 +186,7 @@ def test_a_pretraining_killed_inside_a_checkpoint_resumes_to_the_same_learner(ru
     assert not (Path(run_dir) / "pretrain_killed" / "learner.pt").exists()
     changed = stage("pretrain.py", *args, "pretrain_dir=pretrain_killed", "pretrain.sarsa_lr=1e-3", check=False)
     assert changed.returncode != 0, changed.stderr[-2000:]  # another pretraining's steps are not resumed
-    assert "other settings (pretrain.sarsa_lr=3e-05 there, 0.001 here)" in changed.stderr, changed.stderr[-2000:]
+    assert "written with pretrain.sarsa_lr=3e-05, this run has pretrain.sarsa_lr=0.001" in changed.stderr, changed.stderr[-2000:]
     resumed = stage("pretrain.py", *args, "pretrain_dir=pretrain_killed")
     assert "pretraining resumed at step 10 of 20" in resumed.stdout, resumed.stdout[-2000:]
     load = lambda name: dict(flat(torch.load(Path(run_dir) / name / "learner.pt", weights_only=True)))  # noqa: E731
@@ -239,12 +240,6 @@ def _committed_steps(out: Path) -> int:
         return 0  # none yet, or one being written
 
 
-def _as_a_terminal_job():
-    """A terminal's foreground job gets SIGINT at its default; pytest itself may run as a background job (SIGINT
-    ignored, inherited across exec), and Ctrl-C would then never reach the runner."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 @pytest.mark.parametrize("signal_to, name", [pytest.param("process", "SIGINT", marks=pytest.mark.slow),
                                              ("group", "SIGINT"), ("process", "SIGTERM"),
                                              pytest.param("group", "SIGTERM", marks=pytest.mark.slow)])
@@ -257,7 +252,7 @@ def test_ctrl_c_or_sigterm_stops_the_async_runner_which_commits_and_exits(run_di
     proc = subprocess.Popen([sys.executable, str(EXAMPLES / "train_async.py"), f"run_dir={run_dir}",
                              f"run_name={name}", "online.total_steps=100000", *ASYNC], cwd=EXAMPLES,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
-                            preexec_fn=_as_a_terminal_job)
+                            preexec_fn=restore_default_sigint)
     try:
         deadline = time.time() + 180
         while _committed_steps(out) == 0 and proc.poll() is None and time.time() < deadline:

@@ -67,7 +67,7 @@ def test_an_ignored_sigint_is_reported_with_the_way_to_stop():
 
 def test_an_interrupt_hidden_behind_a_clean_up_error_is_still_an_interrupt():
     # A Ctrl-C while TorchRL starts its workers surfaces as the RuntimeError of its clean-up.
-    from torchrl_mpc.trainers.asynchronous import interrupted
+    from torchrl_mpc.trainers.stop_signals import interrupted
 
     def failing_clean_up():
         try:

@@ -40,7 +40,7 @@ from torchrl_mpc.persistence import (
     read_json,
     save_learner_state,
 )
-from torchrl_mpc.trainers import rng_state, set_rng_state
+from torchrl_mpc.trainers import check_fingerprint, rng_state, set_rng_state
 from utils import fingerprint, load_mpc_buffer, make_learner, make_logger, require, write_json
 
 STATE_FILE = "pretrain.pt"
@@ -71,11 +71,8 @@ def _settings(cfg: DictConfig, dataset_id: str) -> dict:
 
 
 def _check_settings(saved: dict, mine: dict, source: Path) -> None:
-    differ = [k for k in sorted(set(saved) | set(mine)) if saved.get(k) != mine.get(k)]
-    if differ:
-        shown = "; ".join(f"{k}={saved.get(k)!r} there, {mine.get(k)!r} here" for k in differ[:4])
-        raise ValueError(f"{source} comes from a pretraining with other settings ({shown}): rerun with its "
-                         "settings, or resume=false to pretrain again from step 0, or use another pretrain_dir")
+    check_fingerprint(saved, mine, source, remedy="rerun with its settings, or resume=false to pretrain again from "
+                                                  "step 0, or use another pretrain_dir")
 
 
 def _pretrain(cfg: DictConfig, out: Path) -> dict:

@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrl_mpc.trainers.stop_signals import restore_default_sigint
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "examples" / "rotation" / "train_async.py"
 TINY = ["ablation=guidance_only", "online.frames_per_batch=20", "online.utd=1", "online.actor_every=1",
@@ -79,12 +81,6 @@ def descendants(pid: int) -> list[int]:
             found.append(child)
             todo.append(child)
     return found
-
-
-def _as_a_terminal_job():
-    """Ctrl-C reaches a terminal's foreground job; a soak started as a background job (``nohup soak.py &``) would
-    pass on its ignored SIGINT, and the SIGINT at the end would then never reach the runner."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _sigint_ignored(pid: int) -> bool | None:
@@ -169,7 +165,7 @@ def main(argv=None) -> dict:
         # so a run killed after the 120 s shows how far its stop got.
         proc = subprocess.Popen([sys.executable, str(SCRIPT), *overrides], cwd=SCRIPT.parent, stdout=log,
                                 stderr=subprocess.STDOUT, start_new_session=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=_as_a_terminal_job)
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=restore_default_sigint)
         t0 = time.monotonic()
         try:
             while proc.poll() is None and (t := time.monotonic() - t0) < args.seconds:

@@ -25,6 +25,7 @@ own copy of the mixture, so each plant's schedule ramps over its own steps.
 """
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -179,7 +180,8 @@ class ScaffoldedCollector:
         >>> batches = [batch for batch in collector]
         >>> [b["controller"].shape for b in batches], 0.0 <= collector.mpc_fraction <= 1.0
         ([torch.Size([20]), torch.Size([20])], True)
-        >>> collector.shutdown()
+        >>> collector.shutdown()  # what failed to stop: nothing
+        []
     """
 
     def __init__(
@@ -247,16 +249,11 @@ class ScaffoldedCollector:
                 # any plant acts (and the plants start from the learner's weights, not their pickled copy's).
                 self.collector.update_policy_weights_()
         except BaseException:
-            # A start that failed (a plant that cannot be built, a Ctrl-C while the workers spawn) leaves the
-            # workers and the schemes made above to the interpreter's exit, where a scheme's __del__ waits for
-            # ever on a queue.
-            started = self.__dict__.get("collector")
-            for stop in ([started.shutdown] if started is not None else []) + [
-                    scheme.shutdown for scheme in (self._collector_kwargs.get("weight_sync_schemes") or {}).values()]:
-                try:
-                    stop()
-                except Exception:  # noqa: S110 - already failing: the start's own error is the one to see
-                    pass
+            # A start that failed (a plant that cannot be built, a Ctrl-C while the workers spawn) would leave the
+            # workers and the schemes made above to the interpreter's exit.
+            errors = self.shutdown()
+            if errors:
+                print(f"ScaffoldedCollector: while giving up the failed start: {'; '.join(errors)}", file=sys.stderr)
             raise
 
     def restart(self, total_frames: int = -1) -> None:
@@ -349,8 +346,30 @@ class ScaffoldedCollector:
     def policy_steps(self) -> int:
         return int(self.controller_steps[POLICY])
 
-    def shutdown(self, *args, **kwargs) -> None:
-        self.collector.shutdown(*args, **kwargs)
+    def shutdown(self, *args, **kwargs) -> list[str]:
+        """Stop the workers (TorchRL's ``shutdown(*args, **kwargs)``), then the weight-sync schemes: left to the
+        interpreter's exit, a scheme's ``__del__`` waits on a queue whose feeder thread is gone, and the process
+        never exits. Each step runs even if the one before failed (a dead worker can make the first fail); returns
+        what failed, one line each (empty: all stopped; the class's example shows one).
+        """
+        errors = []
+        started = self.__dict__.get("collector")
+        if started is not None:
+            try:
+                started.shutdown(*args, **kwargs)
+            except Exception as err:  # noqa: BLE001 - the schemes must still be stopped
+                errors.append(f"collector shutdown: {err!r}")
+        # The schemes made here, and any TorchRL made itself (once each: a scheme is shut down once).
+        schemes = [*((self.__dict__.get("_collector_kwargs") or {}).get("weight_sync_schemes") or {}).items(),
+                   *(getattr(started, "_weight_sync_schemes", None) or {}).items()]
+        schemes = [(name, scheme) for i, (name, scheme) in enumerate(schemes)
+                   if all(scheme is not other for _, other in schemes[:i])]
+        for name, scheme in schemes:
+            try:
+                scheme.shutdown()
+            except Exception as err:  # noqa: BLE001
+                errors.append(f"weight-sync scheme {name!r} shutdown: {err!r}")
+        return errors
 
     def __getattr__(self, name: str):
         if name in ("collector", "policy", "mixture", "controller_steps", "_create_env_fn", "_collector_kwargs",

@@ -18,8 +18,9 @@ from torchrl_mpc.trainers.online_learner import ONLINE_EPISODE_OFFSET, OnlineLea
 from torchrl_mpc.trainers.online_run import Evaluate, OnlineRun
 from torchrl_mpc.trainers.rng_state import rng_state, set_rng_state
 from torchrl_mpc.trainers.run_dir import prepare_run_dir
-from torchrl_mpc.trainers.stop_signals import StopRequested, disarm_sigterm, stop_on_sigterm
+from torchrl_mpc.trainers.stop_signals import (StopRequested, disarm_sigterm, interrupted, restore_default_sigint,
+                                               sigint_ignored, stop_on_sigterm)
 
 __all__ = ["AsyncRunner", "Evaluate", "LockstepRunner", "MPCActivity", "ONLINE_EPISODE_OFFSET", "OnlineLearner",
-           "OnlineRun", "PlantStats", "StopRequested", "check_fingerprint", "disarm_sigterm", "prepare_run_dir",
-           "rng_state", "set_rng_state", "stop_on_sigterm"]
+           "OnlineRun", "PlantStats", "StopRequested", "check_fingerprint", "disarm_sigterm", "interrupted",
+           "prepare_run_dir", "restore_default_sigint", "rng_state", "set_rng_state", "sigint_ignored", "stop_on_sigterm"]

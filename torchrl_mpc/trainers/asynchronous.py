@@ -57,7 +57,7 @@ from torchrl_mpc.envs import PLANT_ID_KEY
 from torchrl_mpc.keys import CONTROLLER_KEY, MPC, WEIGHTS_VERSION_KEY
 from torchrl_mpc.persistence import CheckpointError, NonFiniteError, save_buffer, write_json
 from torchrl_mpc.trainers.online_run import OnlineRun
-from torchrl_mpc.trainers.stop_signals import disarm_sigterm, stop_on_sigterm
+from torchrl_mpc.trainers.stop_signals import disarm_sigterm, interrupted, stop_on_sigterm
 
 __all__ = ["AsyncRunner", "MPCActivity", "PlantStats"]
 
@@ -566,29 +566,6 @@ class AsyncRunner:
             print(f"AsyncRunner: the learner could not be checkpointed ({save_err}); the online replay is in {path}")
 
 
-def interrupted(err: BaseException) -> bool:
-    """Whether ``err`` is, or was raised while handling, a ``KeyboardInterrupt``: a Ctrl-C inside TorchRL's worker
-    start-up surfaces as the error of its clean-up (a ``RuntimeError`` from a tensordict's ``__exit__``).
-
-    Examples:
-        >>> try:
-        ...     try:
-        ...         raise KeyboardInterrupt
-        ...     except KeyboardInterrupt:
-        ...         raise RuntimeError("clean-up failed")
-        ... except RuntimeError as err:
-        ...     interrupted(err), interrupted(ValueError())
-        (True, False)
-    """
-    seen = set()
-    while err is not None and id(err) not in seen:
-        if isinstance(err, KeyboardInterrupt):
-            return True
-        seen.add(id(err))
-        err = err.__cause__ or err.__context__
-    return False
-
-
 def _stop_after_batches_in_flight(collector: ScaffoldedCollector) -> None:
     """Ask TorchRL's Ray collector to stop once the batches in flight are in: its iterator (the feed thread) then
     shuts its actors down itself, instead of racing a shutdown from here."""
@@ -600,14 +577,6 @@ def _stop_after_batches_in_flight(collector: ScaffoldedCollector) -> None:
 
 
 def _shutdown(collector: ScaffoldedCollector) -> None:
-    """Stop the workers, then the weight-sync schemes: left to the interpreter's exit, a scheme's ``__del__``
-    waits on a queue whose feeder thread is already gone, and the process never exits."""
-    try:
-        collector.shutdown()
-    except Exception as err:  # a dead worker may make shutdown itself fail
-        print(f"AsyncRunner: collector shutdown: {err}")
-    for scheme in (getattr(collector.collector, "_weight_sync_schemes", None) or {}).values():
-        try:
-            scheme.shutdown()
-        except Exception as err:
-            print(f"AsyncRunner: weight-sync scheme shutdown: {err}")
+    """Stop the workers and the weight-sync schemes, saying what failed: the stop goes on regardless."""
+    for error in collector.shutdown():
+        print(f"AsyncRunner: {error}")

@@ -4,13 +4,20 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-__all__ = ["check_fingerprint"]
+__all__ = ["RESUME_REMEDY", "check_fingerprint"]
+
+
+RESUME_REMEDY = "use a fresh run_dir or run_name, or the same settings"
 
 
 def check_fingerprint(saved: Mapping, mine: Mapping, source, *,
                       retired: Mapping[str, Mapping[str, Any]] | None = None,
-                      introduced: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+                      introduced: Mapping[str, Mapping[str, Any]] | None = None,
+                      remedy: str = RESUME_REMEDY) -> None:
     """Raise ``ValueError`` unless the checkpoint's settings ``saved`` match this run's ``mine`` on every key of ``mine``.
+
+    The error names each differing setting by its dotted path down to the leaf (``network.num_cells``, not the
+    whole ``network`` section), with both values, then ``remedy``: what the user can do about it.
 
     ``retired`` names settings a later version removed, with the value that reproduces today's behaviour
     (``{"online": {"actor_delay_steps": 0}}``): a checkpoint written with that value loads as if the setting
@@ -26,6 +33,11 @@ def check_fingerprint(saved: Mapping, mine: Mapping, source, *,
         Traceback (most recent call last):
         ...
         ValueError: ckpt was written with online.delay=5, a setting this version no longer has (it runs as delay=0): ...
+        >>> check_fingerprint({"network": {"num_cells": [256, 256], "depth": 2}},
+        ...                   {"network": {"num_cells": [32, 32], "depth": 2}}, "ckpt")
+        Traceback (most recent call last):
+        ...
+        ValueError: checkpoint was written with network.num_cells=[256, 256], this run has network.num_cells=[32, 32] (ckpt): ...
     """
     saved = {key: dict(value) if isinstance(value, Mapping) else value for key, value in saved.items()}
     for group, settings in (retired or {}).items():
@@ -41,10 +53,31 @@ def check_fingerprint(saved: Mapping, mine: Mapping, source, *,
                     f"{source} was written with {group}.{name}={written}, a setting this version no longer has "
                     f"(it runs as {name}={value}): resume it with the version that wrote it, or start a fresh run_name")
     saved = _with_introduced(saved, mine, introduced or {})
-    for key in mine:
-        if saved.get(key) != mine[key]:
-            raise ValueError(f"checkpoint was written with {key}={saved.get(key)}, this run has {key}={mine[key]} "
-                             f"({source}): use a fresh run_dir or run_name, or the same settings")
+    differ = [d for key in mine for d in _differences(key, saved.get(key, _MISSING), mine[key])]
+    if differ:
+        shown = "; ".join(f"{key}={_show(there)}, this run has {key}={_show(here)}" for key, there, here in differ[:4])
+        more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
+        raise ValueError(f"checkpoint was written with {shown}{more} ({source}): {remedy}")
+
+
+class _Missing:
+    def __repr__(self) -> str:
+        return "<not set>"
+
+
+_MISSING = _Missing()
+
+
+def _show(value) -> str:
+    return repr(value) if isinstance(value, str) else str(value)
+
+
+def _differences(key: str, saved, mine) -> list[tuple[str, Any, Any]]:
+    """The leaves under ``key`` where ``saved`` and ``mine`` differ, as ``(dotted key, saved, mine)``."""
+    if isinstance(saved, Mapping) and isinstance(mine, Mapping):
+        return [d for name in sorted(set(saved) | set(mine), key=str)
+                for d in _differences(f"{key}.{name}", saved.get(name, _MISSING), mine.get(name, _MISSING))]
+    return [] if saved == mine else [(key, saved, mine)]
 
 
 def _with_introduced(saved: Mapping, mine: Mapping, introduced: Mapping) -> dict:

@@ -131,5 +131,6 @@ class LockstepRunner:
                         break
                 run.checkpoint()
         finally:
-            self.collector.shutdown()
+            for error in self.collector.shutdown():
+                print(f"LockstepRunner: {error}")
         return run.finish()

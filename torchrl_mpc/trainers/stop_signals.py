@@ -31,6 +31,20 @@ def sigint_ignored() -> bool:
     return signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
+def restore_default_sigint() -> None:
+    """Put SIGINT back at its default, as a terminal's foreground job has it: pass it as ``preexec_fn`` to start a
+    runner from a script that may itself be a background job, so that the SIGINT you send the runner reaches it.
+
+    Examples:
+        >>> import subprocess, sys
+        >>> code = "from torchrl_mpc.trainers.stop_signals import sigint_ignored; print(sigint_ignored())"
+        >>> subprocess.run([sys.executable, "-c", code], preexec_fn=restore_default_sigint,
+        ...                capture_output=True, text=True).stdout.strip()
+        'False'
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _request_stop(signum, frame):
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # one request: the next SIGTERM is the default, immediate end
     raise StopRequested(f"{signal.Signals(signum).name} received")
@@ -75,3 +89,26 @@ def stop_on_sigterm(who: str) -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def interrupted(err: BaseException) -> bool:
+    """Whether ``err`` is, or was raised while handling, a ``KeyboardInterrupt``: a Ctrl-C inside TorchRL's worker
+    start-up surfaces as the error of its clean-up (a ``RuntimeError`` from a tensordict's ``__exit__``).
+
+    Examples:
+        >>> try:
+        ...     try:
+        ...         raise KeyboardInterrupt
+        ...     except KeyboardInterrupt:
+        ...         raise RuntimeError("clean-up failed")
+        ... except RuntimeError as err:
+        ...     interrupted(err), interrupted(ValueError())
+        (True, False)
+    """
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
