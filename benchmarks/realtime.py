@@ -100,6 +100,7 @@ def main(argv=None) -> dict:
         policy_miss_pct=round(realtime["policy_miss_pct"], 3),
         mpc_miss_pct=round(realtime["mpc_miss_pct"], 3),
         misses_policy=realtime["misses_policy"], misses_mpc=realtime["misses_mpc"],
+        slipped_ticks=realtime.get("slipped_ticks", 0),  # ticks the plant never simulated: the machine fell behind
         staleness_updates_p50=realtime["staleness_updates_p50"], staleness_updates_p95=realtime["staleness_updates_p95"],
         cpu_share=realtime["cpu_share"], online_minutes=realtime["online_minutes"], wall_s=round(wall, 1),
         drops=summary["drops"], mpc_steps=summary["mpc_steps"], updates=summary["updates"],

@@ -4,6 +4,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_mpc.envs import make_env
@@ -130,3 +131,36 @@ def test_a_plant_too_slow_for_the_clock_falls_behind_it_instead_of_catching_up_w
 def test_a_bad_catch_up_cap_is_refused(bad):
     with pytest.raises(ValueError, match="max_catch_up_ticks must be an integer >= 1"):
         MujocoPlant("hex45", gap="nominal", clock="wall", max_catch_up_ticks=bad)
+
+
+def test_the_ticks_a_busy_plant_never_ran_are_a_step_output_the_learner_counts():
+    # The env's step reports the ticks its command slipped (only those: the next step on time reports 0), and the
+    # learner's counters sum them (realtime.json's slipped_ticks). A pause of the test process can make the
+    # second step late as well: such an attempt is repeated.
+    from torchrl_mpc.trainers.asynchronous import PlantStats
+
+    for _attempt in range(3):
+        plant = MujocoPlant("hex45", gap="nominal", seed=0, clock="wall", time_scale=TIME_SCALE, max_catch_up_ticks=3)
+        env = make_env("rotation", gap="nominal", seed=0, hand=plant)
+        td = env.reset()
+        td.set("action", torch.zeros(16))
+        td = env.step(td)["next"].clone()
+        time.sleep(12.5 * TICK)
+        td.set("action", torch.zeros(16))
+        with pytest.warns(RuntimeWarning, match="could not keep up with the wall clock"):
+            late = env.step(td)["next"].clone()
+        late.set("action", torch.zeros(16))
+        on_time = env.step(late)["next"]
+        if int(on_time["missed_ticks"]) == 0:
+            break
+    assert int(late["missed_ticks"]) == 3 and int(late["slipped_ticks"]) >= 9
+    assert int(on_time["slipped_ticks"]) == 0
+    assert int(late["slipped_ticks"]) == plant.slipped_ticks
+    stats = PlantStats(plants=1)
+    keys = ("dropped", "deadline_missed", "missed_ticks", "slipped_ticks")
+    steps = torch.stack([late.select(*keys), on_time.select(*keys)])  # a collector batch's ("next", ...) entries
+    batch = TensorDict({"controller": torch.zeros(2, dtype=torch.int64), "is_init": torch.zeros(2, 1, dtype=torch.bool),
+                        "mpc_plan_ms": torch.zeros(2),
+                        "next": steps}, [2])
+    stats.add(batch, updates_now=0)
+    assert stats.table(online_steps=2)[0]["slipped_ticks"] == plant.slipped_ticks

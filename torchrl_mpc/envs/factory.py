@@ -36,6 +36,7 @@ def info_spec(task: str) -> Composite:
         "drops": Bounded(0, 2**62, shape=(), dtype=torch.int64),
         "deadline_missed": Binary(shape=(), dtype=torch.bool),
         "missed_ticks": Bounded(0, 2**62, shape=(), dtype=torch.int64),
+        "slipped_ticks": Bounded(0, 2**62, shape=(), dtype=torch.int64),
         "control_period": Unbounded((), dtype=torch.float32),
         "tick_start": Unbounded((), dtype=torch.float64),
         "episode_step": Bounded(0, 2**62, shape=(), dtype=torch.int64),

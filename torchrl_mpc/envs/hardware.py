@@ -47,7 +47,8 @@ class HandInterface(abc.ABC):
     also reports :attr:`missed_ticks`: how many ticks passed, with the previous targets held, before the
     last command arrived (0 for a command on time), and :attr:`tick_start`: when the current reading was
     taken, on ``time.monotonic()``, from which the next command's tick runs (a deadline-aware controller
-    counts its budget from there).
+    counts its budget from there). A simulated plant on the wall clock may also fall behind it on a busy
+    machine: :attr:`slipped_ticks` counts the ticks it never simulated (0 for a real rig: its world never waits).
     """
 
     control_dt: float = CONTROL_DT
@@ -61,6 +62,11 @@ class HandInterface(abc.ABC):
     def tick_start(self) -> float:
         """``time.monotonic()`` when the current reading was taken (default: now, for a driver that does not say)."""
         return time.monotonic()
+
+    @property
+    def slipped_ticks(self) -> int:
+        """Ticks of the clock the world never ran, since construction: 0 for a real rig."""
+        return 0
 
     @abc.abstractmethod
     def reset(self, home: np.ndarray) -> None: ...
@@ -145,7 +151,7 @@ class MujocoPlant(HandInterface):
         if not isinstance(max_catch_up_ticks, int) or isinstance(max_catch_up_ticks, bool) or max_catch_up_ticks < 1:
             raise ValueError(f"max_catch_up_ticks must be an integer >= 1, got {max_catch_up_ticks!r}")
         self.max_catch_up_ticks = max_catch_up_ticks
-        self.slipped_ticks = 0  # ticks of the wall clock the simulated world never ran (since construction)
+        self._slipped = 0  # ticks of the wall clock the simulated world never ran (since construction)
         self._boundary = 0.0  # monotonic time at which the last completed tick ended
         self._missed = 0
         self.object = get_object(obj)
@@ -219,12 +225,12 @@ class MujocoPlant(HandInterface):
             for _ in range(self._missed):
                 self._tick()
             if self._missed < passed:
-                if not self.slipped_ticks:
+                if not self._slipped:
                     warnings.warn(f"the simulated plant could not keep up with the wall clock: a command came "
                                   f"{passed} ticks late and only {self._missed} were simulated (the world fell "
                                   f"behind the clock; slipped_ticks counts it): the machine is too busy for "
                                   f"time_scale {self.time_scale:g}", RuntimeWarning, stacklevel=2)
-                self.slipped_ticks += passed - self._missed
+                self._slipped += passed - self._missed
             self._boundary += passed * self.tick_wall_s
         self._pending.append(np.array(targets, dtype=float))
 
@@ -247,6 +253,10 @@ class MujocoPlant(HandInterface):
     @property
     def missed_ticks(self) -> int:
         return self._missed
+
+    @property
+    def slipped_ticks(self) -> int:
+        return self._slipped
 
     @property
     def tick_start(self) -> float:

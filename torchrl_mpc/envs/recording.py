@@ -336,6 +336,10 @@ class HandRecorder(HandInterface):
         return self.hand.tick_start
 
     @property
+    def slipped_ticks(self) -> int:
+        return getattr(self.hand, "slipped_ticks", 0)
+
+    @property
     def palm_center(self) -> np.ndarray:
         return self.hand.palm_center
 

@@ -95,7 +95,8 @@ class HandTaskEnv(gym.Env):
             twin's 0.005 for a simulator used to train sim-to-real policies.
         clock, time_scale: the default plant's clock (``"lockstep"`` or ``"wall"``) and, on the wall clock,
             how much faster than real time it runs (see :class:`MujocoPlant`). Every step reports
-            ``deadline_missed`` (the command came after its tick), ``missed_ticks``, ``control_period``
+            ``deadline_missed`` (the command came after its tick), ``missed_ticks``, ``slipped_ticks`` (ticks of
+            the clock a simulated plant on a busy machine never ran during the step), ``control_period``
             (simulated seconds the command's step covered: ``control_dt`` when on time) and ``tick_start``
             (when the reading was taken, float64 ``time.monotonic()``: a deadline-aware MPC's budget starts
             there) in its info.
@@ -147,6 +148,7 @@ class HandTaskEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self.obs_dim,), dtype=np.float32)
         self.drops = 0
         self._missed = 0  # ticks the last command missed (wall-clock plants)
+        self._slipped_now = self._slipped_seen = 0  # ticks the plant never ran: in the last step, since built
         self._renderer = None
         self._closed = False
         self._ended: str | None = "no episode has started"  # why step() needs a reset first; None: running
@@ -233,7 +235,8 @@ class HandTaskEnv(gym.Env):
         self.prev_action = self.targets_to_action(HOME_QPOS)
         self._read(HOME_QPOS)
         self._reset_task()
-        self._missed = 0
+        self._missed = self._slipped_now = 0
+        self._slipped_seen = getattr(self.hand, "slipped_ticks", 0)
         self._ended = None
         return self._task_observation(), self._info(dropped=False, success=False)
 
@@ -247,6 +250,8 @@ class HandTaskEnv(gym.Env):
         self.hand.send_joint_targets(targets)
         self.hand.wait_for_next_tick()
         self._missed = self.hand.missed_ticks
+        slipped = getattr(self.hand, "slipped_ticks", 0)  # a HandInterface older than the property has none
+        self._slipped_now, self._slipped_seen = slipped - self._slipped_seen, slipped
         self.steps += 1
         self._read(targets)
         self.prev_action = action  # the observation carries the action just executed
@@ -278,6 +283,7 @@ class HandTaskEnv(gym.Env):
             "drops": np.array(self.drops, dtype=np.int64),
             "deadline_missed": np.array(self._missed > 0),
             "missed_ticks": np.array(self._missed, dtype=np.int64),
+            "slipped_ticks": np.array(self._slipped_now, dtype=np.int64),
             "control_period": np.array((self._missed + 1) * self.hand.control_dt, dtype=np.float32),
             # When this reading was taken (time.monotonic(), float64): the next command's tick runs from here,
             # so a deadline-aware MPC (MPCPolicy(deadline_s=...)) counts its budget from it.

@@ -106,7 +106,10 @@ class PlantStats:
         (4, 2, 1, 1, 0.5)
     """
 
-    FIELDS = ("steps", "policy_steps", "mpc_steps", "drops", "mpc_drops", "misses_policy", "misses_mpc")
+    #: ``slipped_ticks``: ticks a simulated plant on the wall clock never ran (the machine was too busy for its
+    #: time scale); 0 on a rig.
+    FIELDS = ("steps", "policy_steps", "mpc_steps", "drops", "mpc_drops", "misses_policy", "misses_mpc",
+              "slipped_ticks")
     #: Per-step samples kept for the percentiles: the most recent ones. A rig runs for days; a list of every
     #: step's plan time and weight staleness would grow by tens of bytes a step for as long.
     SAMPLES = 100_000
@@ -130,6 +133,8 @@ class PlantStats:
         row["mpc_drops"] += int((dropped & by_mpc).sum())
         row["misses_policy"] += int((missed & ~by_mpc).sum())
         row["misses_mpc"] += int((missed & by_mpc).sum())
+        if ("next", "slipped_ticks") in batch.keys(include_nested=True):
+            row["slipped_ticks"] += int(batch["next", "slipped_ticks"].sum())
         first_step = batch["is_init"].reshape(-1)
         for i in missed.nonzero().reshape(-1).tolist()[: max(0, 200 - len(self.misses))]:
             self.misses.append(dict(plant=plant, plant_step=row["steps"] - by_mpc.numel() + i,
@@ -530,6 +535,7 @@ class AsyncRunner:
             policy_miss_pct=100.0 * counters["misses_policy"] / max(steps - counters["mpc_steps"], 1),
             mpc_miss_pct=100.0 * counters["misses_mpc"] / max(counters["mpc_steps"], 1),
             misses_policy=counters["misses_policy"], misses_mpc=counters["misses_mpc"],
+            slipped_ticks=counters["slipped_ticks"],  # > 0: the machine was too busy for the time scale
             achieved_utd=counters["updates"] / steps, target_utd=self.run_.learner.utd,
             updates=counters["updates"], publishes=counters["publishes"],
             mpc_plan_ms_p50=float(np.nanpercentile(plan, 50)), mpc_plan_ms_p95=float(np.nanpercentile(plan, 95)),

@@ -61,7 +61,7 @@ _ADAM_IMPL = ("foreach", "fused", "capturable")  # how an Adam steps: this learn
 # What every run counts; the drivers add their own keys (next evaluation, wall time, ...) to the same dict,
 # so that one checkpoint holds them all.
 COUNTERS = ("online_steps", "updates", "actor_updates", "drops", "mpc_drops", "episodes", "mpc_steps",
-            "misses_policy", "misses_mpc", "shield_interventions", "refused_transitions")
+            "misses_policy", "misses_mpc", "shield_interventions", "refused_transitions", "slipped_ticks")
 
 
 class OnlineLearner:
@@ -272,6 +272,9 @@ class OnlineLearner:
             missed = missed.reshape(batch.shape)
             counters["misses_policy"] += int((missed & ~by_mpc).sum())
             counters["misses_mpc"] += int((missed & by_mpc).sum())
+        slipped = batch.get(("next", "slipped_ticks"), None)
+        if slipped is not None:  # a simulated plant that fell behind the wall clock (see MujocoPlant)
+            counters["slipped_ticks"] += int(slipped.sum())
         transitions = batch.select(*TRANSITION_KEYS, strict=True).reshape(-1)
         if self.learn_from_refusals:
             refused = refused_transitions(batch, reward=self.refusal_reward,
