@@ -133,6 +133,17 @@ def test_the_fidelity_doc_is_what_the_committed_result_files_give():
     assert proc.returncode == 0, proc.stderr[-2000:]
 
 
+def test_a_long_test_that_ended_short_of_its_target_says_so_in_the_fidelity_table(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "experiments" / "plant_fidelity"))
+    from fidelity_table import long_test
+
+    done = dict(drops=0, rotations=1000, target_rotations=1000, speed_deg_s=55.0, steps=65000, stalls=0)
+    assert long_test(done) == "0 drops in 1000 at 55.0 deg/s"
+    short = dict(done, drops=5, rotations=4, speed_deg_s=0.4, steps=36000, stalls=57)
+    assert long_test(short) == ("5 drops in 4 at 0.4 deg/s (ended after 36,000 steps, 1.0 simulated h, short of 1000; "
+                                "57 stalls of 60 s without a rotation)")
+
+
 def test_results_doc_reports_the_extended_evaluation_and_the_ppo_baseline(tiny_run, tmp_path):
     tiny_run = Path(shutil.copytree(tiny_run, tmp_path / "run"))  # a second seed is added below
     shutil.copytree(tiny_run / "online" / "full_seed0", tiny_run / "online" / "full_seed1")

@@ -97,8 +97,17 @@ def run_cells(run: Path) -> dict:
                 minutes=figures["online_minutes"],
                 **{f"speed{at}": next((f"{r['rotation_speed_deg_s']:.1f}" for r in rows if r["online_minutes"] == at), "-")
                    for at in (20, 45)},
-                long=None if not test else
-                f"{test['drops']} drops in {test['rotations']} at {test['speed_deg_s']:.1f} deg/s")
+                long=None if not test else long_test(test))
+
+
+def long_test(test: dict) -> str:
+    """The 1000-rotation test's cell; a test that ended short of its target says after how long and how it went."""
+    cell = f"{test['drops']} drops in {test['rotations']} at {test['speed_deg_s']:.1f} deg/s"
+    target = test.get("target_rotations", 1000)
+    if test["rotations"] < target:
+        cell += (f" (ended after {test['steps']:,} steps, {test['steps'] / 36000:.1f} simulated h, short of {target}; "
+                 f"{test['stalls']} stalls of 60 s without a rotation)")
+    return cell
 
 
 def online(runs: list[Path]) -> dict[str, str]:

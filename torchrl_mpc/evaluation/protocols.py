@@ -86,7 +86,7 @@ def evaluate_rotation(env: EnvBase, policy, *, episodes: int = 5, max_steps: int
     """
     rollouts, shared = _run_episodes(env, policy, episodes, max_steps, until_successes, drop_log, online_step)
     speeds = [360.0 / (td.shape[-1] / 10.0) for td in rollouts if bool(td["next", "success"][-1])]
-    reached = [float(np.degrees(td["next", "psi"].max())) for td in rollouts]
+    reached = [math.degrees(float(td["next", "psi"].max())) for td in rollouts]
     return dict(shared, rotation_speed_deg_s=float(np.mean(speeds)) if speeds else 0.0, speeds_deg_s=speeds,
                 max_rotation_deg=float(np.mean(reached)))
 
@@ -197,6 +197,8 @@ def evaluate_consecutive(env: EnvBase, policy, *, rotations: int, max_steps: int
         rotations_per_run=per_run,  # where in a run the drops come: before the first rotation, or after
         drops_by_controller=_drops_by_controller(dropped_by),
         target_rotations=rotations,
+        max_steps=max_steps,  # the test's cap: with fewer rotations than the target it says why the test ended
+        stall_steps=stall_steps,
     )
 
 
