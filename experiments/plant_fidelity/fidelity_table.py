@@ -20,6 +20,8 @@ from pathlib import Path
 
 import yaml
 
+from torchrl_mpc.envs.hardware import CONTROL_DT
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 CAL = HERE / "calibration" / "results"
@@ -105,8 +107,10 @@ def long_test(test: dict) -> str:
     cell = f"{test['drops']} drops in {test['rotations']} at {test['speed_deg_s']:.1f} deg/s"
     target = test.get("target_rotations", 1000)
     if test["rotations"] < target:
-        cell += (f" (ended after {test['steps']:,} steps, {test['steps'] / 36000:.1f} simulated h, short of {target}; "
-                 f"{test['stalls']} stalls of 60 s without a rotation)")
+        hours = test["steps"] * CONTROL_DT / 3600
+        stall_s = test.get("stall_steps", 600) * CONTROL_DT  # the test's default before it was recorded
+        cell += (f" (ended after {test['steps']:,} steps, {hours:.1f} simulated h, short of {target}; "
+                 f"{test['stalls']} stalls of {stall_s:g} s without a rotation)")
     return cell
 
 

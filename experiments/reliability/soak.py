@@ -43,8 +43,6 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_mpc.trainers.stop_signals import restore_default_sigint
-
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "examples" / "rotation" / "train_async.py"
 TINY = ["ablation=guidance_only", "online.frames_per_batch=20", "online.utd=1", "online.actor_every=1",
@@ -160,12 +158,17 @@ def main(argv=None) -> dict:
     log_path = run_dir / "soak.log"
     run_dir.mkdir(parents=True, exist_ok=True)
     samples: list[dict] = []
+    # Ctrl-C reaches a terminal's foreground job; a soak started as a background job (`nohup soak.py &`) has SIGINT
+    # ignored and would pass that on, and the SIGINT at the end would never reach the runner. With Python's own
+    # handler here, the runner starts with SIGINT at its default (an exec resets handled signals; it keeps ignored
+    # ones), and the soak itself stops on Ctrl-C.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     with log_path.open("w") as log:
         # Unbuffered: the runner's own lines (the stop after Ctrl-C, the checkpoint) reach the log as they happen,
         # so a run killed after the 120 s shows how far its stop got.
         proc = subprocess.Popen([sys.executable, str(SCRIPT), *overrides], cwd=SCRIPT.parent, stdout=log,
                                 stderr=subprocess.STDOUT, start_new_session=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=restore_default_sigint)
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
         t0 = time.monotonic()
         try:
             while proc.poll() is None and (t := time.monotonic() - t0) < args.seconds:

@@ -37,10 +37,14 @@ def restore_default_sigint() -> None:
 
     Examples:
         >>> import subprocess, sys
-        >>> code = "from torchrl_mpc.trainers.stop_signals import sigint_ignored; print(sigint_ignored())"
-        >>> subprocess.run([sys.executable, "-c", code], preexec_fn=restore_default_sigint,
-        ...                capture_output=True, text=True).stdout.strip()
-        'False'
+        >>> code = "import signal; print(signal.getsignal(signal.SIGINT) is signal.SIG_IGN)"
+        >>> before = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as in a shell's background job
+        >>> try:
+        ...     [subprocess.run([sys.executable, "-c", code], preexec_fn=start, capture_output=True, text=True)
+        ...      .stdout.strip() for start in (None, restore_default_sigint)]
+        ... finally:
+        ...     _ = signal.signal(signal.SIGINT, before)
+        ['True', 'False']
     """
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
