@@ -150,6 +150,13 @@ def ppo_cell(path: Path) -> str:
             f"{plant['successes']}/{plant['trials']}")
 
 
+def paced_reach(row: int) -> str:
+    """The calibration's BC policy, then the one the paper-settings runs start from (their own 20 trajectories):
+    two collections on the same plant, so the spread between them is the collection's, not the plant's."""
+    return (f"calibration: {reach('hardware-v2-paced_pretrained_on_hardware-v2', row)}; the paper-settings runs' own: "
+            f"{reach('paper-settings-collection_pretrained_on_hardware-v2', row)}")
+
+
 def table() -> str:
     bench = load(ROOT / "benchmarks" / "results" / "mpc.json")
     bench_cell = (f"benchmarks/mpc.py {bench['successes']}/{bench['attempts']}, {bench['drops']} drops, "
@@ -165,10 +172,10 @@ def table() -> str:
                   collection(CAL / "collect_hardware-v2-paced.json"))),
         ("pretrained policy, mean action, 10 policy-only episodes (plant seed 100)", PAPER["reach_mean"],
          reach("shipped_on_hardware-like", 0), reach("shipped_on_hardware-v2", 0) + " (learner pretrained on "
-         "hardware-like data)", reach("hardware-v2-paced_pretrained_on_hardware-v2", 0)),
+         "hardware-like data)", paced_reach(0)),
         ("pretrained policy, sampled at std 0.3 (the paper's exploration noise: a check, not a fit target)",
          PAPER["reach_sampled"], reach("shipped_on_hardware-like", 1), reach("shipped_on_hardware-v2", 1),
-         reach("hardware-v2-paced_pretrained_on_hardware-v2", 1)),
+         paced_reach(1)),
         ("full method, training drops with the paper's exploration (the test: never fitted)", PAPER["noise"],
          like["drops"] + ", UTD 2", "-", v2["drops"]),
         ("full method, first 5/5 after minute 0", PAPER["first"], like["first"] + ", UTD 2", "-", v2["first"]),
