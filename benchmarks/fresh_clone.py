@@ -7,7 +7,7 @@ the times it records the machine's speed (the plant's MuJoCo model stepped alone
 ``benchmarks/realtime.py`` does) and the load average, so figures from other machines can be compared.
 
     python benchmarks/fresh_clone.py                 # both commands (about half an hour on a small machine)
-    python benchmarks/fresh_clone.py --only tests
+    python benchmarks/fresh_clone.py --only tests    # reruns that row; the other one stays as it was
 
 Last line: ``main_job_min: X tests_min: Y raw_mujoco_x: Z``; writes ``benchmarks/results/fresh_clone.json``.
 """
@@ -61,9 +61,16 @@ def main(argv=None) -> dict:
             # stdout's last lines hold the outcome (pytest's summary, the main job's headline); stderr's the warnings
             tail = proc.stdout.strip().splitlines()[-3:]
             result["commands"][name] = dict(command=command, minutes=round(minutes, 2), returncode=proc.returncode,
-                                            last_lines=tail, stderr_last_lines=proc.stderr.strip().splitlines()[-3:])
+                                            last_lines=tail, stderr_last_lines=proc.stderr.strip().splitlines()[-3:],
+                                            # each row keeps its own machine figures: --only reruns one row
+                                            commit=commit, raw_mujoco_realtime_factor=result["raw_mujoco_realtime_factor"],
+                                            load_average_before=result["load_average_before"],
+                                            date=time.strftime("%Y-%m-%d"))
             print(f"{name}: {minutes:.1f} min, rc {proc.returncode}: {tail[-1] if tail else ''}")
     result["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
+    if args.only and args.out.exists():  # keep the other command's row, with the machine figures it was taken with
+        kept = json.loads(args.out.read_text()).get("commands", {})
+        result["commands"] = {**{k: v for k, v in kept.items() if k != args.only}, **result["commands"]}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     times = {name: result["commands"].get(name, {}).get("minutes") for name in NAMES}

@@ -35,11 +35,16 @@ def _checkpoint(d):
 
 
 def _fresh_clone(d):
+    def machine(c):  # a row's own figures (rows written since --only keeps the other row), else the file's
+        return (f"raw MuJoCo {c.get('raw_mujoco_realtime_factor', d['raw_mujoco_realtime_factor']):g}x real time, "
+                f"load average {c.get('load_average_before', d['load_average_before'])[0]:g} before")
+
+    rows = list(d["commands"].items())
+    same = len({machine(c) for _, c in rows}) == 1
     times = "; ".join(f"{name.replace('_', ' ')} {c['minutes']:.1f} min (rc {c['returncode']})"
-                      for name, c in d["commands"].items())
+                      + ("" if same else f" ({machine(c)})") for name, c in rows)
     return ("`fresh_clone.py`: the README's two set-up commands on a fresh clone, install included",
-            f"{times}; the machine: raw MuJoCo {d['raw_mujoco_realtime_factor']:g}x real time, load average "
-            f"{d['load_average_before'][0]:g} before", "-")
+            f"{times}" + (f"; the machine: {machine(rows[0][1])}" if same and rows else ""), "-")
 
 
 def _soak(d):

@@ -103,3 +103,17 @@ def test_a_gpu_learner_result_gets_its_row(tmp_path):
     (results / "learner_cuda.json").write_text(json.dumps(gpu))
     assert summarise(results, out).returncode == 0
     assert "CUDA graphs 0.750 ms, compiled + CUDA graphs failed (RuntimeError)" in out.read_text()
+
+
+def test_fresh_clone_rows_taken_on_different_machines_each_name_theirs(tmp_path):
+    # fresh_clone.py --only reruns one row and keeps the other: each row then carries the machine it ran on.
+    results = shutil.copytree(ROOT / "benchmarks" / "results", tmp_path / "results")
+    fresh = json.loads((results / "fresh_clone.json").read_text())
+    for name, raw, load in (("main_job", 110.9, 0.3), ("tests", 54.0, 2.5)):
+        fresh["commands"][name].update(raw_mujoco_realtime_factor=raw, load_average_before=[load, load, load])
+    (results / "fresh_clone.json").write_text(json.dumps(fresh))
+    out = tmp_path / "benchmarks.md"
+    assert summarise(results, out).returncode == 0
+    row = next(line for line in out.read_text().splitlines() if "fresh_clone.json" in line)
+    assert "(raw MuJoCo 110.9x real time, load average 0.3 before)" in row
+    assert "(raw MuJoCo 54x real time, load average 2.5 before)" in row
