@@ -549,3 +549,29 @@ def test_the_risk_warning_measurement_counts_leads_and_false_alarms(monkeypatch,
     with pytest.raises(SystemExit, match="no risk critic"):
         save_learner_state(tmp_path / "plain.pt", actor=actor)
         measure.main(["--checkpoint", str(tmp_path / "plain.pt"), "--log", str(tmp_path / "log.pt")])
+
+
+def test_shield_share_reports_the_fallbacks_share_once_guidance_is_over(tmp_path):
+    # experiments/safety_learning/shield_share.py: cumulative counters -> per-window shares; a window where the
+    # schedule still guides is marked, since its MPC steps are not all the shield's.
+    import csv
+    import subprocess
+
+    header = ["online_steps", "online_minutes", "mpc_steps", "shield_interventions", "drops", "mpc_prob", "success_rate"]
+    runs = {"shielded": [(0, 0, 0, 0, 0, 0.5, 0.6), (3000, 5, 1500, 2, 1, 0.0, 0.0), (6000, 10, 1560, 8, 1, 0.0, 0.2)],
+            "plain": [(0, 0, 0, 0, 0, 0.5, 0.6), (3000, 5, 1500, 0, 4, 0.0, 0.0), (6000, 10, 1500, 0, 9, 0.0, 0.0)]}
+    for name, rows in runs.items():
+        (tmp_path / name).mkdir()
+        with (tmp_path / name / "evaluations.csv").open("w", newline="") as f:
+            csv.writer(f).writerows([header, *rows])
+    script = Path(__file__).parents[1] / "experiments" / "safety_learning" / "shield_share.py"
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "shielded"), "--unshielded",
+                           str(tmp_path / "plain"), "--out", str(tmp_path / "share")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1].startswith("shield_share_last_window: 0.0200 (minutes 5-10, guided=False)")
+    table = (tmp_path / "share.md").read_text()
+    assert "| 0-5 | 50.0 % (guided) | 2 | 1 | 0 | 4, 0 |" in table
+    assert "| 5-10 | 2.0 % | 6 | 0 | 0.2 | 5, 0 |" in table
+    bad = subprocess.run([sys.executable, str(script), str(tmp_path), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "has no evaluations.csv" in bad.stderr
