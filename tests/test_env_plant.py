@@ -46,6 +46,19 @@ def test_nominal_preset_has_no_gap():
     assert sample.object_mass == pytest.approx(0.175) and sample.gain_scale == 1.0
 
 
+def test_the_stress_preset_is_harsher_than_hardware_like_on_every_axis_it_changes():
+    # Off-calibration checks (issue 29) need a plant no less hard anywhere: slipperier, heavier, later, noisier.
+    stress = get_preset("stress")
+    assert stress.object_friction[1] < HW.object_friction[1] and stress.fingertip_friction[1] < HW.fingertip_friction[1]
+    assert stress.object_mass[0] > HW.object_mass[0]
+    lat = lambda g: sum(i * p for i, p in enumerate(g.latency_probs))  # noqa: E731 - mean latency in steps
+    assert lat(stress) > lat(HW) and len(stress.latency_probs) > len(HW.latency_probs)
+    for name in ("object_pos_noise", "object_rot_noise", "joint_pos_noise"):
+        assert getattr(stress, name) > getattr(HW, name)
+    sample = stress.sample(np.random.default_rng(0))
+    assert sample.latency_steps in (0, 1, 2) and 0.2 <= sample.object_friction <= 0.35
+
+
 def test_plant_applies_the_sample_to_its_model():
     plant = MujocoPlant("hex45", "hardware-like", seed=3)
     plant.reset(HOME_QPOS)

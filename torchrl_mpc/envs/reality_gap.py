@@ -228,12 +228,25 @@ PRESETS["hardware-v2"] = dataclasses.replace(
         torque_limits=V4_TORQUE_LIMITS,
     ),
 )
+# stress: a plant harsher than any other preset, for robustness checks only (issue 29: "off the calibration plant");
+# no setting of the project is chosen on it. From hardware-like: a more slippery prism and fingertips (the low ends of
+# PLA on silicone-rubber tips), a prism a third heavier, up to two steps of latency, twice the sensor noise.
+PRESETS["stress"] = dataclasses.replace(
+    PRESETS["hardware-like"],
+    object_mass=(0.20, 0.27),
+    object_friction=(0.2, 0.35),
+    fingertip_friction=(0.35, 0.6),
+    latency_probs=(0.25, 0.5, 0.25),
+    object_pos_noise=0.004,
+    object_rot_noise=0.02,
+    joint_pos_noise=0.01,
+)
 #: The newest calibrated preset (the one experiments/plant_fidelity/calibration measures).
 CALIBRATED_PRESET = "hardware-v2"
 
 
 def get_preset(name_or_gap: str | RealityGap) -> RealityGap:
-    """Look a preset up by name (``nominal``, ``hardware-like``, ``sim-dr``, ``hardware-v2``) or pass a
+    """Look a preset up by name (``nominal``, ``hardware-like``, ``sim-dr``, ``hardware-v2``, ``stress``) or pass a
     :class:`RealityGap` through."""
     if isinstance(name_or_gap, RealityGap):
         return name_or_gap

@@ -1,7 +1,7 @@
 # The task and the plant it runs on ("real world"), shared by every stage (each stage reads what it needs).
 task: rotation                # rotation | reorientation (sets the observation size: 60 | 61)
 obj: hex45                    # hex45 | hex35 | cylinder55
-gap: hardware-like            # reality-gap preset of the plant: hardware-like | nominal
+gap: hardware-like            # reality-gap preset of the plant: hardware-like | hardware-v2 | nominal | sim-dr | stress
 max_steps: 900                # episode horizon (90 s at 10 Hz)
 clock: lockstep               # online stage: lockstep (the plant waits for the learner, deterministic) | wall
                               # (its ticks run on the clock while the loop learns, so missed ticks are counted)
