@@ -575,3 +575,29 @@ def test_shield_share_reports_the_fallbacks_share_once_guidance_is_over(tmp_path
     bad = subprocess.run([sys.executable, str(script), str(tmp_path), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "has no evaluations.csv" in bad.stderr
+
+
+def test_stress_report_compares_drops_per_rotation_alone_and_behind_the_shield(tmp_path):
+    # experiments/safety_learning/stress_report.py: the off-calibration target (5x fewer drops behind the shield).
+    import json
+    import subprocess
+
+    test = dict(rotations=100, target_rotations=100, drops=12, steps=7200, speed_deg_s=50.0,
+                drops_by_controller={"policy": 12, "mpc": 0, "hold": 0})
+    shielded = dict(test, rotations=50, drops=3, steps=36000, intervention_rate=0.04, mpc_share=0.1,
+                    drops_by_controller={"policy": 1, "mpc": 2, "hold": 0}, shield={"lookahead": 10})
+    fall = dict(time_to_fall_mean_s=12.0, time_to_fall_median_s=10.0, survival_rate=0.2, drops=8, episodes=10,
+                episode_s=30.0, rotations=20, speed_deg_s=40.0)
+    (tmp_path / "stress.json").write_text(json.dumps(dict(consecutive=test, consecutive_shield=shielded,
+                                                          time_to_fall=fall, time_to_fall_shield=dict(fall, drops=2))))
+    script = Path(__file__).parents[1] / "experiments" / "safety_learning" / "stress_report.py"
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "stress.json"), "--out", str(tmp_path / "r")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    # per rotation: 0.12 alone against 0.06 behind it, 2x (short of 5x); per hour: 60 against 3, 20x
+    assert proc.stdout.strip().splitlines()[-1] == "drops_alone: 12 drops_shielded: 3 ratio_per_rotation: 2.0"
+    report = json.loads((tmp_path / "r.json").read_text())["consecutive"]
+    assert report["ratio_per_hour"] == pytest.approx(20.0) and report["meets_target"] is False
+    table = (tmp_path / "r.md").read_text()
+    assert "| behind the shield | 50 of 100 | 3 | 1 | 50 | 1 / 2 / 0 |" in table and "Target met: no" in table
+    assert "behind the shield 12.0 s, 2 drops" in table
