@@ -4,7 +4,8 @@
 #   W_OVERSPEED=1 RUN_DIR=/work/runs/fidelity SEEDS="1 2" ABLATIONS="no_pretrain no_guidance" \
 #     bash experiments/plant_fidelity/paper_settings/more.sh
 # Every online seed starts from chain.sh's pretraining (<run_dir>/pretrain, seed 0); the ablations run on seed 0.
-# Then each run's final evaluation: 20 policy-only rotation episodes and 1000 rotations in a row (EVALUATE=1).
+# Then each run's final evaluation: 20 policy-only rotation episodes and 1000 rotations in a row, capped at LONG_CAP
+# steps (EVALUATE=1).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (the one chain.sh used)}")
@@ -15,6 +16,7 @@ ONLINE_STEPS=${ONLINE_STEPS:-27000}
 SEEDS=${SEEDS:-}
 ABLATIONS=${ABLATIONS:-}
 EVALUATE=${EVALUATE:-0}
+LONG_CAP=${LONG_CAP:-36000}  # the 1000-rotation test's cap in steps (1 simulated hour: a stalled policy would run for hours)
 PY=".venv/bin/python"
 common=(env.gap="$GAP" mpc.w_overspeed="$W" run_dir="$RUN_DIR")
 [ -f "$RUN_DIR/pretrain/learner.pt" ] || { echo "no $RUN_DIR/pretrain/learner.pt: run chain.sh first"; exit 1; }
@@ -31,7 +33,7 @@ if [ "$EVALUATE" = 1 ]; then
     name=$(basename "$run"); ablation=${name%_seed*}; seed=${name##*_seed}
     echo "== evaluate $name $(date)"
     OMP_NUM_THREADS=1 $PY examples/rotation/evaluate.py "${common[@]}" ablation="$ablation" seed="$seed" \
-      evaluate.episodes=20 evaluate.consecutive_rotations=1000
+      evaluate.episodes=20 evaluate.consecutive_rotations=1000 evaluate.consecutive_max_steps="$LONG_CAP"
   done
 fi
 echo "== done $(date)"
