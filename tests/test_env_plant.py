@@ -351,3 +351,23 @@ def test_torchrl_rollouts_and_collectors_reset_the_task_after_each_episode():
     assert sum(int(b["next", "done"].sum()) for b in batches) == 4
     with pytest.raises(RuntimeError, match="truncated at max_episode_steps=3"):
         env.base_env._env.step(np.zeros(16, np.float32))  # the bare task after the rollout's last truncation
+
+
+def test_a_plant_whose_physics_diverges_ends_the_episode_as_a_drop_instead_of_handing_the_object_back():
+    # MuJoCo resets a diverged MjData to the model's defaults on its own (the object back in place, all finite): the
+    # plant must not run on as if nothing happened. A blow-up is forced by a velocity past MuJoCo's bound.
+    from torchrl_mpc.envs import make_env
+
+    plant = MujocoPlant("hex45", "nominal", seed=0)
+    env = make_env("rotation", gap="nominal", seed=0, hand=plant)
+    td = env.reset()
+    assert not plant.object_lost
+    plant.data.qvel[plant.index.object_dof : plant.index.object_dof + 3] = 1e12  # past mjMAXVAL: MuJoCo resets the state
+    td.set("action", env.action_spec.zero())
+    with pytest.warns(RuntimeWarning, match="physics diverged"):
+        out = env.step(td)["next"]
+    assert np.isfinite(plant.data.qpos).all()  # MuJoCo's reset: nothing but the counter tells
+    assert plant.object_lost and plant.divergences == 1
+    assert bool(out["dropped"]) and bool(out["done"])
+    env.reset()
+    assert not plant.object_lost and plant.divergences == 1  # the next episode starts clean; the count stays

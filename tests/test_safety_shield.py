@@ -306,3 +306,15 @@ def test_the_ema_is_off_by_default_and_a_weight_of_one_changes_nothing(mpc):
     assert one.out_keys == default.out_keys and set(smoothed_by_one.keys(True)) == set(plain.keys(True))
     assert torch.equal(smoothed_by_one["action"], plain["action"])
     assert torch.equal(smoothed_by_one["next", "observation"], plain["next", "observation"])
+
+
+def test_a_look_ahead_whose_twin_diverges_predicts_a_drop(mpc):
+    # MuJoCo resets a diverged twin to its defaults, the object back in the hand and every value finite: without its
+    # warning counter the look-ahead would judge a blow-up safe.
+    shield = SafetyShield(HOLD, mpc, lookahead=5, chunk_length=5)
+    measured = _env().reset()["measured_state"].double().numpy().copy()
+    hold = targets_to_action(HOME_QPOS)
+    steps, margin = shield._lookahead(0, measured, hold)
+    assert steps == 5 and margin > 0  # holding at home keeps the prism
+    measured[MEASURED_STATE_LAYOUT["object_linvel"]] = 1e12  # past mjMAXVAL: the twin blows up on its first step
+    assert shield._lookahead(0, measured, hold) == (0, -np.inf)

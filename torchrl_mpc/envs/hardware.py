@@ -15,6 +15,7 @@ import warnings
 import mujoco
 import numpy as np
 
+from torchrl_mpc.envs.instability import divergences
 from torchrl_mpc.envs.objects import ObjectSpec, get_object
 from torchrl_mpc.envs.reality_gap import NOMINAL_PARAMS, GapSample, RealityGap, get_preset
 from torchrl_mpc.envs.rotations import quat_from_axis_angle, quat_mul
@@ -67,6 +68,12 @@ class HandInterface(abc.ABC):
     def slipped_ticks(self) -> int:
         """Ticks of the clock the world never ran, since construction: 0 for a real rig."""
         return 0
+
+    @property
+    def object_lost(self) -> bool:
+        """Whether the driver knows the object is gone this episode whatever its pose reads (a simulated plant whose
+        physics diverged); the task then ends the episode as a drop. False by default: a rig's drop is its pose."""
+        return False
 
     @abc.abstractmethod
     def reset(self, home: np.ndarray) -> None: ...
@@ -152,6 +159,8 @@ class MujocoPlant(HandInterface):
             raise ValueError(f"max_catch_up_ticks must be an integer >= 1, got {max_catch_up_ticks!r}")
         self.max_catch_up_ticks = max_catch_up_ticks
         self._slipped = 0  # ticks of the wall clock the simulated world never ran (since construction)
+        self.divergences = 0  # episodes whose physics blew up (MuJoCo reset them), since construction
+        self._lost = False
         self._boundary = 0.0  # monotonic time at which the last completed tick ended
         self._missed = 0
         self.object = get_object(obj)
@@ -204,6 +213,7 @@ class MujocoPlant(HandInterface):
         d.ctrl[:] = home
         mujoco.mj_step(m, d, nstep=max(1, int(round(self.settle_s / self.timestep))))
         self._t0 = d.time
+        self._lost = divergences(d) > 0  # a placement that blew up while settling (the data is fresh each reset)
         self._pending = collections.deque([np.array(home, dtype=float)] * self.sample.latency_steps)
         self._missed = 0
         # The wall clock's tick 0 starts with the controller's first command: a rig holds its home pose
@@ -238,7 +248,17 @@ class MujocoPlant(HandInterface):
         # The servos track the command sent `latency_steps` ticks ago (or keep the last one if none came).
         if len(self._pending) > self.sample.latency_steps:
             self.data.ctrl[:] = self._pending.popleft()
+        at = self.time
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        if not self._lost and divergences(self.data):
+            # MuJoCo reset the diverged state to the model's defaults, the object back in place: on a rig it would be
+            # gone, so the episode ends as a drop (object_lost) instead of handing the controller a free rescue.
+            self._lost = True
+            self.divergences += 1
+            if self.divergences == 1:
+                warnings.warn(f"the simulated plant's physics diverged (MuJoCo reset its state) at {at:.2f} s "
+                              f"into the episode, gap draw {self.sample}: the episode ends as a drop; "
+                              "MujocoPlant.divergences counts them", RuntimeWarning, stacklevel=3)
 
     def wait_for_next_tick(self) -> None:
         self._tick()
@@ -257,6 +277,10 @@ class MujocoPlant(HandInterface):
     @property
     def slipped_ticks(self) -> int:
         return self._slipped
+
+    @property
+    def object_lost(self) -> bool:
+        return self._lost
 
     @property
     def tick_start(self) -> float:

@@ -36,6 +36,7 @@ import mujoco
 import numpy as np
 
 from torchrl_mpc.envs.hardware import HandInterface
+from torchrl_mpc.envs.instability import divergences
 from torchrl_mpc.envs.objects import ObjectSpec
 from torchrl_mpc.envs.recording import HandRecorder, HandRecording
 from torchrl_mpc.envs.scene import HOME_QPOS, JOINT_NAMES, HandModel, SceneIndex, build_scene, joint_limits, \
@@ -196,7 +197,8 @@ class _Replay:
                     pending.append(target)
                 tick()
                 q.append(data.qpos[idx.joint_qpos].copy())
-            out.append(np.array(q))
+            # A diverged replay was reset by MuJoCo to finite defaults: its joints say nothing about these values.
+            out.append(np.full((len(q), len(q[0])), np.nan) if divergences(data) else np.array(q))
         return out
 
     def errors(self, values: Mapping[str, float]) -> np.ndarray:

@@ -340,6 +340,10 @@ class HandRecorder(HandInterface):
         return getattr(self.hand, "slipped_ticks", 0)
 
     @property
+    def object_lost(self) -> bool:
+        return getattr(self.hand, "object_lost", False)
+
+    @property
     def palm_center(self) -> np.ndarray:
         return self.hand.palm_center
 

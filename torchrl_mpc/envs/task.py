@@ -198,7 +198,8 @@ class HandTaskEnv(gym.Env):
     def _dropped(self) -> bool:
         pos = self._prev_reading[1]
         palm = self.hand.palm_center
-        return bool(pos[2] < palm[2] or np.linalg.norm(pos - palm) > self.drop_radius)
+        lost = getattr(self.hand, "object_lost", False)  # the driver says so (a simulated plant that diverged)
+        return bool(lost or pos[2] < palm[2] or np.linalg.norm(pos - palm) > self.drop_radius)
 
     def _observation(self) -> np.ndarray:
         q, pos, quat = self._prev_reading

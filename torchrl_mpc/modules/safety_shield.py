@@ -61,6 +61,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 
 from torchrl_mpc.envs.hardware import CONTROL_DT
 from torchrl_mpc.envs.measured_state import MEASURED_STATE_DIM, MEASURED_STATE_KEY, MEASURED_STATE_LAYOUT
+from torchrl_mpc.envs.instability import divergences
 from torchrl_mpc.envs.rotations import twist_angle
 from torchrl_mpc.envs.scene import action_to_targets, targets_to_action
 from torchrl_mpc.envs.task import DROP_RADIUS, ROTATION_OBS_DIM, obs_slices
@@ -312,11 +313,13 @@ class SafetyShield(TensorDictModuleBase):
         twin.set_state(data, measured)
         quat = measured[MEASURED_STATE_LAYOUT["object_quat"]]
         margin = math.inf
+        blown = divergences(data)
         for step in range(self.lookahead):
             data.ctrl[:] = action_to_targets(action)
             mujoco.mj_step(model, data, n_substeps)
             pos = data.qpos[a : a + 3]
-            if not np.all(np.isfinite(data.qpos)):
+            # MuJoCo resets a diverged state to finite defaults (the object back in place): its warning counter tells.
+            if divergences(data) > blown or not np.all(np.isfinite(data.qpos)):
                 return step, -math.inf
             margin = min(margin, float(drop_margin(pos, self._palm, self.drop_radius)))
             if margin < 0:  # the drop rule (predicted_drop) triggers
