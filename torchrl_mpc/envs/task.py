@@ -8,7 +8,8 @@ Action: ``a`` in [-1, 1]^16 maps linearly to joint position targets inside the j
 non-finite value raises ``ValueError``.
 
 Drop rule: the object counts as dropped when its measured centre falls below the palm's inner face
-(it has left the hand over an edge) or moves more than ``drop_radius`` (0.10 m) from the palm centre.
+(it has left the hand over an edge) or moves more than ``drop_radius`` (0.10 m) from the palm centre, or when
+the hand says the object is lost (``HandInterface.object_lost``: a simulated plant whose physics diverged).
 A drop terminates the episode with reward -50 and is counted in ``drops`` (cumulative for the env's
 lifetime: on a rig each drop costs a manual reset).
 
