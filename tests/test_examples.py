@@ -579,6 +579,13 @@ def test_the_drop_report_groups_scripted_drops(monkeypatch, tmp_path):
     assert "| < 0 | 1 | 33% |" in text.split("### Rotation speed")[1].split("###")[0]
     rotations = text.split("### Full rotations")[1].split("###")[0]
     assert rotations.index("| 2 | 2 | 67% |") < rotations.index("| 10 | 1 | 33% |")  # in numeric order
+    # a run still going (no summary.json) adds its drops to the groups but not to the rates
+    going = tmp_path / "going"
+    going.mkdir()
+    (going / "drops.csv").write_text(",".join(fields) + "\n" + ",".join(map(str, drops[0])) + "\n")
+    both = report([tmp_path, going])
+    assert "4 training drops." in both and "policy 2.50 (2 in 800 steps)" in both
+    assert "without going (no summary.json: not finished)." in both
 
 
 @pytest.mark.parametrize("overrides, message", [

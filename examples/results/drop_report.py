@@ -60,7 +60,7 @@ def _ordered(edges) -> list[str]:
 
 
 def report(run_dirs: list[Path]) -> str:
-    rows, steps, mpc_steps = [], 0, 0
+    rows, steps, mpc_steps, rated, unrated = [], 0, 0, [], []
     for run in run_dirs:
         path = run / "drops.csv"
         if not path.exists():
@@ -72,17 +72,22 @@ def report(run_dirs: list[Path]) -> str:
             s = json.loads(summary.read_text())
             steps += int(s.get("online_steps", 0))
             mpc_steps += int(s.get("mpc_steps", 0))
+            rated.append(run.name)
+        else:  # a run still going (or stopped) has no step counts to divide by
+            unrated.append(run.name)
     total = len(rows)
     lines = [f"# Drops in {', '.join(r.name for r in run_dirs)}", "", f"{total} training drops."]
     by_controller = Counter(r["controller"] for r in rows)
     if steps:
         policy_steps = steps - mpc_steps
+        mine = Counter(r["controller"] for r in rows if r["run"] in rated)  # the rate's drops: the same runs' only
         lines.append(
-            f"Per 1000 steps: policy {1000 * by_controller['policy'] / max(policy_steps, 1):.2f} "
-            f"({by_controller['policy']} in {policy_steps} steps), MPC {1000 * by_controller['mpc'] / max(mpc_steps, 1):.2f} "
-            f"({by_controller['mpc']} in {mpc_steps} steps)"
+            f"Per 1000 steps: policy {1000 * mine['policy'] / max(policy_steps, 1):.2f} "
+            f"({mine['policy']} in {policy_steps} steps), MPC {1000 * mine['mpc'] / max(mpc_steps, 1):.2f} "
+            f"({mine['mpc']} in {mpc_steps} steps)"
             # the safety shield's held commands count among the MPC's steps (they are the scaffolding's)
-            + (f", the shield's hold {by_controller['hold']} (among the MPC's steps)." if by_controller["hold"] else "."))
+            + (f", the shield's hold {mine['hold']} (among the MPC's steps)" if mine["hold"] else "")
+            + (f"; without {', '.join(unrated)} (no summary.json: not finished)." if unrated else "."))
     lines.append("")
     lines += _table("Who was in charge", by_controller, total)
     lines += _table("Rotation speed over the second before the drop (deg/s)",
