@@ -4,7 +4,8 @@
 # (plant_fidelity/paper_settings/chain.sh's full_seed<k>: the same MPC data, pretraining, seed and UTD). Resumable.
 #   W_OVERSPEED=1 RUN_DIR=/work/runs/fidelity SEED=0 ONLINE_STEPS=12000 bash experiments/safety_learning/shield_learning.sh
 # Then the risk critic's warning on plant steps it never learned from: thresholds read on calibration plant seeds
-# (71000 on), reported on held-out ones (50000 on), each 20,000 steps of the run's deterministic actor.
+# (71000 on), reported on held-out ones (50000 on), each 20,000 steps of the run's deterministic actor. The logs are
+# kept in RUN_DIR, so that other thresholds can be read from them (measure_risk_warning.py --log ... --thresholds ...).
 set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (the one chain.sh used: it holds mpc_data/ and pretrain/)}")
@@ -27,6 +28,6 @@ for split in calibration:71000 heldout:50000; do
   [ -f "$out" ] && continue
   echo "== risk warning on $label seeds ($seed on) $(date)"
   OMP_NUM_THREADS=1 $PY $HERE/measure_risk_warning.py --checkpoint "$RUN_DIR/online/$name/checkpoint" \
-    --collect-steps 20000 --gap "$GAP" --seed "$seed" --out "$out"
+    --collect-steps 20000 --gap "$GAP" --seed "$seed" --out "$out" --save-log "$RUN_DIR/risk_${name}_$label.pt"
 done
 echo "== done $(date)"
