@@ -601,3 +601,22 @@ def test_stress_report_compares_drops_per_rotation_alone_and_behind_the_shield(t
     table = (tmp_path / "r.md").read_text()
     assert "| behind the shield | 50 of 100 | 3 | 1 | 50 | 1 / 2 / 0 |" in table and "Target met: no" in table
     assert "behind the shield 12.0 s, 2 drops" in table
+
+
+def test_the_risk_threshold_is_chosen_on_calibration_alone(monkeypatch):
+    # experiments/safety_learning/risk_table.py: the rule reads only the calibration report; the held-out one is shown.
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "experiments" / "safety_learning"))
+    from risk_table import table
+
+    def report(rows):
+        return dict(checkpoint="/runs/x/online/me/checkpoint", drops=10, steps=20000, thresholds=[
+            dict(threshold=t, warned_share={">=1": w, ">=5": w, ">=10": w}, median_lead=lead, false_alarm_rate=f)
+            for t, w, lead, f in rows])
+
+    calibration = report([(0.01, 0.8, 25, 0.10), (0.02, 0.4, 15, 0.03), (0.05, 0.0, None, 0.002)])
+    heldout = report([(0.01, 1.0, 30, 0.01), (0.02, 0.1, 20, 0.5), (0.05, 0.9, 28, 0.001)])  # would pick 0.05 or 0.01
+    text, chosen, held = table(calibration, heldout, lead=5, budget=0.05)
+    assert chosen["threshold"] == 0.02 and held["false_alarm_rate"] == 0.5
+    assert "| **0.02** | 40 % | 3.0 % | 10 % | 20 | 50.0 % |" in text and "| 0.05 | 0 % | 0.2 % | 90 % | 28 | 0.1 % |" in text
+    with pytest.raises(SystemExit, match="lacks thresholds"):
+        table(calibration, report([(0.01, 1.0, 30, 0.01)]), lead=5, budget=0.05)
