@@ -137,7 +137,8 @@ def ablations(root: Path, names=("full", "no_pretrain", "no_guidance")) -> str:
             cells.append(f"{name} {NOT_RUN}")
             continue
         c = run_cells(run)
-        cells.append(f"{name} {c['first']} min, {c['drops']} drops")
+        # a run stopped early is reported as far as it got: its drops are over its own minutes, not the window's
+        cells.append(f"{name} {c['first']} min, {c['drops']} drops in {c['minutes']:.0f} online min")
     return "; ".join(cells) + " (seed 0)"
 
 
