@@ -337,11 +337,11 @@ class HandRecorder(HandInterface):
 
     @property
     def slipped_ticks(self) -> int:
-        return getattr(self.hand, "slipped_ticks", 0)
+        return self.hand.slipped_ticks
 
     @property
     def object_lost(self) -> bool:
-        return getattr(self.hand, "object_lost", False)
+        return self.hand.object_lost
 
     @property
     def palm_center(self) -> np.ndarray:

@@ -199,8 +199,8 @@ class HandTaskEnv(gym.Env):
     def _dropped(self) -> bool:
         pos = self._prev_reading[1]
         palm = self.hand.palm_center
-        lost = getattr(self.hand, "object_lost", False)  # the driver says so (a simulated plant that diverged)
-        return bool(lost or pos[2] < palm[2] or np.linalg.norm(pos - palm) > self.drop_radius)
+        # object_lost: the driver says so whatever the pose reads (a simulated plant that diverged)
+        return bool(self.hand.object_lost or pos[2] < palm[2] or np.linalg.norm(pos - palm) > self.drop_radius)
 
     def _observation(self) -> np.ndarray:
         q, pos, quat = self._prev_reading
@@ -238,7 +238,7 @@ class HandTaskEnv(gym.Env):
         self._read(HOME_QPOS)
         self._reset_task()
         self._missed = self._slipped_now = 0
-        self._slipped_seen = getattr(self.hand, "slipped_ticks", 0)
+        self._slipped_seen = self.hand.slipped_ticks
         self._ended = None
         return self._task_observation(), self._info(dropped=False, success=False)
 
@@ -252,7 +252,7 @@ class HandTaskEnv(gym.Env):
         self.hand.send_joint_targets(targets)
         self.hand.wait_for_next_tick()
         self._missed = self.hand.missed_ticks
-        slipped = getattr(self.hand, "slipped_ticks", 0)  # a HandInterface older than the property has none
+        slipped = self.hand.slipped_ticks  # the hand's count since it was built: this step's are the increase
         self._slipped_now, self._slipped_seen = slipped - self._slipped_seen, slipped
         self.steps += 1
         self._read(targets)

@@ -60,8 +60,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 
 from torchrl_mpc.envs.hardware import CONTROL_DT
-from torchrl_mpc.envs.measured_state import MEASURED_STATE_DIM, MEASURED_STATE_KEY, MEASURED_STATE_LAYOUT
 from torchrl_mpc.envs.instability import divergences
+from torchrl_mpc.envs.measured_state import MEASURED_STATE_DIM, MEASURED_STATE_KEY, MEASURED_STATE_LAYOUT
 from torchrl_mpc.envs.rotations import twist_angle
 from torchrl_mpc.envs.scene import action_to_targets, targets_to_action
 from torchrl_mpc.envs.task import DROP_RADIUS, ROTATION_OBS_DIM, obs_slices
