@@ -4,7 +4,7 @@
 #   W_OVERSPEED=1 RUN_DIR=/work/runs/fidelity SEEDS="1 2" ABLATIONS="no_pretrain no_guidance" \
 #     bash experiments/plant_fidelity/paper_settings/more.sh
 # Every online seed starts from chain.sh's pretraining (<run_dir>/pretrain, seed 0); the ablations run on seed 0.
-# Then each run's final evaluation: 20 policy-only rotation episodes and 1000 rotations in a row, capped at LONG_CAP
+# Then the final evaluation of the runs it names: 20 policy-only rotation episodes and 1000 rotations in a row, capped at LONG_CAP
 # steps (EVALUATE=1).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."  # the repository root
@@ -19,21 +19,30 @@ EVALUATE=${EVALUATE:-0}
 LONG_CAP=${LONG_CAP:-36000}  # the 1000-rotation test's cap in steps (1 simulated hour: a stalled policy would run for hours)
 PY=".venv/bin/python"
 common=(env.gap="$GAP" mpc.w_overspeed="$W" run_dir="$RUN_DIR")
-[ -f "$RUN_DIR/pretrain/learner.pt" ] || { echo "no $RUN_DIR/pretrain/learner.pt: run chain.sh first"; exit 1; }
+# every run but no_pretrain, replay_only and rl_only starts from chain.sh's pretraining
+if [ -n "$SEEDS" ] || [ -n "$(echo "$ABLATIONS" | tr ' ' '\n' | grep -vxE 'no_pretrain|replay_only|rl_only|')" ]; then
+  [ -f "$RUN_DIR/pretrain/learner.pt" ] || { echo "no $RUN_DIR/pretrain/learner.pt: run chain.sh first"; exit 1; }
+fi
 online() {  # online <ablation> <seed>
   echo "== online $1 seed $2 $(date)"
   OMP_NUM_THREADS=1 $PY examples/rotation/train_online.py "${common[@]}" ablation="$1" seed="$2" \
     online.utd="$UTD" online.actor_every="$UTD" online.total_steps="$ONLINE_STEPS"
 }
+evaluate() {  # evaluate <ablation> <seed>: once, after its training finished (the shield runs evaluate elsewhere)
+  local run="$RUN_DIR/online/$1_seed$2"
+  [ -f "$run/summary.json" ] && [ ! -f "$run/final.json" ] || return 0
+  echo "== evaluate $1 seed $2 $(date)"
+  OMP_NUM_THREADS=1 $PY examples/rotation/evaluate.py "${common[@]}" ablation="$1" seed="$2" \
+    evaluate.episodes=20 evaluate.consecutive_rotations=1000 evaluate.consecutive_max_steps="$LONG_CAP"
+}
+if [ "$EVALUATE" = 1 ]; then  # a finished run's evaluation first: it does not wait for the next training
+  for seed in $SEEDS; do evaluate full "$seed"; done
+  for ablation in $ABLATIONS; do evaluate "$ablation" 0; done
+fi
 for seed in $SEEDS; do online full "$seed"; done
 for ablation in $ABLATIONS; do online "$ablation" 0; done
 if [ "$EVALUATE" = 1 ]; then
-  for run in "$RUN_DIR"/online/*_seed*; do
-    [ -d "$run/checkpoint" ] && [ ! -f "$run/final.json" ] || continue
-    name=$(basename "$run"); ablation=${name%_seed*}; seed=${name##*_seed}
-    echo "== evaluate $name $(date)"
-    OMP_NUM_THREADS=1 $PY examples/rotation/evaluate.py "${common[@]}" ablation="$ablation" seed="$seed" \
-      evaluate.episodes=20 evaluate.consecutive_rotations=1000 evaluate.consecutive_max_steps="$LONG_CAP"
-  done
+  for seed in $SEEDS; do evaluate full "$seed"; done
+  for ablation in $ABLATIONS; do evaluate "$ablation" 0; done
 fi
 echo "== done $(date)"
