@@ -499,7 +499,7 @@ def test_the_main_job_is_the_small_scale_from_the_shipped_learner(monkeypatch, t
     scales = load_scales()
     assert build_parser(scales).get_default("scale") == "small" and "small" in scales
     # The demo collects at a low std (the plant drops the object under the paper's 0.3: experiments/collapse).
-    assert "online.start_std=0.05" in scales["small"]["train"] and "online.total_steps=3600" in scales["small"]["train"]
+    assert "online.start_std=0.05" in scales["small"]["train"] and "online.total_steps=2400" in scales["small"]["train"]
     meta = json.loads((PRETRAINED / f"{scales['small']['start_from']}.json").read_text())
     shipped = PRETRAINED / meta["file"]
     assert shipped.stat().st_size <= 10 * 2**20 and hashlib.sha256(shipped.read_bytes()).hexdigest() == meta["sha256"]
@@ -513,6 +513,20 @@ def test_the_main_job_is_the_small_scale_from_the_shipped_learner(monkeypatch, t
     monkeypatch.setattr("run_all.PRETRAINED", fake)
     with pytest.raises(SystemExit, match="damaged or was changed"):
         install_pretrained("x", tmp_path / "other")
+
+
+def test_the_report_states_the_starting_learners_level_beside_the_later_ones(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    from run_all import learning_lines
+
+    header = "online_minutes,success_rate,successes,trials,rotation_speed_deg_s\n"
+    (tmp_path / "evaluations.csv").write_text(header + "0.0,0.333,1,3,10.1\n1.0,1.0,3,3,40.8\n2.0,0.667,2,3,\n")
+    [line, _] = learning_lines(tmp_path)
+    assert "1/3 successes at 10.1 deg/s at minute 0" in line
+    assert "2/3 successes at the last evaluation (minute 2)" in line  # no successful episode: no speed
+    assert "best later evaluation 3/3 successes at 40.8 deg/s (minute 1)" in line
+    (tmp_path / "evaluations.csv").write_text(header + "1.0,1.0,3,3,40.8\n")
+    assert learning_lines(tmp_path) == []  # no minute-0 evaluation: nothing to compare with
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")

@@ -19,6 +19,7 @@ MPC data instead.
 from __future__ import annotations
 
 import argparse
+import csv
 import hashlib
 import json
 import subprocess
@@ -143,6 +144,30 @@ def video_lines(run_dir: Path, video: dict) -> list[str]:
     return lines
 
 
+def learning_lines(run: Path) -> list[str]:
+    """The report's lines on what online learning added: the evaluation at online minute 0 (the starting learner,
+    before any online step) against the last one and the best later one, from the run's ``evaluations.csv``."""
+    with open(run / "evaluations.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["success_rate"] not in ("", "nan")]
+    if not rows or float(rows[0]["online_minutes"]) != 0.0:
+        return []  # no evaluation before online learning (eval at step 0 is the runner's default)
+
+    def level(r) -> str:
+        speed = float(r["rotation_speed_deg_s"] or "nan")  # the mean over successful episodes
+        return (f"{int(float(r['successes']))}/{int(float(r['trials']))} successes"
+                + (f" at {speed:.1f} deg/s" if speed == speed else ""))
+
+    start, later = rows[0], rows[1:]
+    if not later:
+        return [f"At online minute 0 (the starting learner, before online learning): {level(start)}.", ""]
+    best = max(later, key=lambda r: (float(r["success_rate"]), float(r["rotation_speed_deg_s"] or 0)))
+    return [f"Online learning against the starting learner (its evaluation at online minute 0, before any online "
+            f"step): {level(start)} at minute 0; {level(later[-1])} at the last evaluation (minute "
+            f"{float(later[-1]['online_minutes']):.0f}); best later evaluation {level(best)} (minute "
+            f"{float(best['online_minutes']):.0f}). Each evaluation: {int(float(start['trials']))} policy-only "
+            "episodes.", ""]
+
+
 def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, start_from) -> Path:
     """``<run_dir>/report.md``: what ran, the headline table, the curves, the video, where to go next."""
     policy, mpc = final["policy"], final.get("mpc")
@@ -162,7 +187,7 @@ def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, sta
         "| controller | successes | rotation speed (deg/s) | drops | decision time (ms) |", "|---|---|---|---|---|",
         row("learned policy", policy, final["policy_decision_ms"]),
         *([row("MPC (CEM on the twin)", mpc, final.get("mpc_decision_ms", float("nan")))] if mpc else []), "",
-        "![training curves](curves.png)", "",
+        *learning_lines(run), "![training curves](curves.png)", "",
     ]
     video = final.get("video")
     if video:

@@ -2,14 +2,15 @@
 
     OMP_NUM_THREADS=1 python examples/rotation/run_all.py --scale small --seed 1 --run-dir runs/demo_seed1
     python experiments/demo_seeds/demo_seeds_report.py runs/demo runs/demo_seed1 runs/demo_seed2 --note "..."
-Copies each run's report.md, curves.png and online files to experiments/demo_seeds/<run>/ and writes
-its results.md; the last line is the summary.
+Copies each run's report.md, curves.png and online files to <out>/<run>/ (``--out``, this folder by default) and
+writes <out>/results.md; the last line is the summary.
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import json
+import shlex
 import shutil
 from pathlib import Path
 
@@ -21,6 +22,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", type=Path, nargs="+", help="run_all.py --run-dir folders (ablation full)")
     parser.add_argument("--note", default="", help="how the runs were made (threads, what ran beside them)")
+    parser.add_argument("--out", type=Path, default=OUT, help="where the copies and results.md go")
+    parser.add_argument("--title", default="The README's main job on three seeds")
     args = parser.parse_args()
     runs = {}
     for run_dir in args.run_dirs:
@@ -28,14 +31,16 @@ def main() -> None:
         if len(online) != 1 or not (online[0] / "final.json").exists():
             parser.error(f"{run_dir}: expected one finished online/full_seed<k> run with final.json, found {online}")
         runs[run_dir] = online[0]
-    lines = ["# The README's main job on three seeds", "",
-             f"`python experiments/demo_seeds/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}`. {args.note}", "",
+    out = args.out
+    where = "" if out.resolve() == OUT else f" --out {out} --title {shlex.quote(args.title)}"
+    lines = [f"# {args.title}", "",
+             f"`python experiments/demo_seeds/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}{where}`. {args.note}", "",
              "| run | seed | final: policy successes, speed (deg/s) | MPC successes, speed (deg/s) | policy / MPC speed | "
-             "training drops | success rate at each evaluation (online minute: rate) |",
-             "|---|---|---|---|---|---|---|"]
+             "training drops | online stage wall (s) | each evaluation (online minute: successes, speed in deg/s) |",
+             "|---|---|---|---|---|---|---|---|"]
     summary = []
     for run_dir, online in runs.items():
-        dest = OUT / run_dir.name
+        dest = out / run_dir.name
         dest.mkdir(parents=True, exist_ok=True)
         for f in ("report.md", "curves.png"):
             if (run_dir / f).exists():
@@ -44,19 +49,21 @@ def main() -> None:
             if (online / f).exists():
                 shutil.copy2(online / f, dest / f)
         final = json.loads((online / "final.json").read_text())
-        drops = json.loads((online / "summary.json").read_text())["drops"]
+        online_summary = json.loads((online / "summary.json").read_text())
+        drops = online_summary["drops"]
         rows = list(csv.DictReader((online / "evaluations.csv").open()))
         policy, mpc = final["policy"], final.get("mpc", {})
         ratio = policy["rotation_speed_deg_s"] / mpc["rotation_speed_deg_s"] if mpc.get("rotation_speed_deg_s") else None
-        curve = ", ".join(f"{float(r['online_minutes']):.0f}: {float(r['success_rate']):.2f}" for r in rows)
+        curve = ", ".join(f"{float(r['online_minutes']):.3g}: {int(float(r['successes']))}/{int(float(r['trials']))}"
+                          f" {float(r['rotation_speed_deg_s'] or 'nan'):.0f}" for r in rows)
         lines.append(f"| {run_dir.name} | {online.name.rsplit('seed', 1)[1]} | {policy['successes']}/{policy['trials']}, "
                      f"{policy['rotation_speed_deg_s']:.1f} | "
                      f"{mpc.get('successes', '-')}/{mpc.get('trials', '-')}, {mpc.get('rotation_speed_deg_s', 0):.1f} | "
-                     f"{'-' if ratio is None else f'{ratio:.1f}x'} | {drops} | {curve} |")
+                     f"{'-' if ratio is None else f'{ratio:.1f}x'} | {drops} | {online_summary['wall_s']:.0f} | {curve} |")
         summary.append(f"{online.name}: {policy['successes']}/{policy['trials']} at {policy['rotation_speed_deg_s']:.1f} deg/s "
                        f"(MPC {mpc.get('rotation_speed_deg_s', 0):.1f}), {drops} drops")
     lines += ["", "Each run's `report.md` and `curves.png` are in its folder (the videos are not kept here)."]
-    (OUT / "results.md").write_text("\n".join(lines) + "\n")
+    (out / "results.md").write_text("\n".join(lines) + "\n")
     print("; ".join(summary))
 
 

@@ -6,8 +6,11 @@ small:                        # the README's main job (its outcome on 3 seeds: e
   # std 0.05: the plant drops the object far more often under the paper's exploration noise (std 0.3;
   # experiments/exploration_noise) and the policy's online data then teach the critic to stop rotating
   # (experiments/collapse)
-  train: [online.total_steps=3600, online.utd=4, online.actor_every=4, online.start_std=0.05, eval.every_steps=600,
-          eval.episodes=3, schedule.ramp_steps=1200, checkpoint_every_steps=600]
+  # 4 online minutes at UTD 2 with the critic lr x3 and a shorter actor warm-up: the former demo's summed step sizes
+  # (6 minutes at UTD 4) in a third of its updates, chosen on calibration seed 70003 (experiments/demo_budget)
+  train: [online.total_steps=2400, online.utd=2, online.actor_every=2, online.start_std=0.05, optim.critic_lr=9e-5,
+          optim.actor_warmup_updates=88900, eval.every_steps=400, eval.episodes=3, schedule.ramp_steps=800,
+          checkpoint_every_steps=400]
   evaluate: [evaluate.episodes=5, evaluate.mpc_episodes=2, evaluate.video=final_policy.mp4]
 paper:                        # the paper's settings (long on a small CPU: the learner dominates)
   collect: []
