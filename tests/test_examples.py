@@ -520,10 +520,10 @@ def test_the_report_states_the_starting_learners_level_beside_the_later_ones(mon
     from run_all import learning_lines
 
     header = "online_minutes,success_rate,successes,trials,rotation_speed_deg_s\n"
-    (tmp_path / "evaluations.csv").write_text(header + "0.0,0.333,1,3,10.1\n1.0,1.0,3,3,40.8\n2.0,0.667,2,3,\n")
+    (tmp_path / "evaluations.csv").write_text(header + "0.0,0.333,1,3,10.1\n1.0,1.0,3,3,40.8\n2.0,0.667,2,3,\n3.0,0.0,0,3,0.0\n")
     [line, _] = learning_lines(tmp_path)
     assert "1/3 successes at 10.1 deg/s at minute 0" in line
-    assert "2/3 successes at the last evaluation (minute 2)" in line  # no successful episode: no speed
+    assert "0/3 successes at the last evaluation (minute 3)" in line  # no successful episode: no speed
     assert "best later evaluation 3/3 successes at 40.8 deg/s (minute 1)" in line
     (tmp_path / "evaluations.csv").write_text(header + "1.0,1.0,3,3,40.8\n")
     assert learning_lines(tmp_path) == []  # no minute-0 evaluation: nothing to compare with

@@ -155,7 +155,7 @@ def learning_lines(run: Path) -> list[str]:
     def level(r) -> str:
         speed = float(r["rotation_speed_deg_s"] or "nan")  # the mean over successful episodes
         return (f"{int(float(r['successes']))}/{int(float(r['trials']))} successes"
-                + (f" at {speed:.1f} deg/s" if speed == speed else ""))
+                + (f" at {speed:.1f} deg/s" if speed == speed and float(r["successes"]) else ""))
 
     start, later = rows[0], rows[1:]
     if not later:
