@@ -515,6 +515,25 @@ def test_the_main_job_is_the_small_scale_from_the_shipped_learner(monkeypatch, t
         install_pretrained("x", tmp_path / "other")
 
 
+def test_without_mpc_episodes_the_mpc_level_comes_from_its_own_collection(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    monkeypatch.syspath_prepend(str(EXAMPLES.parent / "results"))
+    from plots import mpc_level
+    from run_all import mpc_reference
+
+    evaluated = dict(mpc=dict(successes=2, trials=2, success_rate=1.0, rotation_speed_deg_s=30.0), mpc_decision_ms=45.0)
+    assert mpc_reference(tmp_path, evaluated) == (evaluated["mpc"], 45.0)  # MPC episodes ran: they are the level
+    assert mpc_reference(tmp_path, {}) == ({}, pytest.approx(float("nan"), nan_ok=True))  # neither: no MPC row
+    (tmp_path / "mpc_data").mkdir()
+    collection = dict(trajectories=5, attempts=6, successes=5, drops=1, speed_deg_s=25.0, plan_ms_p50=40.0)
+    (tmp_path / "mpc_data" / "summary.json").write_text(json.dumps(collection))
+    mpc, ms = mpc_reference(tmp_path, {})
+    assert mpc == dict(successes=5, trials=6, success_rate=5 / 6, rotation_speed_deg_s=25.0, eval_drops=1,
+                       source="collection") and ms == 40.0
+    assert mpc_level(tmp_path / "mpc_data" / "summary.json") == dict(
+        label="MPC", note="its collection", success_rate=5 / 6, rotation_speed_deg_s=25.0)
+
+
 def test_the_report_states_the_starting_learners_level_beside_the_later_ones(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(EXAMPLES))
     from run_all import learning_lines

@@ -60,7 +60,7 @@ def plot_runs(run_dir: Path, out: Path, reference: dict | None = None) -> Path |
     for ax, (key, _) in zip(axes, panels):
         if reference is not None and reference.get(key) is not None:
             ax.axhline(reference[key], color="0.3", linestyle="--", linewidth=1.2,
-                       label=f"{reference.get('label', 'reference')} (evaluated)")
+                       label=f"{reference.get('label', 'reference')} ({reference.get('note', 'evaluated')})")
     axes[0].set_ylim(-0.05, 1.05)
     for ax in axes[1:]:
         ax.set_ylim(bottom=0)
@@ -127,9 +127,14 @@ if __name__ == "__main__":
     print(plot_runs(run_dir, run_dir / "curves.png"))
 
 
-def mpc_level(final_json: Path) -> dict | None:
-    """The MPC's evaluated level in an ``evaluate.py`` result (``final.json``), for :func:`plot_runs`."""
-    mpc = json.loads(Path(final_json).read_text()).get("mpc")
+def mpc_level(path: Path) -> dict | None:
+    """The MPC's level for :func:`plot_runs`: its evaluation in an ``evaluate.py`` result (``final.json``), or its
+    attempts in a collection's ``mpc_data/summary.json`` (the main job's small scale evaluates no MPC episodes)."""
+    data = json.loads(Path(path).read_text())
+    if "attempts" in data and "mpc" not in data:  # a collection summary
+        return dict(label="MPC", note="its collection", success_rate=data["successes"] / max(data["attempts"], 1),
+                    rotation_speed_deg_s=data.get("speed_deg_s"))
+    mpc = data.get("mpc")
     return dict(label="MPC", **{k: mpc.get(k) for k in ("success_rate", "rotation_speed_deg_s")}) if mpc else None
 
 
@@ -138,7 +143,7 @@ def main() -> None:
     parser.add_argument("run_dir", type=Path, help="a run dir (its online/<run>/evaluations.csv files)")
     parser.add_argument("--out", type=Path, default=None, help="the figure (default: <run_dir>/curves.png)")
     parser.add_argument("--reference", type=Path, default=None,
-                        help="an evaluate.py result (final.json) whose MPC evaluation is drawn as a dashed level")
+                        help="an evaluate.py result (final.json) or a collection's summary.json: the MPC's level, dashed")
     args = parser.parse_args()
     out = plot_runs(args.run_dir, args.out or args.run_dir / "curves.png",
                     reference=mpc_level(args.reference) if args.reference else None)

@@ -99,12 +99,13 @@ def main() -> None:
         print(f"\n=== {script} ({time.perf_counter() - start:.0f} s) ===", flush=True)
         subprocess.run(cmd, check=True, cwd=HERE)
     run = Path(run_dir) / "online" / f"{args.ablation}_seed{args.seed}"
-    # the curves with the MPC's evaluated level (the results tooling lives in examples/results/)
-    subprocess.run([sys.executable, str(HERE.parent / "results" / "plots.py"), str(run_dir),
-                    "--reference", str(run / "final.json")], check=True, cwd=HERE)
     summary = json.loads((run / "summary.json").read_text())
     final = json.loads((run / "final.json").read_text())
-    mpc = final.get("mpc", {})
+    mpc, mpc_ms = mpc_reference(Path(run_dir), final)
+    # the curves with the MPC's level (the results tooling lives in examples/results/)
+    reference = run / "final.json" if "mpc" in final else Path(run_dir) / "mpc_data" / "summary.json"
+    subprocess.run([sys.executable, str(HERE.parent / "results" / "plots.py"), str(run_dir),
+                    *(["--reference", str(reference)] if mpc else [])], check=True, cwd=HERE)
     headline = dict(
         ablation=args.ablation,
         seed=args.seed,
@@ -116,12 +117,13 @@ def main() -> None:
         mpc_success_rate=mpc.get("success_rate"),
         mpc_speed_deg_s=round(mpc["rotation_speed_deg_s"], 1) if "rotation_speed_deg_s" in mpc else None,
         policy_decision_ms=round(final["policy_decision_ms"], 2),
-        mpc_decision_ms=round(final.get("mpc_decision_ms", float("nan")), 1),
+        mpc_decision_ms=round(mpc_ms, 1),
+        mpc_measured_on=mpc.get("source", "evaluation") if mpc else None,
         wall_s=round(time.perf_counter() - start),
         curves=str(Path(run_dir) / "curves.png"),
         video=final.get("video", {}).get("video"),
         video_strip=final.get("video", {}).get("strip"),
-        report=str(write_report(Path(run_dir), run, final, summary, args, start_from)),
+        report=str(write_report(Path(run_dir), run, final, summary, args, start_from, mpc, mpc_ms)),
     )
     print("\n" + json.dumps(headline, indent=2))
 
@@ -168,9 +170,28 @@ def learning_lines(run: Path) -> list[str]:
             "episodes.", ""]
 
 
-def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, start_from) -> Path:
+def mpc_reference(run_dir: Path, final: dict) -> tuple[dict, float]:
+    """The MPC's level beside the policy's, and its decision (or plan) time in ms: ``evaluate.py``'s MPC episodes
+    when it ran some (``evaluate.mpc_episodes``), else the run's own MPC collection (``mpc_data/summary.json``: the
+    same MPC on the same plant, its attempts until the demonstrations were kept; ``source`` says which), else
+    nothing. The small scale uses the collection, which costs the main job no extra MPC episodes."""
+    if "mpc" in final:
+        return final["mpc"], final.get("mpc_decision_ms", float("nan"))
+    path = run_dir / "mpc_data" / "summary.json"
+    if not path.exists():
+        return {}, float("nan")
+    c = json.loads(path.read_text())
+    return (dict(successes=c["successes"], trials=c["attempts"], success_rate=c["successes"] / max(c["attempts"], 1),
+                 rotation_speed_deg_s=c.get("speed_deg_s"), eval_drops=c["drops"], source="collection"),
+            c["plan_ms_p50"])
+
+
+def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, start_from, mpc: dict,
+                 mpc_ms: float) -> Path:
     """``<run_dir>/report.md``: what ran, the headline table, the curves, the video, where to go next."""
-    policy, mpc = final["policy"], final.get("mpc")
+    policy = final["policy"]
+    mpc_name = ("MPC (CEM on the twin; its collection episodes, median plan time)" if mpc.get("source") == "collection"
+                else "MPC (CEM on the twin)")
 
     def row(name, m, ms):
         speed = m.get("rotation_speed_deg_s")  # the mean over successful episodes: none without a success
@@ -181,12 +202,13 @@ def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, sta
         f"# Demo run: {args.ablation}, seed {args.seed} ({args.scale} scale)", "",
         f"Started from {'the shipped learner `pretrained/' + start_from + '.pt`' if start_from else 'its own pretraining'}; "
         f"{summary['online_minutes']:.1f} simulated online minutes of MPC-guided SAC ({summary['drops']} training drops, "
-        f"{summary['updates']} critic updates), then the learned policy alone beside the MPC on fresh plant episodes.", "",
+        f"{summary['updates']} critic updates), then the learned policy alone on fresh plant episodes, beside the MPC "
+        f"({'its own collection episodes' if mpc.get('source') == 'collection' else 'evaluated on the same plant'}).", "",
         f"The `{args.scale}` scale's online settings (`config/scales.yaml`): "
         f"`{' '.join(load_scales()[args.scale]['train']) or 'the paper defaults'}`.", "",
         "| controller | successes | rotation speed (deg/s) | drops | decision time (ms) |", "|---|---|---|---|---|",
         row("learned policy", policy, final["policy_decision_ms"]),
-        *([row("MPC (CEM on the twin)", mpc, final.get("mpc_decision_ms", float("nan")))] if mpc else []), "",
+        *([row(mpc_name, mpc, mpc_ms)] if mpc else []), "",
         *learning_lines(run), "![training curves](curves.png)", "",
     ]
     video = final.get("video")

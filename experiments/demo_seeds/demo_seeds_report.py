@@ -12,9 +12,12 @@ import csv
 import json
 import shlex
 import shutil
+import sys
 from pathlib import Path
 
 OUT = Path(__file__).resolve().parent  # this experiment's folder
+sys.path.insert(0, str(OUT.parents[1] / "examples" / "rotation"))
+from run_all import mpc_reference  # noqa: E402  (the report's own reading of the MPC's level)
 ONLINE_FILES = ("evaluations.csv", "final.json", "summary.json", "drops.csv")
 
 
@@ -35,7 +38,8 @@ def main() -> None:
     where = "" if out.resolve() == OUT else f" --out {out} --title {shlex.quote(args.title)}"
     lines = [f"# {args.title}", "",
              f"`python experiments/demo_seeds/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}{where}`. {args.note}", "",
-             "| run | seed | final: policy successes, speed (deg/s) | MPC successes, speed (deg/s) | policy / MPC speed | "
+             "| run | seed | final: policy successes, speed (deg/s) | MPC successes, speed (deg/s) (where measured) | "
+             "policy / MPC speed | "
              "training drops | online stage wall (s) | each evaluation (online minute: successes, speed in deg/s) |",
              "|---|---|---|---|---|---|---|---|"]
     summary = []
@@ -52,13 +56,14 @@ def main() -> None:
         online_summary = json.loads((online / "summary.json").read_text())
         drops = online_summary["drops"]
         rows = list(csv.DictReader((online / "evaluations.csv").open()))
-        policy, mpc = final["policy"], final.get("mpc", {})
+        policy, (mpc, _) = final["policy"], mpc_reference(run_dir, final)  # the MPC's evaluation or its collection
         ratio = policy["rotation_speed_deg_s"] / mpc["rotation_speed_deg_s"] if mpc.get("rotation_speed_deg_s") else None
         curve = ", ".join(f"{float(r['online_minutes']):.3g}: {int(float(r['successes']))}/{int(float(r['trials']))}"
                           f" {float(r['rotation_speed_deg_s'] or 'nan'):.0f}" for r in rows)
         lines.append(f"| {run_dir.name} | {online.name.rsplit('seed', 1)[1]} | {policy['successes']}/{policy['trials']}, "
                      f"{policy['rotation_speed_deg_s']:.1f} | "
-                     f"{mpc.get('successes', '-')}/{mpc.get('trials', '-')}, {mpc.get('rotation_speed_deg_s', 0):.1f} | "
+                     f"{mpc.get('successes', '-')}/{mpc.get('trials', '-')}, {mpc.get('rotation_speed_deg_s', 0):.1f} "
+                     f"({mpc.get('source', 'evaluation')}) | "
                      f"{'-' if ratio is None else f'{ratio:.1f}x'} | {drops} | {online_summary['wall_s']:.0f} | {curve} |")
         summary.append(f"{online.name}: {policy['successes']}/{policy['trials']} at {policy['rotation_speed_deg_s']:.1f} deg/s "
                        f"(MPC {mpc.get('rotation_speed_deg_s', 0):.1f}), {drops} drops")

@@ -11,7 +11,9 @@ small:                        # the README's main job (its outcome on 3 seeds: e
   train: [online.total_steps=2400, online.utd=2, online.actor_every=2, online.start_std=0.05, optim.critic_lr=9e-5,
           optim.actor_warmup_updates=88900, eval.every_steps=400, eval.episodes=3, schedule.ramp_steps=800,
           checkpoint_every_steps=400]
-  evaluate: [evaluate.episodes=5, evaluate.mpc_episodes=2, evaluate.video=final_policy.mp4]
+  # no MPC episodes here: the report sets the policy beside the MPC's own collection on the same plant (its 5
+  # demonstrations above), which saves the main job a third of its evaluation
+  evaluate: [evaluate.episodes=5, evaluate.mpc_episodes=0, evaluate.video=final_policy.mp4]
 paper:                        # the paper's settings (long on a small CPU: the learner dominates)
   collect: []
   pretrain: []
