@@ -515,6 +515,23 @@ def test_the_main_job_is_the_small_scale_from_the_shipped_learner(monkeypatch, t
         install_pretrained("x", tmp_path / "other")
 
 
+@pytest.mark.parametrize("override", ["+train:online.utdd=3", "train:+online.utdd=3", "+seeed=1"])
+def test_the_main_job_refuses_added_keys_before_any_stage(tmp_path, override):
+    proc = run("run_all.py", "--scale", "tiny", "--run-dir", str(tmp_path / "r"), override, check=False)
+    assert proc.returncode != 0 and "set existing keys without '+'" in proc.stderr
+    assert not (tmp_path / "r" / "mpc_data").exists()
+
+
+def test_a_stage_in_the_main_jobs_process_is_the_scripts_run(tmp_path, monkeypatch):
+    # run_all.py composes each stage's config as its command line would: a bad value fails with the script's error
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    from run_all import run_stage
+
+    with pytest.raises(ValueError, match="online.utd"):
+        run_stage("train_online.py", "train", [f"run_dir={tmp_path}", "online.utd=-1"])
+    assert not (tmp_path / "online").exists()
+
+
 def test_without_mpc_episodes_the_mpc_level_comes_from_its_own_collection(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(EXAMPLES))
     monkeypatch.syspath_prepend(str(EXAMPLES.parent / "results"))

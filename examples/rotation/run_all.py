@@ -1,6 +1,7 @@
 """Run every stage of the rotation pipeline: collect MPC data, pretrain, train online, evaluate, report.
 
-Each stage is its own script with its own config (``config/*.yaml``); this runs them in order with
+Each stage is its own script with its own config (``config/*.yaml``); this runs them in order, in this process
+(each script's hydra ``main`` with its composed config: the same run as the script's command line), with
 the overrides of a scale (``config/scales.yaml``: ``small`` for a short demo, ``paper`` for the
 paper's settings) plus your own, prints the headline metrics and writes ``<run_dir>/report.md``
 (headline table, the curves with the MPC's level, a video of the final policy and a strip of its frames). Stages whose outputs
@@ -22,7 +23,6 @@ import argparse
 import csv
 import hashlib
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -71,9 +71,29 @@ def install_pretrained(name: str, pretrain_dir: Path) -> dict:
     return meta
 
 
+def run_stage(script: str, config_name: str, overrides: list[str]) -> None:
+    """One stage in this process: ``<script>``'s hydra ``main`` called with ``config/<config_name>.yaml`` composed
+    with ``overrides``, which is what ``python <script> <overrides>`` runs, without another interpreter paying for
+    the imports again (a few seconds a stage on a small machine)."""
+    import importlib
+
+    from hydra import compose, initialize_config_dir
+
+    if str(HERE) not in sys.path:
+        sys.path.insert(0, str(HERE))  # the scripts and their utils.py
+    module = importlib.import_module(Path(script).stem)
+    with initialize_config_dir(config_dir=str(HERE / "config"), version_base="1.3", job_name=Path(script).stem):
+        cfg = compose(config_name=config_name, overrides=overrides)
+    module.main(cfg)  # hydra.main hands a given config straight to the task function
+
+
 def main() -> None:
     scales = load_scales()
-    args = build_parser(scales).parse_args()
+    parser = build_parser(scales)
+    args = parser.parse_args()
+    added = [o for o in args.overrides if o.startswith("+") or o.split(":", 1)[-1].startswith("+")]
+    if added:  # hydra would add such a key silently: a typo would leave the setting it meant to change as it was
+        parser.error(f"{added} add keys the configs do not have: set existing keys without '+'")
     ablation = yaml.safe_load((HERE / "config" / "ablation" / f"{args.ablation}.yaml").read_text())
     run_dir = str(Path(args.run_dir).absolute())
     start_from = None if args.from_scratch or not ablation["pretrain"] else scales[args.scale].get("start_from")
@@ -87,7 +107,7 @@ def main() -> None:
     stages = []
     if ablation["replay"] or ablation["pretrain"]:
         stages.append(("collect_mpc_data.py", "collect"))
-    if ablation["pretrain"]:
+    if ablation["pretrain"] and not start_from:  # a shipped learner needs none (train_online.py checks its settings)
         stages.append(("pretrain.py", "pretrain"))
     stages += [("train_online.py", "train"), ("evaluate.py", "evaluate")]
     start = time.perf_counter()
@@ -95,17 +115,19 @@ def main() -> None:
         extra = [f"ablation={args.ablation}"] if key in ("train", "evaluate") else []
         mine = [o.split(":", 1)[1] for o in args.overrides if o.startswith(f"{key}:")]
         shared = [o for o in args.overrides if o.split(":", 1)[0] not in STAGE_KEYS]
-        cmd = [sys.executable, str(HERE / script), *common, *extra, *scales[args.scale][key], *shared, *mine]
         print(f"\n=== {script} ({time.perf_counter() - start:.0f} s) ===", flush=True)
-        subprocess.run(cmd, check=True, cwd=HERE)
+        run_stage(script, key, [*common, *extra, *scales[args.scale][key], *shared, *mine])
     run = Path(run_dir) / "online" / f"{args.ablation}_seed{args.seed}"
     summary = json.loads((run / "summary.json").read_text())
     final = json.loads((run / "final.json").read_text())
     mpc, mpc_ms = mpc_reference(Path(run_dir), final)
-    # the curves with the MPC's level (the results tooling lives in examples/results/)
+    # the curves with the MPC's level (the results tooling lives in examples/results/; in this process, which has
+    # paid for its imports once)
+    sys.path.insert(0, str(HERE.parent / "results"))
+    from plots import mpc_level, plot_runs
+
     reference = run / "final.json" if "mpc" in final else Path(run_dir) / "mpc_data" / "summary.json"
-    subprocess.run([sys.executable, str(HERE.parent / "results" / "plots.py"), str(run_dir),
-                    *(["--reference", str(reference)] if mpc else [])], check=True, cwd=HERE)
+    plot_runs(Path(run_dir), Path(run_dir) / "curves.png", reference=mpc_level(reference) if mpc else None)
     headline = dict(
         ablation=args.ablation,
         seed=args.seed,

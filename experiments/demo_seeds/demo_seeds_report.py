@@ -37,7 +37,8 @@ def main() -> None:
     out = args.out
     where = "" if out.resolve() == OUT else f" --out {out} --title {shlex.quote(args.title)}"
     lines = [f"# {args.title}", "",
-             f"`python experiments/demo_seeds/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}{where}`. {args.note}", "",
+             f"`python experiments/demo_seeds/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}{where}`. "
+             f"{args.note}", "",
              "| run | seed | final: policy successes, speed (deg/s) | MPC successes, speed (deg/s) (where measured) | "
              "policy / MPC speed | "
              "training drops | online stage wall (s) | each evaluation (online minute: successes, speed in deg/s) |",

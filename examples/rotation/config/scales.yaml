@@ -2,14 +2,15 @@
 small:                        # the README's main job (its outcome on 3 seeds: experiments/demo_seeds/results.md)
   start_from: hex45_seed0     # pretrained/<name>.pt: the paper-scale BC + Soft-SARSA learner (--from-scratch: pretrain here)
   collect: [collect.num_trajectories=5]
-  pretrain: [pretrain.bc_steps=2000, pretrain.sarsa_steps=3000, pretrain.log_every=250]
+  pretrain: [pretrain.bc_steps=2000, pretrain.sarsa_steps=3000, pretrain.log_every=250]  # with --from-scratch only
   # std 0.05: the plant drops the object far more often under the paper's exploration noise (std 0.3;
   # experiments/exploration_noise) and the policy's online data then teach the critic to stop rotating
   # (experiments/collapse)
   # 4 online minutes at UTD 2 with the critic lr x3 and a shorter actor warm-up: the former demo's summed step sizes
-  # (6 minutes at UTD 4) in a third of its updates, chosen on calibration seed 70003 (experiments/demo_budget)
+  # (6 minutes at UTD 4) in a third of its updates, chosen on calibration seed 70003 (experiments/demo_budget);
+  # evaluated every online minute
   train: [online.total_steps=2400, online.utd=2, online.actor_every=2, online.start_std=0.05, optim.critic_lr=9e-5,
-          optim.actor_warmup_updates=88900, eval.every_steps=400, eval.episodes=3, schedule.ramp_steps=800,
+          optim.actor_warmup_updates=88900, eval.every_steps=600, eval.episodes=3, schedule.ramp_steps=800,
           checkpoint_every_steps=400]
   # no MPC episodes here: the report sets the policy beside the MPC's own collection on the same plant (its 5
   # demonstrations above), which saves the main job a third of its evaluation
