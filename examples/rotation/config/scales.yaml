@@ -1,5 +1,5 @@
 # Hydra overrides per stage for run_all.py --scale NAME.
-small:                        # the README's main job (its outcome on 3 seeds: experiments/demo_seeds/results.md)
+small:                        # the README's main job (its outcome on 6 seeds: experiments/demo_seeds/results.md)
   start_from: hex45_seed0     # pretrained/<name>.pt: the paper-scale BC + Soft-SARSA learner (--from-scratch: pretrain here)
   collect: [collect.num_trajectories=5]
   pretrain: [pretrain.bc_steps=2000, pretrain.sarsa_steps=3000, pretrain.log_every=250]  # with --from-scratch only
