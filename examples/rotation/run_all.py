@@ -124,10 +124,11 @@ def main() -> None:
     # the curves with the MPC's level (the results tooling lives in examples/results/; in this process, which has
     # paid for its imports once)
     sys.path.insert(0, str(HERE.parent / "results"))
-    from plots import mpc_level, plot_runs
+    from plots import plot_runs
 
-    reference = run / "final.json" if "mpc" in final else Path(run_dir) / "mpc_data" / "summary.json"
-    plot_runs(Path(run_dir), Path(run_dir) / "curves.png", reference=mpc_level(reference) if mpc else None)
+    level = dict(label="MPC", note="its collection" if mpc.get("source") == "collection" else "evaluated",
+                 success_rate=mpc.get("success_rate"), rotation_speed_deg_s=mpc.get("rotation_speed_deg_s"))
+    plot_runs(Path(run_dir), Path(run_dir) / "curves.png", reference=level if mpc else None)
     headline = dict(
         ablation=args.ablation,
         seed=args.seed,

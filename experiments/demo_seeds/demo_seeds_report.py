@@ -19,6 +19,7 @@ OUT = Path(__file__).resolve().parent  # this experiment's folder
 sys.path.insert(0, str(OUT.parents[1] / "examples" / "rotation"))
 from run_all import mpc_reference  # noqa: E402  (the report's own reading of the MPC's level)
 ONLINE_FILES = ("evaluations.csv", "final.json", "summary.json", "drops.csv")
+TITLE = "The README's main job on three seeds"
 
 
 def main() -> None:
@@ -26,7 +27,7 @@ def main() -> None:
     parser.add_argument("run_dirs", type=Path, nargs="+", help="run_all.py --run-dir folders (ablation full)")
     parser.add_argument("--note", default="", help="how the runs were made (threads, what ran beside them)")
     parser.add_argument("--out", type=Path, default=OUT, help="where the copies and results.md go")
-    parser.add_argument("--title", default="The README's main job on three seeds")
+    parser.add_argument("--title", default=TITLE)
     args = parser.parse_args()
     runs = {}
     for run_dir in args.run_dirs:
@@ -35,7 +36,8 @@ def main() -> None:
             parser.error(f"{run_dir}: expected one finished online/full_seed<k> run with final.json, found {online}")
         runs[run_dir] = online[0]
     out = args.out
-    where = "" if out.resolve() == OUT else f" --out {out} --title {shlex.quote(args.title)}"
+    where = ("" if out.resolve() == OUT else f" --out {out}") + ("" if args.title == TITLE else
+                                                                  f" --title {shlex.quote(args.title)}")
     lines = [f"# {args.title}", "",
              f"`python experiments/demo_seeds/demo_seeds_report.py {' '.join(str(d) for d in args.run_dirs)}{where}`. "
              f"{args.note}", "",

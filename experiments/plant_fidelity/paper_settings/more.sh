@@ -35,14 +35,13 @@ evaluate() {  # evaluate <ablation> <seed>: once, after its training finished (t
   OMP_NUM_THREADS=1 $PY examples/rotation/evaluate.py "${common[@]}" ablation="$1" seed="$2" \
     evaluate.episodes=20 evaluate.consecutive_rotations=1000 evaluate.consecutive_max_steps="$LONG_CAP"
 }
-if [ "$EVALUATE" = 1 ]; then  # a finished run's evaluation first: it does not wait for the next training
+evaluate_named() {  # the final evaluation of every run this call names (EVALUATE=1)
+  [ "$EVALUATE" = 1 ] || return 0
   for seed in $SEEDS; do evaluate full "$seed"; done
   for ablation in $ABLATIONS; do evaluate "$ablation" 0; done
-fi
+}
+evaluate_named  # a finished run's evaluation first: it does not wait for the next training
 for seed in $SEEDS; do online full "$seed"; done
 for ablation in $ABLATIONS; do online "$ablation" 0; done
-if [ "$EVALUATE" = 1 ]; then
-  for seed in $SEEDS; do evaluate full "$seed"; done
-  for ablation in $ABLATIONS; do evaluate "$ablation" 0; done
-fi
+evaluate_named
 echo "== done $(date)"
