@@ -9,8 +9,12 @@ loss, Adam lrs 3e-4 / 3e-5 / 1e-4) and identical initial weights, in the same pr
 interleaved blocks so that load from other processes hits both alike. Warm-up updates are excluded and the
 median over blocks is reported.
 
-``--compile`` also times the same learner with its loss under ``torch.compile`` (TorchInductor, CPU):
-it writes both times to the results file; the learner stays eager while compiling buys nothing measurable here.
+Also timed, same weights, same blocks: our loss on networks with ``torch.tanh`` (``torch_tanh_update_ms``: what
+our tanh, ``2 sigmoid(2x) - 1``, is worth; stock ``REDQLoss`` runs on ``torch.tanh`` networks, as a TorchRL user
+builds them) and, unless ``--no-compile``, our update with its loss under ``torch.compile`` (TorchInductor;
+``compiled_update_ms``, ``compiled_speedup``; the compile, about 20 s, is left out). ``learner_update_ms``: the
+learner itself, ``OnlineLearner.update`` (the paper's schedule: a critic update per call, the actor every 8th,
+sampling from a 30/70 mixed replay included) eager and with ``compile_update=True`` (``learner.compile=true``).
 
 Roofline: the update's own matmuls (every ``mm``/``bmm``/``baddbmm``/``addmm`` call of one update,
 forward and backward, recorded with their shapes) are timed alone, back to back, on this machine; the
@@ -41,7 +45,8 @@ It prints updates per second and the speed-ups over eager and over stock on the 
     python benchmarks/learner.py --quick    # a few seconds, for smoke tests
     python benchmarks/learner.py --device cuda   # writes benchmarks/results/learner_cuda.json
 
-Last line: ``update_ms: X stock_ms: Y speedup: Z roofline_fraction: F``; with ``--device cuda`` followed by
+Last line: ``update_ms: X stock_ms: Y speedup: Z roofline_fraction: F compiled_update_ms: C compiled_speedup: S``
+(the last two unless ``--no-compile``); with ``--device cuda`` followed by
 ``compiled_update_ms: C updates_per_s: U speedup_over_eager: E speedup_over_stock: S`` (the fastest GPU
 variant's time and rate, and its speed-ups over the eager update and over stock ``REDQLoss``).
 """
@@ -67,8 +72,9 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.modules import ValueOperator
 from torchrl.objectives import REDQLoss, SoftUpdate
 
+from torchrl_mpc.modules.activation import SigmoidTanh
 from torchrl_mpc.modules.actor import make_actor
-from torchrl_mpc.modules.critic import make_critic
+from torchrl_mpc.modules.critic import EnsembleMLP, make_critic
 from torchrl_mpc.objectives import EnsembleSACLoss, SoftSARSALoss
 from torchrl_mpc.runtime import configure_cpu_learner
 
@@ -254,8 +260,22 @@ class _Concat(torch.nn.Module):
         return self.net(torch.cat([observation, action], -1))
 
 
+def with_torch_tanh(module: torch.nn.Module) -> torch.nn.Module:
+    """``module`` with ``torch.tanh`` activations (``nn.Tanh``) where ours compute tanh as ``2 sigmoid(2x) - 1``
+    (:class:`~torchrl_mpc.modules.activation.SigmoidTanh`), in place: the networks a stock TorchRL user builds."""
+    for parent in module.modules():
+        if isinstance(parent, EnsembleMLP):
+            parent.activation_class, parent.activation = torch.nn.Tanh, torch.nn.Tanh()
+        for name, child in parent.named_children():
+            if isinstance(child, SigmoidTanh):
+                setattr(parent, name, torch.nn.Tanh())
+    return module
+
+
 def build_stock(actor, critic, fused: bool, device=None):
-    # Ten independent plain critics with the same weights as our ensemble (REDQLoss stacks them itself).
+    # Ten independent plain critics with the same weights as our ensemble (REDQLoss stacks them itself), and
+    # torch.tanh activations: what stock TorchRL builds.
+    actor, critic = with_torch_tanh(actor), with_torch_tanh(critic)
     members = [ValueOperator(_Concat(m), in_keys=["observation", "action"]) for m in critic.module.to_modules()]
     loss = REDQLoss(
         actor, members, num_qvalue_nets=len(members), sub_sample_len=2,
@@ -343,11 +363,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-tune", action="store_true",
                         help="skip torchrl_mpc.runtime.configure_cpu_learner (malloc thresholds, denormal flush)")
     parser.add_argument("--quick", action="store_true", help="tiny run for smoke tests (numbers not meaningful)")
-    parser.add_argument("--compile", action="store_true", help="also time the loss under torch.compile (slow start)")
     parser.add_argument("--device", default="cpu",
                         help="cpu (default) or cuda[:N]: the GPU path (eager, CUDA graphs, compiled + CUDA graphs, stock)")
     parser.add_argument("--no-compile", action="store_true",
-                        help="--device cuda: skip the torch.compile variants (they compile for about a minute)")
+                        help="skip the torch.compile'd variants (on CPU they compile for about 20 s, on CUDA a minute)")
     parser.add_argument("--out", type=Path, default=None,
                         help="default: benchmarks/results/learner.json, or learner_cuda.json with --device cuda")
     args = parser.parse_args(argv)
@@ -358,6 +377,7 @@ def main(argv=None) -> dict:
         return main_cuda(args, device)
     if args.quick:
         args.warmup, args.blocks, args.block_len = 2, 2, 2
+        args.no_compile = True  # a smoke test: the compiled update has its own (slow) test
     # Same process for every learner, so the process settings apply to stock REDQLoss too.
     tuning = {} if args.no_tune else configure_cpu_learner()
     torch.set_num_threads(args.threads)
@@ -370,18 +390,32 @@ def main(argv=None) -> dict:
     learners = {
         "ours": build_ours(copy.deepcopy(actor), copy.deepcopy(critic), fused),
         "stock": build_stock(copy.deepcopy(actor), copy.deepcopy(critic), fused),
+        # Our loss on networks with torch.tanh: what the activation alone is worth.
+        "ours_torch_tanh": build_ours(with_torch_tanh(copy.deepcopy(actor)), with_torch_tanh(copy.deepcopy(critic)),
+                                      fused),
         "ours_bf16": build_ours(copy.deepcopy(actor), copy.deepcopy(critic), fused, torch.bfloat16),
         "critic_only": build_critic_only(copy.deepcopy(actor), copy.deepcopy(critic), fused),
         "actor_only": build_actor_only(copy.deepcopy(actor), copy.deepcopy(critic), fused),
         "sarsa": build_sarsa(copy.deepcopy(actor), copy.deepcopy(critic), fused),
     }
-    if args.compile:
+    if not args.no_compile:
         learners["ours_compiled"] = build_ours(copy.deepcopy(actor), copy.deepcopy(critic), fused, compile=True)
     batches = make_batches(8, args.batch_size)
+    # The learner itself (OnlineLearner.update: a critic update per call, the actor every 8th, sampling from a
+    # 30/70 mixed replay included), eager and with learner.compile=true: what a run's updates cost.
+    modes = {"eager": False} if args.no_compile else {"eager": False, "compiled": True}
+    replay_rows = 2_000 if args.quick else 20_000
+    learner_updates = {name: build_learner(copy.deepcopy(actor), copy.deepcopy(critic),
+                                           fake_replay("cpu", batch_size=args.batch_size, rows=replay_rows), "cpu",
+                                           compile_update=compiled, cudagraphs=False) for name, compiled in modes.items()}
     stat0, cpu0, wall0 = _proc_stat(), _self_cpu_s(), time.perf_counter()
     timings = time_blocks(learners, batches, warmup=args.warmup, blocks=args.blocks, block_len=args.block_len)
+    # Warm-up past the compiles of both steps (the actor's at the 8th call); blocks of whole 8-update cycles.
+    learner_timings = time_blocks(learner_updates, [None], warmup=max(args.warmup, 24), blocks=args.blocks,
+                                  block_len=max(args.block_len, 16) // 8 * 8)
     other_busy = _other_busy_fraction(stat0, _proc_stat(), _self_cpu_s() - cpu0, time.perf_counter() - wall0)
     ours, stock = timings["ours"]["median_ms"], timings["stock"]["median_ms"]
+    compiled = None if args.no_compile else timings["ours_compiled"]["median_ms"]
     roof = roofline(learners["ours"], batches[0], repeats=3 if args.quick else 20)
     roofline_fraction = roof["matmul_ms"] / ours
     result = {
@@ -390,7 +424,11 @@ def main(argv=None) -> dict:
         "speedup": round(stock / ours, 3),
         "roofline_fraction": round(roofline_fraction, 3),
         "roofline": {k: round(v, 3) for k, v in roof.items()},
-        "compiled_update_ms": round(timings["ours_compiled"]["median_ms"], 3) if args.compile else None,
+        "compiled_update_ms": None if args.no_compile else round(compiled, 3),
+        "compiled_speedup": None if args.no_compile else round(stock / compiled, 3),
+        "torch_tanh_update_ms": round(timings["ours_torch_tanh"]["median_ms"], 3),
+        # OnlineLearner.update at the paper's schedule (actor every 8), sampling included
+        "learner_update_ms": {name: round(t["median_ms"], 3) for name, t in learner_timings.items()},
         "bf16_update_ms": round(timings["ours_bf16"]["median_ms"], 3),
         "bf16_speedup": round(stock / timings["ours_bf16"]["median_ms"], 3),
         "critic_only_update_ms": round(timings["critic_only"]["median_ms"], 3),
@@ -407,7 +445,7 @@ def main(argv=None) -> dict:
         "process_tuning": tuning,
         "other_processes_cpu_fraction": other_busy,
         "quick": args.quick,
-        "timings": timings,
+        "timings": dict(timings, **{f"learner_{k}": v for k, v in learner_timings.items()}),
         "torch": torch.__version__,
         "cpu": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
@@ -432,10 +470,14 @@ def main(argv=None) -> dict:
           f"({ours - REALTIME_MS:+.1f} ms, {REALTIME_MS / ours:.2f}x of real time)")
     print(f"roofline: the update's {roof['matmul_calls']} matmuls ({roof['gflop']:.2f} GFLOP) alone take "
           f"{roof['matmul_ms']:.1f} ms at {roof['matmul_gflops']:.0f} GFLOP/s")
-    if args.compile:
-        print(f"torch.compile'd loss: {timings['ours_compiled']['median_ms']:.2f} ms (eager {ours:.2f} ms)")
+    print(f"with torch.tanh instead of 2 sigmoid(2x) - 1: {timings['ours_torch_tanh']['median_ms']:.2f} ms")
+    print("OnlineLearner.update (actor every 8, sampling included): " + ", ".join(
+        f"{name} {ms:.2f} ms" for name, ms in result["learner_update_ms"].items()))
+    if compiled is not None:
+        print(f"torch.compile'd update: {compiled:.2f} ms ({stock / compiled:.2f}x stock; eager {ours:.2f} ms)")
     print(f"update_ms: {ours:.2f} stock_ms: {stock:.2f} speedup: {stock / ours:.2f} "
-          f"roofline_fraction: {roofline_fraction:.2f}")
+          f"roofline_fraction: {roofline_fraction:.2f}" + (
+              "" if compiled is None else f" compiled_update_ms: {compiled:.2f} compiled_speedup: {stock / compiled:.2f}"))
     return result
 
 

@@ -134,7 +134,11 @@ RULES = {
         f"{d['update_ms']:.1f} ms vs {d['stock_ms']:.1f} ms for stock `REDQLoss` ({d['speedup']:.2f}x); bf16 "
         f"{d['bf16_update_ms']:.1f} ms ({d['bf16_speedup']:.2f}x); critic-only {d['critic_only_update_ms']:.1f} ms; "
         f"roofline fraction {d['roofline_fraction']:.2f}" + (
-            "" if d["compiled_update_ms"] is None else f"; `torch.compile` {d['compiled_update_ms']:.1f} ms"),
+            "" if d["compiled_update_ms"] is None else
+            f"; `torch.compile` {d['compiled_update_ms']:.1f} ms ({d['stock_ms'] / d['compiled_update_ms']:.2f}x)") + (
+            "" if d.get("torch_tanh_update_ms") is None else f"; with `torch.tanh` {d['torch_tanh_update_ms']:.1f} ms") + (
+            "" if not d.get("learner_update_ms") else "; `OnlineLearner.update` (actor every 8, sampling included) "
+            + ", ".join(f"{k} {v:.1f} ms" for k, v in d["learner_update_ms"].items())),
         f"<= {d['realtime_budget_ms']:g} ms per update (real time at the paper's UTD)"),
     "stock_parts": lambda d: (
         "`stock_parts.py`: our learner parts against the stock TorchRL parts that could replace them (x: stock / ours)",

@@ -215,8 +215,12 @@ def test_the_compiled_update_on_cpu_follows_the_eager_update(monkeypatch):
         eager.update(batch)
         torch.manual_seed(1)
         compiled.update(batch)
+    # Inductor's sigmoid (the actor's and critics' tanh) differs from eager's by an ulp, and Adam's first step,
+    # lr * g / (|g| + eps), turns that into up to a few hundredths of a step (lr 1e-3) where a gradient is near 0.
+    # A wrong gradient would move parameters by a whole step.
     for a, b in zip(_state(eager), _state(compiled)):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+        assert (a - b).abs().float().mean() < 1e-6
     assert compiled.counters == eager.counters
 
 

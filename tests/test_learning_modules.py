@@ -99,10 +99,11 @@ class TestEnsembleCritic:
         td = TensorDict({"observation": torch.randn(*batch, 6), "action": torch.rand(*batch, 2)}, list(batch))
         assert critic(td)["state_action_value"].shape == (*batch, 4, 1)
 
+    @pytest.mark.parametrize("out_features", [1, 2])  # 1: the output layer is a dot product per row
     @pytest.mark.parametrize("layer_norm", [True, False])
-    def test_matches_plain_members(self, layer_norm):
+    def test_matches_plain_members(self, layer_norm, out_features):
         torch.manual_seed(0)
-        net = EnsembleMLP(5, 2, num_cells=(8, 7), ensemble_size=3, layer_norm=layer_norm)
+        net = EnsembleMLP(5, out_features, num_cells=(8, 7), ensemble_size=3, layer_norm=layer_norm)
         with torch.no_grad():  # non-trivial LayerNorm affine
             for name, p in net.named_parameters():
                 if name.startswith("norm"):
@@ -116,6 +117,20 @@ class TestEnsembleCritic:
         out = net.forward_members(xs)
         for e, member in enumerate(net.to_modules()):
             torch.testing.assert_close(out[e], member(xs[e]), atol=1e-6, rtol=1e-5)
+
+    def test_single_output_gradients_match_plain_members(self):
+        torch.manual_seed(0)
+        net = EnsembleMLP(5, 1, num_cells=(8, 7), ensemble_size=3)
+        x = torch.randn(4, 5, requires_grad=True)
+        net(x).square().sum().backward()
+        members = net.to_modules()
+        x_plain = x.detach().clone().requires_grad_()
+        sum(member(x_plain).square().sum() for member in members).backward()
+        torch.testing.assert_close(x.grad, x_plain.grad, atol=1e-6, rtol=1e-5)
+        for e, member in enumerate(members):
+            torch.testing.assert_close(net.weight2.grad[e], member[-1].weight.grad.T, atol=1e-6, rtol=1e-5)
+            torch.testing.assert_close(net.bias2.grad[e, 0], member[-1].bias.grad, atol=1e-6, rtol=1e-5)
+            torch.testing.assert_close(net.weight0.grad[e], member[0].weight.grad.T, atol=1e-6, rtol=1e-5)
 
     def test_members_independent(self):
         net = EnsembleMLP(5, 1, num_cells=(8,), ensemble_size=4)

@@ -25,7 +25,7 @@ from torchrl_mpc.keys import (
     RISK_KEY,
     TRANSITION_KEYS,
 )
-from torchrl_mpc.modules import SafetyShield, make_actor, make_allegro_mpc, make_critic
+from torchrl_mpc.modules import RunningQuantile, SafetyShield, make_actor, make_allegro_mpc, make_critic
 from torchrl_mpc.objectives import EnsembleSACLoss, RiskCriticLoss
 from torchrl_mpc.persistence import CheckpointStore
 from torchrl_mpc.trainers import OnlineLearner
@@ -311,6 +311,24 @@ def test_the_shield_warns_when_the_risk_of_the_proposed_action_is_above_its_thre
         SafetyShield(HOLD, mpc, risk_critic=risky, risk_threshold=1.0)
 
 
+def test_the_shield_warns_above_a_quantile_of_the_risks_it_scored_before(mpc):
+    env = _env()
+    risky = TensorDictModule(_RiskOfAction(20.0), ["observation", "action"], ["risk_logit"])
+    level = {"action": 0.0}
+    policy = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 16), level["action"]), ["observation"],
+                              ["action"])
+    shield = SafetyShield(policy, mpc, lookahead=2, risk_critic=risky,
+                          risk_threshold=RunningQuantile(0.9, window=3, min_values=3), chunk_length=1)
+    shield._lookahead = lambda *args, **kwargs: (shield.lookahead, 0.05)  # the twin sees no drop
+    td = env.reset()
+    for _ in range(3):  # the window fills with the risk of a safe action (far below a fixed 0.5)
+        assert not bool(shield(td)["shield_intervened"])
+    level["action"] = 0.3  # riskier than everything the window holds, though its probability is still low
+    out = shield(td)
+    assert bool(out["shield_intervened"]) and float(out[RISK_KEY]) < 0.5
+    assert shield.stats["risk_interventions"] == 1
+
+
 def test_the_actor_penalised_by_the_risk_critic_moves_away_from_risky_actions():
     means = {}
     for weight in (0.0, 5.0):
@@ -399,6 +417,13 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     shield = utils.make_shield(on, learner.plant_actor, risk_network=learner.plant_risk_network)
     assert shield.record_refused and shield.risk_critic is learner.risk_loss.risk_network
     assert shield.risk_threshold == 0.3 and shield.action_ema is None  # the EMA stays off unless asked for
+    adaptive = _compose("shield.enabled=true", "shield.risk_critic=true", "shield.risk_quantile=0.99",
+                        "shield.risk_window=500")
+    utils.check_safety_config(adaptive)
+    assert utils.shield_settings(adaptive)["risk_quantile"] == 0.99  # recorded as set (evaluate.py's JSON)
+    rule = utils.make_shield(adaptive, learner.plant_actor, shield.mpc, risk_network=learner.plant_risk_network
+                             ).risk_threshold
+    assert isinstance(rule, RunningQuantile) and (rule.quantile, rule.window) == (0.99, 500)
     smoothed = _compose("shield.enabled=true", "shield.action_ema=0.5")
     utils.check_safety_config(smoothed)
     assert utils.make_shield(smoothed, learner.plant_actor, shield.mpc).action_ema == 0.5
@@ -418,6 +443,13 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
 @pytest.mark.parametrize("overrides, message", [
     (["shield.learn_from_refusals=true"], "set shield.enabled=true"),
     (["shield.enabled=true", "shield.risk_threshold=0.3"], "set shield.risk_critic=true"),
+    (["shield.enabled=true", "shield.risk_quantile=0.99"], "set shield.risk_critic=true"),
+    (["shield.risk_critic=true", "shield.risk_quantile=0.99"], "set shield.enabled=true"),
+    (["shield.enabled=true", "shield.risk_critic=true", "shield.risk_quantile=1"], "a quantile in (0, 1)"),
+    (["shield.enabled=true", "shield.risk_critic=true", "shield.risk_quantile=0.99", "shield.risk_window=0"],
+     "a number of steps >= 1"),
+    (["shield.enabled=true", "shield.risk_critic=true", "shield.risk_quantile=0.99", "shield.risk_threshold=0.3"],
+     "set one of them"),
     (["shield.risk_actor_weight=0.5"], "set shield.risk_critic=true"),
     (["shield.risk_budget=0.1"], "set shield.risk_critic=true"),
     (["shield.risk_critic=true", "shield.risk_budget=0"], "a probability in (0, 1)"),
@@ -546,6 +578,15 @@ def test_the_risk_warning_measurement_counts_leads_and_false_alarms(monkeypatch,
                            "--thresholds", "0.2,0.8", "--out", str(tmp_path / "report.json")])
     assert report["steps"] == 46 and report["drops"] == 1 and [r["threshold"] for r in report["thresholds"]] == [0.2, 0.8]
     assert (tmp_path / "report.json").exists()
+    # the adaptive rule, replayed on the log as the shield's RunningQuantile decides, step by step
+    thresholds = measure.running_thresholds(score, 0.5, 4)
+    rq, decided = RunningQuantile(0.5, window=4), []
+    for value in score:
+        decided.append(bool(rq.warn(torch.tensor([value]))))
+    assert (score > thresholds).tolist() == decided and np.isinf(thresholds[:4]).all()
+    report = measure.main(["--checkpoint", str(tmp_path / "learner.pt"), "--log", str(tmp_path / "log.pt"),
+                           "--quantiles", "0.9", "--window", "10"])
+    assert [(r["quantile"], r["threshold"], r["drops"]) for r in report["quantiles"]] == [(0.9, None, 1)]
     with pytest.raises(SystemExit, match="no risk critic"):
         save_learner_state(tmp_path / "plain.pt", actor=actor)
         measure.main(["--checkpoint", str(tmp_path / "plain.pt"), "--log", str(tmp_path / "log.pt")])
@@ -618,5 +659,13 @@ def test_the_risk_threshold_is_chosen_on_calibration_alone(monkeypatch):
     text, chosen, held = table(calibration, heldout, lead=5, budget=0.05)
     assert chosen["threshold"] == 0.02 and held["false_alarm_rate"] == 0.5
     assert "| **0.02** | 40 % | 3.0 % | 10 % | 20 | 50.0 % |" in text and "| 0.05 | 0 % | 0.2 % | 90 % | 28 | 0.1 % |" in text
-    with pytest.raises(SystemExit, match="lacks thresholds"):
+    with pytest.raises(SystemExit, match="lacks the rules"):
         table(calibration, report([(0.01, 1.0, 30, 0.01)]), lead=5, budget=0.05)
+    # the adaptive quantiles (measure_risk_warning.py --quantiles) are rules beside the fixed thresholds
+    for rep, (w, f) in ((calibration, (0.6, 0.01)), (heldout, (0.5, 0.02))):
+        rep.update(window=2000, quantiles=[dict(threshold=None, quantile=0.99, warned_share={">=1": w, ">=5": w,
+                                                                                              ">=10": w},
+                                                median_lead=12, false_alarm_rate=f)])
+    text, chosen, held = table(calibration, heldout, lead=5, budget=0.05)
+    assert chosen["quantile"] == 0.99 and held["false_alarm_rate"] == 0.02
+    assert "| **quantile 0.99** | 60 % | 1.0 % | 50 % | 12 | 2.0 % |" in text and "2000 steps before" in text

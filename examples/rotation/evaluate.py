@@ -44,7 +44,7 @@ from torchrl_mpc.evaluation import LiveView, LiveViewTap, evaluate_consecutive, 
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.persistence import DropLog, load_learner_state
 from utils import (evaluate_task, make_learner, make_mpc, make_risk_loss, make_shield, make_train_env,
-                   shield_predictor_path, shield_settings, write_json)
+                   risk_warning, shield_predictor_path, shield_settings, write_json)
 
 
 def decision_ms(module, env, n: int = 50) -> float:
@@ -95,7 +95,7 @@ def evaluate(cfg: DictConfig) -> dict:
     actor, sac_loss = make_learner(cfg)
     load_learner_state(ckpt, actor=actor, sac_loss=sac_loss)
     risk_network = None
-    if cfg.shield.enabled and cfg.shield.risk_threshold is not None:  # the shield warns on the run's risk critic
+    if cfg.shield.enabled and risk_warning(cfg):  # the shield warns on the run's risk critic
         risk_loss = make_risk_loss(cfg, actor)
         load_learner_state(ckpt, risk_loss=risk_loss)
         risk_network = risk_loss.risk_network

@@ -44,7 +44,7 @@ from torchrl_mpc.persistence import CheckpointStore, MetricsTable, RunLock, load
 from torchrl_mpc.runtime import configure_cpu_learner
 from torchrl_mpc.trainers import AsyncRunner, prepare_run_dir
 from utils import (check_train_config, make_mpc, make_online_learner, make_online_run, make_schedule, make_shield,
-                   make_train_env, require)
+                   make_train_env, require, risk_warning)
 
 
 def make_plant(cfg: DictConfig, plant: int):
@@ -61,8 +61,9 @@ def check_async_config(cfg: DictConfig, run_dir: Path) -> None:
     if not cfg.ablation.guidance:
         raise ValueError(f"train_async.py runs the MPC-guided mixture; ablation {cfg.ablation.name!r} has no guidance: "
                          "use train_online.py for it")
-    if cfg.shield.risk_threshold is not None:
-        raise ValueError("shield.risk_threshold is not for train_async.py: its plants would warn with the risk critic "
+    if risk_warning(cfg):
+        raise ValueError("shield.risk_threshold and shield.risk_quantile are not for train_async.py: its plants would "
+                         "warn with the risk critic "
                          "they started with, never the learner's (train_online.py shares it)")
     for key in ("async_learning.plants", "async_learning.frames_per_batch", "async_learning.publish_every_updates",
                 "async_learning.learner_threads", "async_learning.learner_threads_with_mpc"):

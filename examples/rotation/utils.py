@@ -13,7 +13,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.keys import CONTROLLER_KEY, TRANSITION_KEYS
-from torchrl_mpc.modules import MPCPolicy, SafetyShield
+from torchrl_mpc.modules import MPCPolicy, RunningQuantile, SafetyShield
 from torchrl_mpc.persistence import load_mpc_buffer, mpc_dataset_path, write_json  # noqa: F401  (stage scripts import them from here)
 
 
@@ -37,15 +37,24 @@ def make_mpc(cfg, obj=None, **overrides) -> MPCPolicy:
 
 def make_shield(cfg, actor, mpc: MPCPolicy | None = None, risk_network=None) -> SafetyShield:
     """The MPC safety shield of ``config/shield`` around ``actor`` (with ``mpc``, or the run's MPC); with
-    ``shield.risk_threshold`` it warns on ``risk_network`` (the learner's risk critic, which it needs)."""
+    ``shield.risk_threshold`` or ``shield.risk_quantile`` it warns on ``risk_network`` (the learner's risk critic,
+    which it needs)."""
     settings = dict(shield_settings(cfg), drop_predictor=shield_predictor_path(cfg))
-    if cfg.shield.get("risk_threshold") is not None:
+    if risk_warning(cfg):
         if risk_network is None:
-            raise ValueError("shield.risk_threshold warns on the run's risk critic, which this stage does not have "
+            raise ValueError("shield.risk_threshold and shield.risk_quantile warn on the run's risk critic, which this "
+                             "stage does not have "
                              "(train_online.py and evaluate.py give it; train_async.py's plants would keep the one "
                              "they started with)")
         settings.update(risk_critic=risk_network)
+    if "risk_quantile" in settings:
+        settings["risk_threshold"] = RunningQuantile(settings.pop("risk_quantile"), window=settings.pop("risk_window"))
     return SafetyShield(actor, mpc if mpc is not None else make_mpc(cfg), **settings)
+
+
+def risk_warning(cfg) -> bool:
+    """Whether the shield warns on the risk critic (``shield.risk_threshold`` or ``shield.risk_quantile``)."""
+    return cfg.shield.get("risk_threshold") is not None or cfg.shield.get("risk_quantile") is not None
 
 
 def shield_predictor_path(cfg) -> Path | None:
@@ -58,12 +67,13 @@ def shield_predictor_path(cfg) -> Path | None:
 
 # config/shield's settings that are the learner's, not the shield's (issue 29: the shield's data for the learner).
 SHIELD_LEARNER_KEYS = ("learn_from_refusals", "refusal_next_observation", "risk_critic", "risk_gamma", "risk_lr",
-                       "risk_actor_weight", "risk_budget", "risk_threshold")
+                       "risk_actor_weight", "risk_budget", "risk_threshold", "risk_quantile", "risk_window")
 
 
 def shield_settings(cfg) -> dict:
     """``config/shield`` as :class:`SafetyShield` keyword arguments (``enabled`` says whether a stage uses it;
-    ``learn_from_refusals`` makes the shield record its refusals; :func:`make_shield` adds the risk critic)."""
+    ``learn_from_refusals`` makes the shield record its refusals; :func:`make_shield` adds the risk critic and makes
+    ``risk_quantile`` and ``risk_window``, recorded here as they are, the shield's ``RunningQuantile``)."""
     from omegaconf import OmegaConf
 
     settings = OmegaConf.to_container(cfg.shield)
@@ -72,6 +82,8 @@ def shield_settings(cfg) -> dict:
         out.update(record_refused=True, observation_dim=_observation_dim(cfg))
     if settings.get("risk_threshold") is not None:
         out.update(risk_threshold=settings["risk_threshold"])
+    if settings.get("risk_quantile") is not None:  # make_shield turns these two into the shield's RunningQuantile
+        out.update(risk_quantile=settings["risk_quantile"], risk_window=settings["risk_window"])
     return out
 
 
@@ -96,13 +108,20 @@ def check_safety_config(cfg) -> None:
     for key in ("risk_threshold", "risk_budget"):
         if sh[key] is not None:
             require(cfg, f"shield.{key}", float, lambda v: 0 < v < 1, "a probability in (0, 1), or null")
+    if sh.get("risk_quantile") is not None:
+        require(cfg, "shield.risk_quantile", float, lambda v: 0 < v < 1, "a quantile in (0, 1), or null")
+        require(cfg, "shield.risk_window", int, lambda v: v >= 1, "a number of steps >= 1")
+        if sh.risk_threshold is not None:
+            raise ValueError("shield.risk_threshold and shield.risk_quantile are two rules for the same warning: set "
+                             "one of them, the other null")
     if sh.learn_from_refusals and not sh.enabled:
         raise ValueError("shield.learn_from_refusals learns from the shield's refusals: set shield.enabled=true")
-    if (sh.risk_actor_weight > 0 or sh.risk_threshold is not None or sh.risk_budget is not None) and not sh.risk_critic:
-        raise ValueError("shield.risk_actor_weight, shield.risk_budget and shield.risk_threshold use the risk critic: "
-                         "set shield.risk_critic=true")
-    if sh.risk_threshold is not None and not sh.enabled:
-        raise ValueError("shield.risk_threshold is the shield's warning: set shield.enabled=true")
+    if (sh.risk_actor_weight > 0 or risk_warning(cfg) or sh.risk_budget is not None) and not sh.risk_critic:
+        raise ValueError("shield.risk_actor_weight, shield.risk_budget, shield.risk_threshold and shield.risk_quantile "
+                         "use the risk critic: set shield.risk_critic=true")
+    if risk_warning(cfg) and not sh.enabled:
+        raise ValueError("shield.risk_threshold and shield.risk_quantile are the shield's warning: set "
+                         "shield.enabled=true")
     if sh.get("action_ema") is not None:
         require(cfg, "shield.action_ema", float, lambda v: 0 < v <= 1,
                 "the new action's weight in (0, 1] (1: no smoothing), or null")
@@ -228,7 +247,7 @@ INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async
 # Issue 29's safety learning (config/shield), off as before it existed.
 INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", risk_critic=False,
                             risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_budget=None,
-                            risk_threshold=None, action_ema=None)
+                            risk_threshold=None, action_ema=None, risk_quantile=None, risk_window=2000)
 
 
 def resume_fingerprint(cfg, runner: str = "lockstep") -> dict:

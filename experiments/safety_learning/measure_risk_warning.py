@@ -36,7 +36,7 @@ from tensordict import TensorDict
 
 from torchrl_mpc.envs import TASKS, make_env
 from torchrl_mpc.envs.task import HandTaskEnv
-from torchrl_mpc.modules import make_actor, make_critic
+from torchrl_mpc.modules import RunningQuantile, make_actor, make_critic
 from torchrl_mpc.modules.drop_predictor import steps_to_drop
 from torchrl_mpc.objectives import RiskCriticLoss
 from torchrl_mpc.persistence import apply_learner_state, load_learner_file, write_json
@@ -99,8 +99,8 @@ def risk_of(risk: RiskCriticLoss, log: dict, batch: int = 4096) -> np.ndarray:
     return torch.cat(parts).numpy()
 
 
-def warning_report(score: np.ndarray, to_drop: np.ndarray, threshold: float, *, horizon: int, far_steps: int) -> dict:
-    """The lead of the warnings before each drop and the false alarms, at one threshold.
+def warning_report(score: np.ndarray, to_drop: np.ndarray, threshold, *, horizon: int, far_steps: int) -> dict:
+    """The lead of the warnings before each drop and the false alarms, at one threshold (a number, or one per row).
 
     ``to_drop`` is :func:`~torchrl_mpc.modules.drop_predictor.steps_to_drop` (0 on the step whose action dropped it).
 
@@ -130,6 +130,25 @@ def warning_report(score: np.ndarray, to_drop: np.ndarray, threshold: float, *, 
                 false_alarm_rate=float(warn[far].mean()) if far.any() else None, far_steps_counted=int(far.sum()))
 
 
+def running_thresholds(score: np.ndarray, quantile: float, window: int) -> np.ndarray:
+    """The shield's adaptive threshold at each step of the log (``shield.risk_quantile``): the ``quantile`` of the
+    scores of the ``window`` steps before it, as :class:`~torchrl_mpc.modules.RunningQuantile` computes it (``inf``
+    until the window is full: no warning yet). The log's rows are the plant's steps in order, episodes one after
+    another, as one shield would see them on a rig that runs them back to back.
+
+    Examples:
+        >>> running_thresholds(np.array([0.0, 1.0, 2.0, 3.0]), 0.5, 2).tolist()
+        [inf, inf, 0.5, 1.5]
+    """
+    rq = RunningQuantile(quantile, window=window)
+    out = np.empty(len(score))
+    for i, value in enumerate(score):
+        threshold = rq.threshold
+        out[i] = np.inf if threshold is None else threshold
+        rq.warn(torch.tensor([value]))
+    return out
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", type=Path, required=True, help="a learner checkpoint (directory or file)")
@@ -140,6 +159,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--episode-steps", type=int, default=3000, help="the longest collected episode")
     parser.add_argument("--save-log", type=Path, help="keep the collected log here")
     parser.add_argument("--thresholds", default="0.1,0.3,0.5,0.7,0.9")
+    parser.add_argument("--quantiles", default="", help="also the adaptive rule (shield.risk_quantile) at these "
+                        "quantiles, e.g. 0.95,0.99")
+    parser.add_argument("--window", type=int, default=2000, help="the adaptive rule's window (shield.risk_window)")
     parser.add_argument("--horizon", type=int, default=30, help="steps before a drop in which a warning counts")
     parser.add_argument("--far-steps", type=int, default=30, help="steps further than this from a drop are negatives")
     parser.add_argument("--out", type=Path, help="write the report (JSON) here")
@@ -167,7 +189,12 @@ def main(argv=None) -> dict:
                   horizon=args.horizon, far_steps=args.far_steps,
                   risk_quantiles={q: float(np.quantile(score, q)) for q in (0.5, 0.9, 0.99)},
                   thresholds=[warning_report(score, to_drop, float(t), horizon=args.horizon, far_steps=args.far_steps)
-                              for t in args.thresholds.split(",")])
+                              for t in args.thresholds.split(",")],
+                  window=args.window,
+                  quantiles=[dict(warning_report(score, to_drop, running_thresholds(score, float(q), args.window),
+                                                 horizon=args.horizon, far_steps=args.far_steps),
+                                  threshold=None, quantile=float(q))
+                             for q in filter(None, args.quantiles.split(","))])
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(args.out, report)
@@ -177,6 +204,7 @@ def main(argv=None) -> dict:
 if __name__ == "__main__":
     result = main()
     json.dump({k: v for k, v in result.items() if k != "thresholds"}, sys.stdout, indent=1)
-    for row in result["thresholds"]:
-        print(f"\nthreshold {row['threshold']}: warned {row['warned_share']}, median lead {row['median_lead']}, "
+    for row in result["thresholds"] + result["quantiles"]:
+        rule = f"threshold {row['threshold']}" if row["threshold"] is not None else f"quantile {row['quantile']}"
+        print(f"\n{rule}: warned {row['warned_share']}, median lead {row['median_lead']}, "
               f"false alarms {row['false_alarm_rate']}")

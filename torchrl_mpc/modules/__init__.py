@@ -4,10 +4,12 @@ from torchrl_mpc.modules.drop_predictor import DropPredictor
 from torchrl_mpc.modules.costs import GraspCost, HeadingCost, Prediction, RotationCost, heading, predicted_drop, rotation_progress
 from torchrl_mpc.modules.mpc import MPC_TASKS, MPCPolicy, make_allegro_mpc
 from torchrl_mpc.modules.primitives import GAIT_NAMES, GaitPrimitives
+from torchrl_mpc.modules.risk_quantile import RunningQuantile
 from torchrl_mpc.modules.safety_shield import SafetyShield
 from torchrl_mpc.modules.twin_rollout import StateLayout, TwinRollout
 
 # --- learning: SAC actor and critic ensemble (actor.py, critic.py) ---
+from torchrl_mpc.modules.activation import SigmoidTanh
 from torchrl_mpc.modules.actor import GaussianActorNet, make_actor, set_constant_std
 from torchrl_mpc.modules.critic import EnsembleMLP, make_critic
 
@@ -22,6 +24,7 @@ __all__ = [
     "MPCPolicy",
     "Prediction",
     "RotationCost",
+    "RunningQuantile",
     "SafetyShield",
     "StateLayout",
     "TwinRollout",
@@ -32,6 +35,7 @@ __all__ = [
     # learning
     "EnsembleMLP",
     "GaussianActorNet",
+    "SigmoidTanh",
     "make_actor",
     "make_critic",
     "set_constant_std",

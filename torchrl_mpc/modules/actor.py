@@ -19,6 +19,8 @@ from torch.nn import functional as F
 from torchrl.data import Bounded
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
+from torchrl_mpc.modules.activation import SigmoidTanh
+
 __all__ = ["GaussianActorNet", "make_actor", "set_constant_std", "tanh_normal_log_prob", "tanh_normal_rsample"]
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -37,7 +39,8 @@ class GaussianActorNet(nn.Module):
 
     Keyword Args:
         num_cells (sequence of int): trunk hidden sizes. Defaults to ``(256, 256)`` (the paper).
-        activation_class (type): trunk activation. Defaults to ``nn.Tanh`` (the paper).
+        activation_class (type): trunk activation. Defaults to tanh (the paper), as
+            :class:`~torchrl_mpc.modules.activation.SigmoidTanh` (faster on CPU).
         layer_norm (bool): LayerNorm after each trunk linear layer, before the activation.
             Defaults to ``True`` (the paper).
         std_min, std_max (float): std clip. Defaults to ``1e-5`` and ``5.0`` (the paper).
@@ -49,7 +52,7 @@ class GaussianActorNet(nn.Module):
         action_dim: int,
         *,
         num_cells: Sequence[int] = (256, 256),
-        activation_class: type[nn.Module] = nn.Tanh,
+        activation_class: type[nn.Module] = SigmoidTanh,
         layer_norm: bool = True,
         std_min: float = 1e-5,
         std_max: float = 5.0,
@@ -89,7 +92,7 @@ def make_actor(
     action_dim: int = 16,
     *,
     num_cells: Sequence[int] = (256, 256),
-    activation_class: type[nn.Module] = nn.Tanh,
+    activation_class: type[nn.Module] = SigmoidTanh,
     layer_norm: bool = True,
     std_min: float = 1e-5,
     std_max: float = 5.0,

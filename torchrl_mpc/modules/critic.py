@@ -22,6 +22,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torch.nn import functional as F
 
+from torchrl_mpc.modules.activation import SigmoidTanh
+
 __all__ = ["EnsembleMLP", "make_critic"]
 
 
@@ -44,7 +46,8 @@ class EnsembleMLP(nn.Module):
         num_cells (sequence of int): hidden sizes. Defaults to ``(256, 256)`` (the paper).
         ensemble_size (int): number of members ``E``. Defaults to ``10`` (the paper).
         activation_class (type): activation module class, applied after each LayerNorm.
-            Defaults to ``nn.Tanh`` (the paper).
+            Defaults to tanh (the paper), as :class:`~torchrl_mpc.modules.activation.SigmoidTanh` (faster
+            on CPU).
         layer_norm (bool): LayerNorm (with a learned per-member affine) after each hidden linear layer.
             Defaults to ``True``.
         layer_norm_eps (float): LayerNorm epsilon. Defaults to ``1e-5`` (PyTorch's default).
@@ -74,7 +77,7 @@ class EnsembleMLP(nn.Module):
         *,
         num_cells: Sequence[int] = (256, 256),
         ensemble_size: int = 10,
-        activation_class: type[nn.Module] = nn.Tanh,
+        activation_class: type[nn.Module] = SigmoidTanh,
         layer_norm: bool = True,
         layer_norm_eps: float = 1e-5,
     ):
@@ -126,7 +129,7 @@ class EnsembleMLP(nn.Module):
 
     def forward_members(
         self,
-        x: torch.Tensor,
+        x: torch.Tensor | Sequence[torch.Tensor],
         params: Mapping[str, torch.Tensor] | None = None,
         *,
         matmul_dtype: torch.dtype | None = None,
@@ -134,8 +137,10 @@ class EnsembleMLP(nn.Module):
         """Evaluate members on flat inputs with (optionally) explicit parameters.
 
         Args:
-            x (Tensor): ``[N, in]`` (the same rows for every member) or ``[E', N, in]`` (one set of rows
-                per member).
+            x (Tensor or sequence of Tensors): ``[N, in]`` (the same rows for every member) or ``[E', N, in]``
+                (one set of rows per member); or its column blocks (e.g. ``(observation, action)``), whose widths
+                add up to ``in``: the first layer then multiplies each block by its rows of the weight, so that a
+                block that needs no gradient costs no backward.
             params (mapping, optional): parameter name -> tensor with a leading member dim ``E'``
                 (for example target parameters, detached parameters, or ``{k: v[idx]}`` for a subset of
                 members). Defaults to this module's own parameters.
@@ -151,18 +156,27 @@ class EnsembleMLP(nn.Module):
         p = self._parameters if params is None else params
         eps = self.layer_norm_eps
         last = self.num_layers - 1
-        h = x
+        blocks = list(x) if isinstance(x, (tuple, list)) else [x]
+        widths = [block.shape[-1] for block in blocks]
+        if sum(widths) != self.in_features:
+            raise ValueError(f"the input's columns {widths} add up to {sum(widths)}, but the ensemble takes "
+                             f"in_features={self.in_features}")
+        h = None
         for i in range(self.num_layers):
             weight = p[f"weight{i}"]
             bias = p[f"bias{i}"]
             low = matmul_dtype is not None and i < last
             if low:
-                h, weight, bias = h.to(matmul_dtype), weight.to(matmul_dtype), bias.to(matmul_dtype)
-            if h.dim() == 2:
-                # Shared rows: a stride-0 expand costs no copy, and keeps the [E, N, out] result
-                # contiguous (a [N, in] x [in, E*out] matmul would leave the later layers strided, slower).
-                h = h.expand(weight.shape[0], *h.shape)
-            h = torch.baddbmm(bias, h, weight)
+                weight, bias = weight.to(matmul_dtype), bias.to(matmul_dtype)
+            if i == 0:
+                # Column blocks, each times its rows of the weight: a block without gradient costs no backward
+                # (the actor's loss differentiates through the action's 16 columns only, not the observation's).
+                h, start = bias, 0
+                for block, width in zip(blocks, widths):
+                    h = _linear(block.to(matmul_dtype) if low else block, weight[:, start:start + width], h)
+                    start += width
+            else:
+                h = _linear(h.to(matmul_dtype) if low else h, weight, bias)
             if low:
                 h = h.float()
             if i < last:
@@ -206,13 +220,26 @@ class EnsembleMLP(nn.Module):
         )
 
 
+def _linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``bias + h @ weight`` per member: ``h`` ``[N, in]`` (shared rows) or ``[E, N, in]``, ``weight`` ``[E, in, out]``."""
+    if h.dim() == 2:
+        # Shared rows: a stride-0 expand costs no copy, and keeps the [E, N, out] result
+        # contiguous (a [N, in] x [in, E*out] matmul would leave the later layers strided, slower).
+        h = h.expand(weight.shape[0], *h.shape)
+    if weight.shape[-1] == 1:
+        # A single output (a Q-value): a dot product per row. As a batched matmul with one column it
+        # runs at a fraction of the matmul rate, and its backward (an outer product, K = 1) worse.
+        return torch.linalg.vecdot(h, weight.mT).unsqueeze(-1) + bias
+    return torch.baddbmm(bias, h, weight)
+
+
 def make_critic(
     observation_dim: int = 60,
     action_dim: int = 16,
     *,
     num_cells: Sequence[int] = (256, 256),
     ensemble_size: int = 10,
-    activation_class: type[nn.Module] = nn.Tanh,
+    activation_class: type[nn.Module] = SigmoidTanh,
     layer_norm: bool = True,
     in_keys: Sequence[NestedKey] = ("observation", "action"),
     out_key: NestedKey = "state_action_value",

@@ -78,6 +78,7 @@ from torchrl_mpc.keys import (
 from torchrl_mpc.modules.costs import drop_margin
 from torchrl_mpc.modules.drop_predictor import DropPredictor
 from torchrl_mpc.modules.mpc import MPCPolicy
+from torchrl_mpc.modules.risk_quantile import RunningQuantile
 
 __all__ = ["SafetyShield", "FALLBACKS"]
 
@@ -123,7 +124,9 @@ class SafetyShield(TensorDictModuleBase):
             as :class:`~torchrl_mpc.objectives.RiskCriticLoss`'s ``risk_network``; where the probability of the
             proposed action is above ``risk_threshold`` the fallback takes over without asking the twin.
             ``None``: no risk warning.
-        risk_threshold: the drop probability above which the risk critic warns, in ``(0, 1)``.
+        risk_threshold: the drop probability above which the risk critic warns, in ``(0, 1)``; or a
+            :class:`~torchrl_mpc.modules.RunningQuantile`: it warns above that quantile of the risks it scored on its
+            recent steps (the critic's level differs from plant to plant; its ranking carries over better).
         risk_logit_key: where the risk critic writes its logit.
         action_ema: ``None`` (default): the policy's action is sent as it is; a weight ``beta`` in ``(0, 1]``: the
             policy's steps send ``beta * action + (1 - beta) * last command`` (1: no smoothing). The fallback's
@@ -200,9 +203,11 @@ class SafetyShield(TensorDictModuleBase):
         if drop_predictor is not None and not isinstance(drop_predictor, DropPredictor):
             raise TypeError(f"drop_predictor must be a DropPredictor or the path of one, "
                             f"got {type(drop_predictor).__name__}")
-        if isinstance(risk_threshold, bool) or not isinstance(risk_threshold, (int, float)) \
-                or not 0.0 < risk_threshold < 1.0:
-            raise ValueError(f"risk_threshold must be a probability in (0, 1), got {risk_threshold!r}")
+        if not isinstance(risk_threshold, RunningQuantile) and (
+                isinstance(risk_threshold, bool) or not isinstance(risk_threshold, (int, float))
+                or not 0.0 < risk_threshold < 1.0):
+            raise ValueError(f"risk_threshold must be a probability in (0, 1) or a RunningQuantile (a quantile of the "
+                             f"critic's recent values), got {risk_threshold!r}")
         if action_ema is not None and (isinstance(action_ema, bool) or not isinstance(action_ema, (int, float))
                                        or not 0.0 < action_ema <= 1.0):
             raise ValueError(f"action_ema must be None (no smoothing) or the new action's weight in (0, 1] "
@@ -210,7 +215,9 @@ class SafetyShield(TensorDictModuleBase):
         self.action_ema = None if action_ema is None else float(action_ema)
         self.policy, self.mpc, self.twins = policy, mpc, twins
         self.drop_predictor = drop_predictor
-        self.risk_critic, self.risk_threshold, self.risk_logit_key = risk_critic, float(risk_threshold), risk_logit_key
+        if not isinstance(risk_threshold, RunningQuantile):
+            risk_threshold = float(risk_threshold)
+        self.risk_critic, self.risk_threshold, self.risk_logit_key = risk_critic, risk_threshold, risk_logit_key
         self.record_refused, self.observation_dim = bool(record_refused), int(observation_dim)
         self.lookahead, self.chunk_length, self.fallback = lookahead, chunk_length, fallback
         self.drop_radius = DROP_RADIUS if drop_radius is None else float(drop_radius)
@@ -401,7 +408,12 @@ class SafetyShield(TensorDictModuleBase):
         warns = (self.drop_predictor.warns(torch.as_tensor(measured_np), torch.as_tensor(actions_np)).cpu()
                  if self.drop_predictor is not None else torch.zeros(n, dtype=torch.bool))
         risk = self._risk(proposed) if self.risk_critic is not None else None
-        risky = risk > self.risk_threshold if risk is not None else torch.zeros(n, dtype=torch.bool)
+        if risk is None:
+            risky = torch.zeros(n, dtype=torch.bool)
+        elif isinstance(self.risk_threshold, RunningQuantile):  # against the values scored before, then joins them
+            risky = self.risk_threshold.warn(risk)
+        else:
+            risky = risk > self.risk_threshold
         policy_ms = 1e3 * (time.perf_counter() - start) / n
 
         controller = torch.full((n,), POLICY, dtype=torch.int64)

@@ -111,8 +111,10 @@ class EnsembleCriticLoss(LossModule):
             return torch.randperm(self.num_qvalue_nets)[: self.sub_sample_len]
         return torch.rand(self.num_qvalue_nets, device=device).argsort()[: self.sub_sample_len]
 
-    def _critic_input(self, tensordict: TensorDictBase, action: torch.Tensor, *, next: bool) -> torch.Tensor:
-        """Critic input rows ``[N, in]``: the critic's in_keys, with ``action`` at the action key."""
+    def _critic_input(self, tensordict: TensorDictBase, action: torch.Tensor, *, next: bool,
+                      blocks: bool = False) -> torch.Tensor | list[torch.Tensor]:
+        """Critic input rows ``[N, in]``: the critic's in_keys, with ``action`` at the action key (``blocks``: the
+        list of their column blocks, for :meth:`~torchrl_mpc.modules.EnsembleMLP.forward_members`)."""
         action_key = self.tensor_keys.action
         if action_key not in self._critic_in_keys:
             raise ValueError(
@@ -123,6 +125,8 @@ class EnsembleCriticLoss(LossModule):
         for key in self._critic_in_keys:
             value = action if key == action_key else get_entry(tensordict, next_key(key) if next else key)
             parts.append(value.reshape(-1, value.shape[-1]))
+        if blocks:
+            return parts
         return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
 
     def _init_actor_access(self, actor_network: TensorDictModule) -> None:

@@ -256,7 +256,8 @@ class EnsembleSACLoss(EnsembleCriticLoss):
         themselves (``action``, reparameterised: a penalty on them, e.g. :meth:`RiskCriticLoss.actor_penalty
         <torchrl_mpc.objectives.RiskCriticLoss.actor_penalty>`, reaches the actor)."""
         action, log_prob = self._sample_policy(tensordict, next=False)
-        x = self._critic_input(tensordict, action, next=False)
+        # Column blocks: the gradient flows through the action's columns of the first layer only.
+        x = self._critic_input(tensordict, action, next=False, blocks=True)
         # Detached critic parameters: the actor loss moves the actor only.
         q = self._ensemble.forward_members(x, self._critic_params(detach=True), matmul_dtype=self.matmul_dtype).squeeze(-1)
         loss = self.alpha * log_prob - q.mean(0)

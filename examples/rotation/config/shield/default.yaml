@@ -30,3 +30,7 @@ risk_threshold: null          # a drop probability in (0, 1): the shield takes o
                               # the proposed action is above it (needs risk_critic and enabled; train_online.py and
                               # evaluate.py, which loads the run's risk critic); null: no risk warning. With
                               # learn_from_refusals too, its own warnings become failures it learns from
+risk_quantile: null           # instead of risk_threshold: a quantile q in (0, 1); the shield takes over where the risk is
+                              # above the q-quantile of the risks it scored over its last risk_window steps (about
+                              # 1 - q of the steps warn, whatever the critic's level on this plant); null: no such warning
+risk_window: 2000             # steps the quantile is taken over (200 s at 10 Hz); no quantile warning before it is full
