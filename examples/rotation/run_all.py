@@ -71,6 +71,19 @@ def install_pretrained(name: str, pretrain_dir: Path) -> dict:
     return meta
 
 
+def settings_line(scale: str, overrides: list[str]) -> str:
+    """The report's line on the online stage's settings: the scale's, then the run's own overrides, if any.
+
+    Examples:
+        >>> settings_line("paper", ["env.gap=hardware-v2"])
+        "The `paper` scale's online settings (`config/scales.yaml`): `the paper defaults`; this run's own overrides, \
+applied after them: `env.gap=hardware-v2`."
+    """
+    line = (f"The `{scale}` scale's online settings (`config/scales.yaml`): "
+            f"`{' '.join(load_scales()[scale]['train']) or 'the paper defaults'}`")
+    return line + (f"; this run's own overrides, applied after them: `{' '.join(overrides)}`." if overrides else ".")
+
+
 def run_stage(script: str, config_name: str, overrides: list[str]) -> None:
     """One stage in this process: ``<script>``'s hydra ``main`` called with ``config/<config_name>.yaml`` composed
     with ``overrides``, which is what ``python <script> <overrides>`` runs, without another interpreter paying for
@@ -227,8 +240,7 @@ def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, sta
         f"{summary['online_minutes']:.1f} simulated online minutes of MPC-guided SAC ({summary['drops']} training drops, "
         f"{summary['updates']} critic updates), then the learned policy alone on fresh plant episodes, beside the MPC "
         f"({'its own collection episodes' if mpc.get('source') == 'collection' else 'evaluated on the same plant'}).", "",
-        f"The `{args.scale}` scale's online settings (`config/scales.yaml`): "
-        f"`{' '.join(load_scales()[args.scale]['train']) or 'the paper defaults'}`.", "",
+        settings_line(args.scale, args.overrides), "",
         "| controller | successes | rotation speed (deg/s) | drops | decision time (ms) |", "|---|---|---|---|---|",
         row("learned policy", policy, final["policy_decision_ms"]),
         *([row(mpc_name, mpc, mpc_ms)] if mpc else []), "",
