@@ -31,6 +31,7 @@ def test_gradient_is_the_gradient_of_tanh():
     exact = 1 - torch.tanh(x32.detach().double()) ** 2
     assert (x32.grad.double() - exact).abs().max() < 1e-6
 
+
 def test_it_works_under_vmap_as_stock_redq_loss_calls_it():
     x = torch.randn(3, 4, MIN_NUMEL // 4)
     torch.testing.assert_close(torch.func.vmap(_SigmoidTanhFunction.apply)(x), torch.tanh(x), atol=3e-7, rtol=0)

@@ -555,10 +555,16 @@ def test_the_report_names_the_runs_own_overrides_beside_the_scales(monkeypatch):
     monkeypatch.syspath_prepend(str(EXAMPLES))
     from run_all import load_scales, settings_line
 
+    import doctest
+
+    import run_all
+
+    assert doctest.testmod(run_all).failed == 0  # settings_line's Examples run as written
     plain = settings_line("small", [])
     assert " ".join(load_scales()["small"]["train"]) in plain and "own overrides" not in plain
     assert settings_line("small", ["env.gap=hardware-v2", "train:online.total_steps=6000"]).endswith(
         "this run's own overrides, applied after them: `env.gap=hardware-v2 train:online.total_steps=6000`.")
+
 
 def test_the_report_states_the_starting_learners_level_beside_the_later_ones(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(EXAMPLES))

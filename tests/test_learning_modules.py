@@ -150,6 +150,18 @@ class TestEnsembleCritic:
         sub = net.forward_members(x, {k: v[idx] for k, v in net.named_parameters()})
         torch.testing.assert_close(sub, net.forward_members(x)[idx])
 
+    def test_column_blocks_match_the_concatenated_input(self):
+        torch.manual_seed(0)
+        net = EnsembleMLP(7, 1, num_cells=(8,), ensemble_size=3)
+        obs, act = torch.randn(4, 5), torch.randn(4, 2)
+        torch.testing.assert_close(net.forward_members((obs, act)), net.forward_members(torch.cat([obs, act], -1)))
+        per_member = torch.randn(3, 4, 2)  # shared rows beside per-member rows
+        torch.testing.assert_close(net.forward_members((obs, per_member), matmul_dtype=torch.bfloat16),
+                                   net.forward_members(torch.cat([obs.expand(3, 4, 5), per_member], -1),
+                                                       matmul_dtype=torch.bfloat16))
+        with pytest.raises(ValueError, match="add up to 6, but the ensemble takes in_features=7"):
+            net.forward_members((obs, act[:, :1]))
+
     def test_bf16_matmul_close(self):
         torch.manual_seed(0)
         net = EnsembleMLP(76, 1, num_cells=(256, 256), ensemble_size=3)

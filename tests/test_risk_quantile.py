@@ -42,3 +42,10 @@ def test_a_batch_longer_than_the_window_keeps_its_last_values():
 def test_bad_settings_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         RunningQuantile(**kwargs)
+
+
+def test_a_value_that_is_not_finite_neither_warns_nor_spoils_the_window():
+    rq = RunningQuantile(0.5, window=3)
+    rq.warn(torch.tensor([1.0, 2.0, 3.0]))
+    assert rq.warn(torch.tensor([float("nan"), float("inf"), 10.0])).tolist() == [False, True, True]
+    assert rq.state_dict()["values"].tolist() == [2.0, 3.0, 10.0]

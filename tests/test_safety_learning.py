@@ -469,7 +469,8 @@ def test_the_rotation_examples_safety_settings_are_checked(monkeypatch, override
         utils.check_safety_config(_compose(*overrides))
 
 
-def test_the_lockstep_driver_learns_from_the_shields_refusals_and_its_risk_and_resumes(tmp_path, mpc):
+@pytest.mark.parametrize("adaptive", [False, True])  # True: the shield's risk threshold is a RunningQuantile
+def test_the_lockstep_driver_learns_from_the_shields_refusals_and_its_risk_and_resumes(tmp_path, mpc, adaptive):
     from torchrl_mpc.collectors import ChunkSchedule
     from torchrl_mpc.trainers import LockstepRunner, OnlineRun
 
@@ -481,7 +482,8 @@ def test_the_lockstep_driver_learns_from_the_shields_refusals_and_its_risk_and_r
                         total_steps=total)
         # the scripted unsafe policy acts behind the shield, the MPC guides some chunks; the learner learns from both
         shield = SafetyShield(SHAKE, mpc, lookahead=5, chunk_length=3, record_refused=True,
-                              risk_critic=learner.plant_risk_network, risk_threshold=0.99)
+                              risk_critic=learner.plant_risk_network,
+                              risk_threshold=RunningQuantile(0.9, window=100, min_values=5) if adaptive else 0.99)
         runner = LockstepRunner(run, make_env("rotation", gap="nominal", seed=0, max_episode_steps=30), policy=shield,
                                 mpc=mpc, schedule=ChunkSchedule(p0=0.7, ramp_steps=30, chunk_length=4),
                                 frames_per_batch=10, total_steps=total, seed=0)
@@ -492,9 +494,13 @@ def test_the_lockstep_driver_learns_from_the_shields_refusals_and_its_risk_and_r
     assert summary["online_steps"] == 20 and c["refused_transitions"] == shield.stats["interventions"] >= 1
     assert len(learner.replay) == 20 + c["refused_transitions"] and c["updates"] > 0
     assert learner.last_losses["loss_risk"] == learner.last_losses["loss_risk"]  # the risk critic learned (not nan)
-    resumed, _, summary = lockstep(40)  # resumes from the 20-step checkpoint: replay rows and counters agree
+    before = shield.risk_threshold.state_dict()["values"].clone() if adaptive else None
+    resumed, resumed_shield, summary = lockstep(40)  # resumes from the 20-step checkpoint: replay rows and counters agree
     assert summary["online_steps"] == 40 and resumed.counters["refused_transitions"] >= c["refused_transitions"]
     assert len(resumed.replay) == 40 + resumed.counters["refused_transitions"]
+    if adaptive:  # the window came back with the checkpoint, and the resumed steps joined it
+        after = resumed_shield.risk_threshold.state_dict()["values"]
+        assert len(before) == 20 and len(after) == 40 and torch.equal(after[:20], before)
 
 
 @pytest.mark.slow
@@ -578,6 +584,9 @@ def test_the_risk_warning_measurement_counts_leads_and_false_alarms(monkeypatch,
                            "--thresholds", "0.2,0.8", "--out", str(tmp_path / "report.json")])
     assert report["steps"] == 46 and report["drops"] == 1 and [r["threshold"] for r in report["thresholds"]] == [0.2, 0.8]
     assert (tmp_path / "report.json").exists()
+    import doctest
+
+    assert doctest.testmod(measure).failed == 0  # its Examples (warning_report, running_thresholds) run as written
     # the adaptive rule, replayed on the log as the shield's RunningQuantile decides, step by step
     thresholds = measure.running_thresholds(score, 0.5, 4)
     rq, decided = RunningQuantile(0.5, window=4), []

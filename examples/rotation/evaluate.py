@@ -140,7 +140,8 @@ def _evaluate(cfg: DictConfig, run: Path, actor, shield, view) -> dict:
         stem = Path(e.output).stem
         result["time_to_fall"] = time_to_fall_test(cfg, actor, run / f"{stem}.time_to_fall.drops.csv", view=view)
         if shield is not None:
-            shield.reset()  # its counters and timings from here on are this test's (the consecutive test's are above)
+            shield.reset()  # its counters and timings from here on are this test's (the consecutive test's are above);
+            # an adaptive risk threshold keeps its window: the same plant, as on a rig that runs the tests back to back
             shielded = time_to_fall_test(cfg, shield, run / f"{stem}.time_to_fall.shield.drops.csv", view=view,
                                          name="time_to_fall_shield")
             shielded.update(shield=shield_settings(cfg), intervention_rate=shield.intervention_rate,

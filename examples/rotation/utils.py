@@ -48,6 +48,9 @@ def make_shield(cfg, actor, mpc: MPCPolicy | None = None, risk_network=None) -> 
                              "they started with)")
         settings.update(risk_critic=risk_network)
     if "risk_quantile" in settings:
+        if "risk_threshold" in settings:  # evaluate.py builds a shield without check_safety_config
+            raise ValueError("shield.risk_threshold and shield.risk_quantile are two rules for the same warning: set "
+                             "one of them, the other null")
         settings["risk_threshold"] = RunningQuantile(settings.pop("risk_quantile"), window=settings.pop("risk_window"))
     return SafetyShield(actor, mpc if mpc is not None else make_mpc(cfg), **settings)
 

@@ -1,18 +1,20 @@
 """The risk critic's warning, calibration against held-out, with the threshold chosen on calibration only.
 
-Reads two reports of ``measure_risk_warning.py`` (the same thresholds, on calibration plant seeds and on held-out
-ones) and writes a markdown table: per threshold, the share of drops warned at least ``--lead`` steps ahead, the
-median lead and the false-alarm rate on each split. The chosen threshold is picked from the calibration columns alone,
-by a rule fixed here: among the thresholds whose false alarms stay within ``--false-alarm-budget`` (each one hands the
-plant to the fallback), the one that warns the most drops at least ``--lead`` steps ahead (ties: the higher
-threshold, fewer false alarms).
+Reads two reports of ``measure_risk_warning.py`` (the same thresholds and ``--quantiles``, on calibration plant seeds
+and on held-out ones) and writes a markdown table: per warning rule (a fixed threshold, or the adaptive quantile of
+``shield.risk_quantile``), the share of drops warned at least ``--lead`` steps ahead, the median lead and the
+false-alarm rate on each split. The chosen rule is picked from the calibration columns alone, by a rule fixed here:
+among the rules whose false alarms stay within ``--false-alarm-budget`` (each one hands the plant to the fallback),
+the one that warns the most drops at least ``--lead`` steps ahead (ties: fewer false alarms, then the higher threshold
+or quantile).
 
     python experiments/safety_learning/risk_table.py \
         experiments/safety_learning/results/hardware-v2_shield_learn_seed0_min45_calibration.json \
         experiments/safety_learning/results/hardware-v2_shield_learn_seed0_min45_heldout.json \
         --out experiments/safety_learning/results/hardware-v2_shield_learn_seed0_min45.md
 
-The last line printed: ``chosen: T heldout_warned: W heldout_false_alarms: F``.
+The last line printed: ``chosen: T heldout_warned: W heldout_false_alarms: F`` (``T``: a threshold, or
+``quantile=Q``).
 """
 from __future__ import annotations
 

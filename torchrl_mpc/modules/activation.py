@@ -47,8 +47,8 @@ class _SigmoidTanhFunction(torch.autograd.Function):
 
 
 # Below this many elements the three kernels and the autograd.Function's Python cost more than torch.tanh saves
-# (fwd + bwd on 2 cores: torch.tanh is faster on the actor's [256, 256], even on a 2-member [2, 256, 256], and
-# about half as fast on the critics' [10, 256, 256]).
+# (forward and backward on 2 cores: torch.tanh is faster on the actor's [256, 256], about as fast on a 2-member
+# [2, 256, 256], the REDQ target's, which is this size, and takes about twice as long on the critics' [10, 256, 256]).
 MIN_NUMEL = 1 << 17
 
 

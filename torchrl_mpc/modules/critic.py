@@ -161,6 +161,12 @@ class EnsembleMLP(nn.Module):
         if sum(widths) != self.in_features:
             raise ValueError(f"the input's columns {widths} add up to {sum(widths)}, but the ensemble takes "
                              f"in_features={self.in_features}")
+        if matmul_dtype is not None and len(blocks) > 1:
+            # One low-precision matmul, as for a single tensor: block partial sums would round twice.
+            members = max((block.shape[0] for block in blocks if block.dim() == 3), default=None)
+            if members is not None:
+                blocks = [block.expand(members, *block.shape) if block.dim() == 2 else block for block in blocks]
+            blocks, widths = [torch.cat(blocks, -1)], [self.in_features]
         h = None
         for i in range(self.num_layers):
             weight = p[f"weight{i}"]

@@ -57,12 +57,13 @@ class RunningQuantile:
         return float(torch.quantile(self._values[: self._seen], self.quantile))
 
     def warn(self, values: torch.Tensor) -> torch.Tensor:
-        """Whether each of ``values`` (a 1-D tensor, e.g. one risk per env) is above the threshold of the values
-        seen before them; then add them to the window. Returns a bool tensor of their shape."""
+        """Whether each of ``values`` (e.g. one risk per env, flattened) is above the threshold of the values seen
+        before them; then add them to the window. Returns a 1-D bool tensor, one entry per value. A value that is
+        not finite (a broken critic) does not join the window, which it would spoil (a NaN does not warn)."""
         values = torch.as_tensor(values, dtype=torch.float32).detach().reshape(-1).cpu()
         threshold = self.threshold
         warns = values > threshold if threshold is not None else torch.zeros(values.shape, dtype=torch.bool)
-        for value in values[-self.window:]:  # a batch larger than the window keeps its last values
+        for value in values[torch.isfinite(values)][-self.window:]:  # a batch longer than the window: its last
             self._values[self._next] = value
             self._next = (self._next + 1) % self.window
             self._seen = min(self._seen + 1, self.window)

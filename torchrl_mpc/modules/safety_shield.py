@@ -257,7 +257,7 @@ class SafetyShield(TensorDictModuleBase):
             [REFUSED_ACTION_KEY, PREDICTED_OBSERVATION_KEY] if self.record_refused else [])
 
     def reset(self) -> None:
-        """Forget every env's intervention and the counters."""
+        """Forget every env's intervention and the counters (an adaptive risk threshold keeps its window of risks)."""
         self._remaining = {}
         self.stats = {key: 0 for key in self.stats}
         self._decision_ms = []

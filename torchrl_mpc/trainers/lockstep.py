@@ -12,6 +12,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from torchrl_mpc.collectors import ChunkSchedule, ScaffoldedCollector
+from torchrl_mpc.modules.risk_quantile import RunningQuantile
 from torchrl_mpc.trainers.online_run import OnlineRun
 
 __all__ = ["LockstepRunner"]
@@ -93,6 +94,11 @@ class LockstepRunner:
                                              frames_per_batch=frames_per_batch, total_frames=-1, seed=seed)
         if self.collector.mixture is not None:
             run.extra.setdefault("schedule", self.collector.mixture)
+        # A shield's adaptive risk threshold judges each step against the risks before it: its window goes with
+        # the checkpoint, so that a resumed run warns as the uninterrupted one would.
+        risk_rule = getattr(policy, "risk_threshold", None)
+        if isinstance(risk_rule, RunningQuantile):
+            run.extra.setdefault("risk_quantile", risk_rule)
 
     def row_extra(self) -> dict:
         """The scheduled chance that a new chunk is the MPC's (0 without guidance)."""
