@@ -127,15 +127,27 @@ if __name__ == "__main__":
     print(plot_runs(run_dir, run_dir / "curves.png"))
 
 
+def collection_reference(summary: dict) -> dict:
+    """The MPC's results as ``evaluate.py`` writes them (``final.json``'s ``mpc``), from its collection's
+    ``mpc_data/summary.json`` (its attempts until the demonstrations were kept), with ``source="collection"``."""
+    return dict(successes=summary["successes"], trials=summary["attempts"],
+                success_rate=summary["successes"] / max(summary["attempts"], 1),
+                rotation_speed_deg_s=summary.get("speed_deg_s"), eval_drops=summary["drops"], source="collection")
+
+
+def reference_level(mpc: dict) -> dict:
+    """The MPC's level for :func:`plot_runs`, from its results (evaluated, or :func:`collection_reference`)."""
+    return dict(label="MPC", note="its collection" if mpc.get("source") == "collection" else "evaluated",
+                success_rate=mpc.get("success_rate"), rotation_speed_deg_s=mpc.get("rotation_speed_deg_s"))
+
+
 def mpc_level(path: Path) -> dict | None:
     """The MPC's level for :func:`plot_runs`: its evaluation in an ``evaluate.py`` result (``final.json``), or its
     attempts in a collection's ``mpc_data/summary.json`` (the main job's small scale evaluates no MPC episodes)."""
     data = json.loads(Path(path).read_text())
     if "attempts" in data and "mpc" not in data:  # a collection summary
-        return dict(label="MPC", note="its collection", success_rate=data["successes"] / max(data["attempts"], 1),
-                    rotation_speed_deg_s=data.get("speed_deg_s"))
-    mpc = data.get("mpc")
-    return dict(label="MPC", **{k: mpc.get(k) for k in ("success_rate", "rotation_speed_deg_s")}) if mpc else None
+        return reference_level(collection_reference(data))
+    return reference_level(data["mpc"]) if data.get("mpc") else None
 
 
 def main() -> None:

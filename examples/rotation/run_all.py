@@ -31,6 +31,8 @@ import yaml
 
 HERE = Path(__file__).parent
 PRETRAINED = HERE / "pretrained"
+if str(HERE.parent / "results") not in sys.path:  # the results tooling (plots.py), imported where it is used
+    sys.path.insert(0, str(HERE.parent / "results"))
 ABLATIONS = sorted(p.stem for p in (HERE / "config" / "ablation").glob("*.yaml"))
 STAGE_KEYS = ("collect", "pretrain", "train", "evaluate")
 
@@ -134,14 +136,10 @@ def main() -> None:
     summary = json.loads((run / "summary.json").read_text())
     final = json.loads((run / "final.json").read_text())
     mpc, mpc_ms = mpc_reference(Path(run_dir), final)
-    # the curves with the MPC's level (the results tooling lives in examples/results/; in this process, which has
-    # paid for its imports once)
-    sys.path.insert(0, str(HERE.parent / "results"))
-    from plots import plot_runs
+    # the curves with the MPC's level (the results tooling, in this process, which has paid for its imports once)
+    from plots import plot_runs, reference_level
 
-    level = dict(label="MPC", note="its collection" if mpc.get("source") == "collection" else "evaluated",
-                 success_rate=mpc.get("success_rate"), rotation_speed_deg_s=mpc.get("rotation_speed_deg_s"))
-    plot_runs(Path(run_dir), Path(run_dir) / "curves.png", reference=level if mpc else None)
+    plot_runs(Path(run_dir), Path(run_dir) / "curves.png", reference=reference_level(mpc) if mpc else None)
     headline = dict(
         ablation=args.ablation,
         seed=args.seed,
@@ -216,10 +214,10 @@ def mpc_reference(run_dir: Path, final: dict) -> tuple[dict, float]:
     path = run_dir / "mpc_data" / "summary.json"
     if not path.exists():
         return {}, float("nan")
-    c = json.loads(path.read_text())
-    return (dict(successes=c["successes"], trials=c["attempts"], success_rate=c["successes"] / max(c["attempts"], 1),
-                 rotation_speed_deg_s=c.get("speed_deg_s"), eval_drops=c["drops"], source="collection"),
-            c["plan_ms_p50"])
+    from plots import collection_reference
+
+    summary = json.loads(path.read_text())
+    return collection_reference(summary), summary["plan_ms_p50"]
 
 
 def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, start_from, mpc: dict,

@@ -48,9 +48,7 @@ def make_shield(cfg, actor, mpc: MPCPolicy | None = None, risk_network=None) -> 
                              "they started with)")
         settings.update(risk_critic=risk_network)
     if "risk_quantile" in settings:
-        if "risk_threshold" in settings:  # evaluate.py builds a shield without check_safety_config
-            raise ValueError("shield.risk_threshold and shield.risk_quantile are two rules for the same warning: set "
-                             "one of them, the other null")
+        check_one_risk_rule(cfg)  # evaluate.py builds a shield without check_safety_config
         settings["risk_threshold"] = RunningQuantile(settings.pop("risk_quantile"), window=settings.pop("risk_window"))
     return SafetyShield(actor, mpc if mpc is not None else make_mpc(cfg), **settings)
 
@@ -96,6 +94,13 @@ def _observation_dim(cfg) -> int:
     return TASKS[cfg.env.task].obs_dim
 
 
+def check_one_risk_rule(cfg) -> None:
+    """``shield.risk_threshold`` and ``shield.risk_quantile`` are two rules for one warning: at most one is set."""
+    if cfg.shield.get("risk_threshold") is not None and cfg.shield.get("risk_quantile") is not None:
+        raise ValueError("shield.risk_threshold and shield.risk_quantile are two rules for the same warning: set one "
+                         "of them, the other null")
+
+
 def check_safety_config(cfg) -> None:
     """``config/shield``'s learning settings: in range, and each with what it needs."""
     sh = cfg.shield
@@ -114,9 +119,7 @@ def check_safety_config(cfg) -> None:
     if sh.get("risk_quantile") is not None:
         require(cfg, "shield.risk_quantile", float, lambda v: 0 < v < 1, "a quantile in (0, 1), or null")
         require(cfg, "shield.risk_window", int, lambda v: v >= 1, "a number of steps >= 1")
-        if sh.risk_threshold is not None:
-            raise ValueError("shield.risk_threshold and shield.risk_quantile are two rules for the same warning: set "
-                             "one of them, the other null")
+        check_one_risk_rule(cfg)
     if sh.learn_from_refusals and not sh.enabled:
         raise ValueError("shield.learn_from_refusals learns from the shield's refusals: set shield.enabled=true")
     if (sh.risk_actor_weight > 0 or risk_warning(cfg) or sh.risk_budget is not None) and not sh.risk_critic:

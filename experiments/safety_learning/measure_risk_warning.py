@@ -145,7 +145,7 @@ def running_thresholds(score: np.ndarray, quantile: float, window: int) -> np.nd
     for i, value in enumerate(score):
         threshold = rq.threshold
         out[i] = np.inf if threshold is None else threshold
-        rq.warn(torch.tensor([value]))
+        rq.add(torch.tensor([value]))  # the shield's warn(): judged against the threshold above, then added
     return out
 
 

@@ -63,11 +63,17 @@ class RunningQuantile:
         values = torch.as_tensor(values, dtype=torch.float32).detach().reshape(-1).cpu()
         threshold = self.threshold
         warns = values > threshold if threshold is not None else torch.zeros(values.shape, dtype=torch.bool)
+        self.add(values)
+        return warns
+
+    def add(self, values: torch.Tensor) -> None:
+        """Add ``values`` to the window without judging them (:meth:`warn` judges, then adds); values that are not
+        finite are left out."""
+        values = torch.as_tensor(values, dtype=torch.float32).detach().reshape(-1).cpu()
         for value in values[torch.isfinite(values)][-self.window:]:  # a batch longer than the window: its last
             self._values[self._next] = value
             self._next = (self._next + 1) % self.window
             self._seen = min(self._seen + 1, self.window)
-        return warns
 
     def state_dict(self) -> dict:
         """The window's values in their order of arrival (oldest first), for a checkpoint."""
