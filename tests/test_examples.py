@@ -551,6 +551,15 @@ def test_without_mpc_episodes_the_mpc_level_comes_from_its_own_collection(monkey
         label="MPC", note="its collection", success_rate=5 / 6, rotation_speed_deg_s=25.0)
 
 
+def test_the_curves_cli_writes_only_where_it_is_told(tiny_run, tmp_path):
+    # examples/results/plots.py RUN_DIR --out FILE: the figure at FILE, with the MPC's level, and nothing else
+    before = (tiny_run / "curves.png").read_bytes()
+    proc = run("plots.py", str(tiny_run), "--out", str(tmp_path / "c.png"), "--reference",
+               str(tiny_run / "mpc_data" / "summary.json"))
+    assert proc.stdout.strip().splitlines() == [str(tmp_path / "c.png")] and (tmp_path / "c.png").stat().st_size > 0
+    assert (tiny_run / "curves.png").read_bytes() == before
+
+
 def test_the_report_names_the_runs_own_overrides_beside_the_scales(monkeypatch):
     monkeypatch.syspath_prepend(str(EXAMPLES))
     from run_all import load_scales, settings_line

@@ -120,13 +120,6 @@ def plot_ppo(rows: list[dict], out: Path) -> Path:
     return out
 
 
-if __name__ == "__main__":
-    import sys
-
-    run_dir = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/rotation")
-    print(plot_runs(run_dir, run_dir / "curves.png"))
-
-
 def collection_reference(summary: dict) -> dict:
     """The MPC's results as ``evaluate.py`` writes them (``final.json``'s ``mpc``), from its collection's
     ``mpc_data/summary.json`` (its attempts until the demonstrations were kept), with ``source="collection"``."""
