@@ -556,7 +556,7 @@ def test_the_lagrange_multiplier_grows_while_the_actor_is_riskier_than_its_budge
     assert "log_lagrange" in risk.state_dict() and "optim_lagrange" in learner.components()
 
 
-def test_the_risk_warning_measurement_counts_leads_and_false_alarms(monkeypatch, tmp_path):
+def test_the_risk_warning_measurement_counts_leads_and_false_alarms(monkeypatch, tmp_path, capsys):
     monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "experiments" / "safety_learning"))
     import measure_risk_warning as measure
     from torchrl_mpc.modules.drop_predictor import steps_to_drop
@@ -596,6 +596,11 @@ def test_the_risk_warning_measurement_counts_leads_and_false_alarms(monkeypatch,
     report = measure.main(["--checkpoint", str(tmp_path / "learner.pt"), "--log", str(tmp_path / "log.pt"),
                            "--quantiles", "0.9", "--window", "10"])
     assert [(r["quantile"], r["threshold"], r["drops"]) for r in report["quantiles"]] == [(0.9, None, 1)]
+    for bad, message in ((["--quantiles", "1.5"], "quantile must lie in (0, 1)"), (["--quantiles", "high"], "'high'"),
+                         (["--quantiles", "0.9", "--window", "0"], "window must be an int >= 1")):
+        with pytest.raises(SystemExit) as exit_:  # argparse's error, before the checkpoint or any step is read
+            measure.main(["--checkpoint", str(tmp_path / "missing.pt"), "--collect-steps", "10", *bad])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
     with pytest.raises(SystemExit, match="no risk critic"):
         save_learner_state(tmp_path / "plain.pt", actor=actor)
         measure.main(["--checkpoint", str(tmp_path / "plain.pt"), "--log", str(tmp_path / "log.pt")])

@@ -168,6 +168,12 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if (args.log is None) == (args.collect_steps <= 0):
         parser.error("give a --log or --collect-steps N, one of them")
+    try:  # bad rules fail here, before any step is collected
+        quantiles = [float(q) for q in filter(None, args.quantiles.split(","))]
+        for q in quantiles:
+            RunningQuantile(q, window=args.window)
+    except ValueError as err:
+        parser.error(f"--quantiles {args.quantiles!r} --window {args.window}: {err}")
     actor, risk = load_learner(args.checkpoint)
     if args.log is not None:
         log = torch.load(args.log, weights_only=True)
@@ -191,10 +197,10 @@ def main(argv=None) -> dict:
                   thresholds=[warning_report(score, to_drop, float(t), horizon=args.horizon, far_steps=args.far_steps)
                               for t in args.thresholds.split(",")],
                   window=args.window,
-                  quantiles=[dict(warning_report(score, to_drop, running_thresholds(score, float(q), args.window),
+                  quantiles=[dict(warning_report(score, to_drop, running_thresholds(score, q, args.window),
                                                  horizon=args.horizon, far_steps=args.far_steps),
-                                  threshold=None, quantile=float(q))
-                             for q in filter(None, args.quantiles.split(","))])
+                                  threshold=None, quantile=q)
+                             for q in quantiles])
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(args.out, report)
