@@ -589,6 +589,25 @@ def test_the_report_states_the_starting_learners_level_beside_the_later_ones(mon
     assert learning_lines(tmp_path) == []  # no minute-0 evaluation: nothing to compare with
 
 
+def test_the_report_says_when_the_best_evaluations_learner_was_deployed(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    from run_all import deployed_lines
+
+    assert deployed_lines(tmp_path, dict(checkpoint="checkpoint")) == []  # the last learner: nothing to add
+    best = dict(online_step=1800, online_minutes=3.0, scores=dict(success_rate=1.0, rotation_speed_deg_s=71.5))
+    (tmp_path / "best.json").write_text(json.dumps(best))
+    [line, _] = deployed_lines(tmp_path, dict(checkpoint="best.pt"))
+    assert "online minute 3's: success_rate 1, rotation_speed_deg_s 71.5" in line and "not necessarily its last" in line
+    (tmp_path / "best.json").write_text(json.dumps(dict(best, online_step=0, online_minutes=0.0)))
+    assert "the starting learner's" in deployed_lines(tmp_path, dict(checkpoint="best.pt"))[0]
+
+
+def test_keep_best_must_be_a_bool(tmp_path):
+    proc = run("train_online.py", f"run_dir={tmp_path}", "eval.keep_best=3", check=False)
+    assert proc.returncode != 0 and "eval.keep_best=3 is not allowed: it must be true or false" in proc.stderr + proc.stdout
+    assert not (tmp_path / "online").exists()
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
 def test_a_cuda_learner_without_cuda_fails_before_any_work(tmp_path):
     proc = run("train_online.py", f"run_dir={tmp_path}", "learner.device=cuda", check=False)

@@ -1,7 +1,8 @@
 """Stage 4: evaluate a trained policy (and optionally the MPC) on fresh plant episodes, and plot.
 
 Loads the actor from the run's last checkpoint, ``<run_dir>/online/<run_name>/checkpoint/`` (``run_name``
-defaults to ``<ablation>_seed<seed>``; ``evaluate.checkpoint`` picks another there, e.g. a snapshot file)
+defaults to ``<ablation>_seed<seed>``; ``evaluate.checkpoint`` picks another there, e.g. a snapshot file, or
+``best.pt``, the best periodic evaluation's learner of a run trained with ``eval.keep_best=true``)
 and, on plants seeded apart from training:
 
 - runs ``evaluate.episodes`` policy-only rotation episodes with the deterministic actor, or, with

@@ -204,6 +204,19 @@ def learning_lines(run: Path) -> list[str]:
             "episodes.", ""]
 
 
+def deployed_lines(run: Path, final: dict) -> list[str]:
+    """The report's line on which learner the final evaluation ran: the run's last one, or (``eval.keep_best``,
+    ``evaluate.checkpoint=best.pt``) the one of its best periodic evaluation, with that evaluation's figures."""
+    if final.get("checkpoint") != "best.pt":
+        return []
+    best = json.loads((run / "best.json").read_text())
+    scores = ", ".join(f"{k} {v:.3g}" for k, v in best["scores"].items())
+    when = "the starting learner's" if best["online_step"] == 0 else f"online minute {best['online_minutes']:.3g}'s"
+    return [f"The learned policy above is the run's best periodic evaluation's learner ({when}: {scores}; "
+            "`eval.keep_best`, ranked by success, then speed), not necessarily its last; the curve below shows every "
+            "evaluation.", ""]
+
+
 def mpc_reference(run_dir: Path, final: dict) -> tuple[dict, float]:
     """The MPC's level beside the policy's, and its decision (or plan) time in ms: ``evaluate.py``'s MPC episodes
     when it ran some (``evaluate.mpc_episodes``), else the run's own MPC collection (``mpc_data/summary.json``: the
@@ -242,7 +255,7 @@ def write_report(run_dir: Path, run: Path, final: dict, summary: dict, args, sta
         "| controller | successes | rotation speed (deg/s) | drops | decision time (ms) |", "|---|---|---|---|---|",
         row("learned policy", policy, final["policy_decision_ms"]),
         *([row(mpc_name, mpc, mpc_ms)] if mpc else []), "",
-        *learning_lines(run), "![training curves](curves.png)", "",
+        *deployed_lines(run, final), *learning_lines(run), "![training curves](curves.png)", "",
     ]
     video = final.get("video")
     if video:

@@ -250,6 +250,7 @@ RETIRED = dict(online=dict(mpc_anchor_weight=0.0, mpc_anchor_steps=None, actor_d
 # Settings added since, with the value that behaves as before they existed: a checkpoint without them resumes.
 INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async_learning=dict(async_learning=dict(
     utd_warning=0.5, backend="process", ray_plant_resources=None, mpc_deadline=None)))
+INTRODUCED["eval"] = dict(keep_best=False)
 # Issue 29's safety learning (config/shield), off as before it existed.
 INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", risk_critic=False,
                             risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_budget=None,
@@ -380,6 +381,8 @@ def check_train_config(cfg, run_dir: Path) -> None:
     for key in ("optim.actor_lr", "optim.critic_lr", "optim.alpha_lr"):
         require(cfg, key, float, lambda v: v > 0, "a number > 0")
     require(cfg, "optim.actor_warmup_updates", int, lambda v: v >= 0, "an integer >= 0")
+    if not isinstance(cfg.eval.keep_best, bool):
+        raise ValueError(f"eval.keep_best={cfg.eval.keep_best!r} is not allowed: it must be true or false")
     if any(k % o.frames_per_batch for k in cfg.snapshot_steps):
         raise ValueError(f"snapshot_steps {list(cfg.snapshot_steps)} must be multiples of online.frames_per_batch "
                          f"({o.frames_per_batch}): snapshots are taken between collection batches")
@@ -483,6 +486,10 @@ def make_evaluation(cfg):
     return evaluate
 
 
+# eval.keep_best ranks the evaluations by success, then speed (a policy that succeeds slowly beats one that drops)
+BEST_BY = ("success_rate", "rotation_speed_deg_s")
+
+
 def make_online_run(cfg, out: Path, learner, *, generation, dataset_id, runner: str = "lockstep"):
     """The :class:`~torchrl_mpc.trainers.OnlineRun` of ``config/train.yaml``: cadence, fingerprint, records."""
     from omegaconf import OmegaConf
@@ -492,7 +499,7 @@ def make_online_run(cfg, out: Path, learner, *, generation, dataset_id, runner: 
     return OnlineRun(learner, out, evaluate=make_evaluation(cfg), eval_every=cfg.eval.every_steps,
                      checkpoint_every=cfg.checkpoint_every_steps, fingerprint=resume_fingerprint(cfg, runner),
                      resume_from=generation, retired=RETIRED, introduced=INTRODUCED, meta=dict(mpc_dataset=dataset_id),
-                     snapshot_steps=list(cfg.snapshot_steps),
+                     snapshot_steps=list(cfg.snapshot_steps), keep_best=BEST_BY if cfg.eval.keep_best else (),
                      logger=make_logger(cfg, out, "online" if runner == "lockstep" else "online_async"),
                      total_steps=cfg.online.total_steps, desc=f"{runner} {cfg.ablation.name}",
                      summary=dict(ablation=OmegaConf.to_container(cfg.ablation), seed=cfg.seed, obj=cfg.env.obj,

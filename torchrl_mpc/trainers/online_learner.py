@@ -430,11 +430,17 @@ class OnlineLearner:
                                   "inconsistent")
         self.sync_plant_actor()
 
+    def _snapshot_components(self, fingerprint: Mapping) -> dict[str, Any]:
+        risk = dict(risk_loss=self.risk_loss) if self.risk_loss is not None else {}
+        return dict(actor=self.actor, sac_loss=self.loss, **risk, config=dict(fingerprint), counters=dict(self.counters))
+
+    def snapshot_state(self, *, fingerprint: Mapping) -> dict[str, Any]:
+        """What :meth:`save_snapshot` writes, as a copy (it does not change as training goes on)."""
+        return copy.deepcopy(learner_state(**self._snapshot_components(fingerprint)))
+
     def save_snapshot(self, path, *, fingerprint: Mapping) -> None:
         """The learner alone (actor, critics, targets, temperature) as one file, e.g. at 20 online minutes."""
-        risk = dict(risk_loss=self.risk_loss) if self.risk_loss is not None else {}
-        save_learner_state(path, actor=self.actor, sac_loss=self.loss, **risk, config=dict(fingerprint),
-                           counters=dict(self.counters))
+        save_learner_state(path, **self._snapshot_components(fingerprint))
 
 
 def _item(value: torch.Tensor) -> float:

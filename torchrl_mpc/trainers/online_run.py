@@ -5,7 +5,9 @@ caller's evaluation (policy-only episodes on a plant that training never touches
 counters, metrics and the last losses to ``evaluations.csv`` (and to a TorchRL logger, if given); every
 training drop is a row of ``drops.csv`` and every evaluation drop one of ``eval_drops.csv``
 (:class:`~torchrl_mpc.persistence.DropLog`); every ``checkpoint_every`` steps the learner commits one
-checkpoint generation; at ``snapshot_steps`` the learner alone is kept as ``snapshot_step<N>.pt``.
+checkpoint generation; at ``snapshot_steps`` the learner alone is kept as ``snapshot_step<N>.pt``; with
+``keep_best`` the learner of the best evaluation so far is kept as ``best.pt`` (what a lab deploys after a run whose
+last minutes went worse than an earlier one, as SB3's ``EvalCallback`` keeps its best model).
 
 The cadence lives in the learner's counters (``next_eval``, ``next_checkpoint``, ``eval_rows``), so a resumed
 run evaluates and checkpoints at the same steps as an uninterrupted one, and rows logged after the
@@ -13,13 +15,18 @@ checkpoint it resumes from are dropped from the CSV files before it goes on.
 """
 from __future__ import annotations
 
+import io
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
+
+from torchrl_mpc.atomic_files import write_bytes_atomic
 
 from torchrl_mpc.persistence import CheckpointError, CheckpointStore, DropLog, Generation, MetricsTable, write_json
 from torchrl_mpc.trainers.online_learner import OnlineLearner
@@ -27,6 +34,7 @@ from torchrl_mpc.trainers.online_learner import OnlineLearner
 __all__ = ["Evaluate", "OnlineRun"]
 
 RECORDS = "records/"  # the run's CSV records inside a checkpoint generation, as they were when it was committed
+BEST_FILE = "best.pt"  # the best evaluation's learner: in the run's folder, and in every generation since it
 
 #: ``evaluate(policy, online_step=..., drop_log=...) -> metrics``: policy-only episodes on an evaluation plant,
 #: each drop a row of ``drop_log``; the metrics are scalars (``success_rate``, ``rotation_speed_deg_s``, ...).
@@ -58,6 +66,12 @@ class OnlineRun:
         total_steps (int): the run's length, for the progress bar.
         desc (str): the progress bar's label.
         summary (Mapping, optional): fixed entries of ``summary.json`` beside the counters (e.g. the ablation).
+        keep_best (Sequence[str]): evaluation metrics to rank the evaluations by, in order (higher is better,
+            compared as a tuple, NaN lowest), e.g. ``("success_rate", "rotation_speed_deg_s")``; the learner of the
+            best one so far is kept as ``best.pt`` (a :meth:`OnlineLearner.save_snapshot` file with a ``best``
+            entry: its step and scores) and ``best.json`` beside it. Ties keep the earlier one. Every checkpoint
+            generation holds it too, so a resumed run's ``best.pt`` is the one of the timeline it resumes.
+            Defaults to ``()``: none kept.
 
     Examples:
         >>> import tempfile
@@ -76,6 +90,17 @@ class OnlineRun:
         (True, ['0', '0.0'])
         >>> learner.counters["next_eval"], learner.counters["next_checkpoint"]
         (600, 600)
+
+        Keeping the learner of the best evaluation (a fresh learner: this one's minute 0 is done):
+
+        >>> learner = OnlineLearner(actor, loss, MixedReplayBuffer(None, offline_ratio=0.0, batch_size=8),
+        ...                         actor_lr=3e-4, critic_lr=3e-5, alpha_lr=1e-4)
+        >>> run = OnlineRun(learner, tempfile.mkdtemp(), evaluate=lambda policy, **kw: {"success_rate": 0.5},
+        ...                 eval_every=600, checkpoint_every=600, fingerprint={"seed": 0}, keep_best=("success_rate",))
+        >>> run.begin()  # doctest: +ELLIPSIS
+        ...
+        >>> run.best
+        {'online_step': 0, 'scores': {'success_rate': 0.5}}
     """
 
     def __init__(
@@ -97,7 +122,11 @@ class OnlineRun:
         total_steps: int = 0,
         desc: str = "online",
         summary: Mapping[str, Any] | None = None,
+        keep_best: Sequence[str] = (),
     ):
+        if isinstance(keep_best, str) or not all(isinstance(k, str) and k for k in keep_best):
+            raise ValueError(f"keep_best={keep_best!r} is not allowed: it must be a sequence of metric names, e.g. "
+                             "('success_rate', 'rotation_speed_deg_s'), or () to keep none")
         for name, value in dict(eval_every=eval_every, checkpoint_every=checkpoint_every).items():
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}={value!r} is not allowed: it must be an integer >= 1")
@@ -112,12 +141,19 @@ class OnlineRun:
             counters.setdefault(key, value)
         self.resume_from, self.retired, self.introduced = resume_from, retired, introduced
         self.total_steps, self.desc, self.summary = total_steps, desc, dict(summary or {})
+        self.keep_best = tuple(keep_best)
+        self._best: dict | None = None  # online_step, scores, the file's bytes
         self.table = self.drop_log = self.eval_drop_log = self.bar = None  # opened by begin()
         self._start = time.perf_counter()
 
     @property
     def resuming(self) -> bool:
         return self.resume_from is not None
+
+    @property
+    def best(self) -> dict | None:
+        """The best evaluation so far (``online_step`` and ``scores``), ``None`` before any or without ``keep_best``."""
+        return None if self._best is None else dict(online_step=self._best["online_step"], scores=self._best["scores"])
 
     @property
     def wall_s(self) -> float:
@@ -162,6 +198,11 @@ class OnlineRun:
         self.bar = tqdm(total=self.total_steps, initial=counters["online_steps"], desc=self.desc, unit="step",
                         mininterval=2.0)
         self._start = time.perf_counter() - counters["wall_s"]
+        if self.keep_best:
+            self._restore_best()
+        elif self.resuming and BEST_FILE in self.resume_from.files:
+            raise ValueError(f"{self.resume_from.path} kept its best evaluation's learner, this run has no keep_best: "
+                             "resume with the same keep_best")
         if not self.resuming:
             self.checkpoint()
         if counters["online_steps"] == 0 and counters["next_eval"] == 0:
@@ -203,6 +244,8 @@ class OnlineRun:
                           ("eval_drops.csv", self.eval_drop_log)):
             log.sync()  # on disk before the generation that counts its rows
             records[RECORDS + name] = log.snapshot()
+        if self._best is not None:
+            records[BEST_FILE] = self._best["data"]
         self.learner.save(self.store, fingerprint=self.fingerprint, extra=self.extra, meta=self.meta, files=records)
 
     def evaluate(self, row_extra: Callable[[], Mapping[str, Any]] | None = None, *, at: int | None = None) -> dict:
@@ -224,6 +267,8 @@ class OnlineRun:
         counters["row_online_steps"], counters["row_mpc_steps"] = counters["online_steps"], counters["mpc_steps"]
         self.table.append(row)
         counters["eval_rows"] += 1
+        if self.keep_best:
+            self._consider_best(row, step)
         while counters["next_eval"] <= step:
             counters["next_eval"] += self.eval_every
         if self.logger is not None:
@@ -231,6 +276,48 @@ class OnlineRun:
                 self.logger.log_scalar(key, float(value), step=step)
         self.bar.set_postfix(success=row.get("success_rate"), drops=row["drops"])
         return row
+
+    def _consider_best(self, row: Mapping[str, Any], step: int) -> None:
+        """Keep the learner as ``best.pt`` if this evaluation ranks above the best so far."""
+        missing = [k for k in self.keep_best if k not in row]
+        if missing:
+            raise KeyError(f"keep_best ranks by {missing}, which this run's evaluation rows lack (they have "
+                           f"{sorted(row)})")
+        scores = {k: float(row[k]) for k in self.keep_best}
+        rank = tuple(-math.inf if math.isnan(v) else v for v in scores.values())
+        if self._best is not None and rank <= self._best["rank"]:
+            return
+        state = self.learner.snapshot_state(fingerprint=self.fingerprint)
+        state["best"] = dict(online_step=step, scores=scores, ranked_by=list(self.keep_best))
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        self._best = dict(online_step=step, scores=scores, rank=rank, data=buffer.getvalue())
+        self._write_best()
+
+    def _write_best(self) -> None:
+        """``best.pt`` and ``best.json`` from the best so far (or neither, before any)."""
+        pt, js = self.out / BEST_FILE, self.out / "best.json"
+        if self._best is None:
+            pt.unlink(missing_ok=True)
+            js.unlink(missing_ok=True)
+            return
+        write_bytes_atomic(pt, self._best["data"])
+        write_json(js, dict(self.best, online_minutes=self._best["online_step"] / 600.0, ranked_by=list(self.keep_best),
+                            file=BEST_FILE))
+
+    def _restore_best(self) -> None:
+        """The best so far of the generation resumed (files written after it belong to a timeline that is gone)."""
+        self._best = None
+        if self.resuming and BEST_FILE in self.resume_from.files:
+            data = bytes(self.resume_from.read_bytes(BEST_FILE))
+            best = torch.load(io.BytesIO(data), weights_only=True)["best"]
+            if list(best["ranked_by"]) != list(self.keep_best):
+                raise ValueError(f"{self.resume_from.path} ranked its best evaluation by {best['ranked_by']}, this run "
+                                 f"by {list(self.keep_best)}: resume with the same keep_best")
+            scores = {k: float(v) for k, v in best["scores"].items()}
+            self._best = dict(online_step=int(best["online_step"]), scores=scores, data=data,
+                              rank=tuple(-math.inf if math.isnan(v) else v for v in scores.values()))
+        self._write_best()
 
     def finish(self, **extra: Any) -> dict:
         """Close the progress bar and write ``summary.json`` (the counters, ``online_minutes`` and ``extra``)."""

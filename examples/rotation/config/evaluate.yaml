@@ -25,7 +25,8 @@ evaluate:
   time_to_fall_episodes: 0    # fixed-length episodes on a continuous plant, timing the first drop (0: skip); with
                               # shield.enabled=true also behind the shield
   time_to_fall_s: 30.0        # each one's length (s; in-hand rotation papers report time-to-fall over 30 s)
-  checkpoint: checkpoint      # in online/<ablation>_seed<seed>/: the last one (checkpoint/), or snapshot_step12000.pt (20 min)
+  checkpoint: checkpoint      # in online/<ablation>_seed<seed>/: the last one (checkpoint/), snapshot_step12000.pt (20 min),
+                              # or best.pt (the best periodic evaluation's learner: train's eval.keep_best=true)
   output: final.json          # written next to it
   seed_offset: 20000          # evaluation plants are seeded apart from training and periodic evals
   video: null                 # a path (relative to run_dir): an mp4 of the policy alone on a continuous plant, drops

@@ -48,6 +48,8 @@ eval:
   every_steps: 600            # evaluate every simulated online minute
   episodes: 5                 # policy-only episodes per evaluation (paper: 5)
   max_steps: 900              # 90 s
+  keep_best: false            # also keep the learner of the best evaluation so far (success rate, then speed) as
+                              # online/<run>/best.pt (evaluate.checkpoint=best.pt deploys it; not in the paper)
 
 async_learning:               # train_async.py only: plants on the clock in their own processes, learner beside them
   plants: 1                   # plants (rigs) feeding the one learner, one TorchRL worker process each
