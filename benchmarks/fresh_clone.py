@@ -8,6 +8,11 @@ the times it records the machine's speed (the plant's MuJoCo model stepped alone
 
     python benchmarks/fresh_clone.py                 # both commands (about half an hour on a small machine)
     python benchmarks/fresh_clone.py --only tests    # reruns that row; the other one stays as it was
+    python benchmarks/fresh_clone.py --only main_job --load 2   # a machine about half as fast: two busy loops beside it
+
+With ``--load N`` (N CPU-bound processes for as long as it runs, as ``benchmarks/realtime.py --load`` does) the raw
+MuJoCo rate is measured with them running, so the file says how slow the emulated machine was; it writes
+``fresh_clone_load<N>.json``.
 
 Last line: ``main_job_min: X tests_min: Y raw_mujoco_x: Z``; writes ``benchmarks/results/fresh_clone.json``.
 """
@@ -39,16 +44,33 @@ def readme_commands(readme: str) -> list[str]:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=NAMES, default=None, help="run one of the two commands")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "fresh_clone.json")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default: benchmarks/results/fresh_clone.json, or fresh_clone_load<N>.json with --load N")
+    parser.add_argument("--load", type=int, default=0, help="CPU-bound processes to run beside it (0: none)")
     args = parser.parse_args(argv)
+    if args.load < 0:
+        parser.error(f"--load {args.load} is not allowed: it must be >= 0")
+    if args.out is None:
+        args.out = ROOT / "benchmarks" / "results" / ("fresh_clone.json" if not args.load else
+                                                      f"fresh_clone_load{args.load}.json")
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from realtime import raw_realtime_factor
 
-    raw = raw_realtime_factor()
-    load = os.getloadavg()
+    load = os.getloadavg()  # other work on the machine, before ours starts
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
+    try:
+        return _run(args, raw_realtime_factor(), load)  # the raw rate with the burners running: the emulated machine's
+    finally:
+        for burner in burners:
+            burner.kill()
+            burner.wait()
+
+
+def _run(args, raw: float, load) -> dict:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     result = dict(commit=commit, raw_mujoco_realtime_factor=round(raw, 1), load_average_before=[round(x, 2) for x in load],
-                  cpu=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), commands={})
+                  cpu=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), load_processes=args.load,
+                  commands={})
     with tempfile.TemporaryDirectory(prefix="fresh_clone_") as tmp:
         clone = Path(tmp) / "torchrl_mpc"
         subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)

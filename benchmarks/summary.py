@@ -157,10 +157,19 @@ def _realtime_load(d):
         f", {d['load_processes']} CPU-bound process(es) beside it"), measured, target
 
 
+def _fresh_clone_load(d):
+    what, measured, target = _fresh_clone(d)
+    return (what.replace("`fresh_clone.py`", f"`fresh_clone.py --load {d['load_processes']}`", 1)
+            + f", {d['load_processes']} CPU-bound process(es) beside it (a slower machine)", measured, target)
+
+
 def rule(stem: str):
-    """The row rule of a results file (``realtime_load<N>`` shares the real-time one)."""
+    """The row rule of a results file (``realtime_load<N>`` shares the real-time one, ``fresh_clone_load<N>`` the
+    fresh clone's)."""
     if re.fullmatch(r"realtime_load\d+", stem):
         return _realtime_load
+    if re.fullmatch(r"fresh_clone_load\d+", stem):
+        return _fresh_clone_load
     return RULES.get(stem)
 
 

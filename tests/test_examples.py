@@ -602,6 +602,24 @@ def test_the_report_says_when_the_best_evaluations_learner_was_deployed(monkeypa
     assert "the starting learner's" in deployed_lines(tmp_path, dict(checkpoint="best.pt"))[0]
 
 
+def test_keep_best_keeps_the_best_evaluations_learner_and_evaluate_deploys_it(tiny_run, tmp_path):
+    import csv
+
+    run_dir = with_tiny_inputs(tiny_run, tmp_path / "r")
+    run("train_online.py", f"run_dir={run_dir}", "online.total_steps=40", *TINY_TRAIN, "eval.keep_best=true")
+    online = run_dir / "online" / "full_seed0"
+    rows = list(csv.DictReader((online / "evaluations.csv").open()))
+    ranked = [(float(r["success_rate"]), float(r["rotation_speed_deg_s"] or "nan")) for r in rows]
+    ranked = [tuple(-float("inf") if v != v else v for v in r) for r in ranked]
+    expected = int(rows[ranked.index(max(ranked))]["online_steps"])  # the first of the highest
+    best = json.loads((online / "best.json").read_text())
+    assert best["online_step"] == expected and torch.load(online / "best.pt", weights_only=True)["best"] == dict(
+        online_step=expected, scores=best["scores"], ranked_by=["success_rate", "rotation_speed_deg_s"])
+    run("evaluate.py", f"run_dir={run_dir}", "network.num_cells=[32,32]", "evaluate.episodes=1", "env.max_steps=10",
+        "evaluate.checkpoint=best.pt")
+    assert json.loads((online / "final.json").read_text())["checkpoint"] == "best.pt"
+
+
 def test_keep_best_must_be_a_bool(tmp_path):
     proc = run("train_online.py", f"run_dir={tmp_path}", "eval.keep_best=3", check=False)
     assert proc.returncode != 0 and "eval.keep_best=3 is not allowed: it must be true or false" in proc.stderr + proc.stdout

@@ -1,10 +1,12 @@
 """Deploy the best periodic evaluation's learner instead of the last one, judged afterwards on finished runs.
 
-For each ``run_all.py`` run (made with a snapshot at every periodic evaluation, as ``calibrate.sh`` does), the
+For each ``run_all.py`` run made with a snapshot at every periodic evaluation (as ``calibrate.sh`` does), the
 evaluation ranked best by ``eval.keep_best``'s rule (success rate, then speed; the earlier of a tie; minute 0, the
 starting learner, included) names a learner; ``evaluate.py`` runs it on the same fresh plant episodes as the run's
 own final evaluation (``best_final.json`` beside ``final.json``), so that the two deployment rules meet the same
-plants. Then one table over all runs: <out>/results.md; the last line is the summary.
+plants. A run made with ``eval.keep_best=true`` (its final evaluation is of ``best.pt``) gets its last learner
+evaluated the same way instead (``last_final.json``). Then one table over all runs: <out>/results.md; the last
+line is the summary.
 
     python experiments/demo_steady/select_best.py /work/runs/demo_steady/{C,H}/seed7000{3,4,5} \
         --out experiments/demo_steady/calibration --title "..."
@@ -75,13 +77,22 @@ def main() -> None:
         rows = [r for r in csv.DictReader((online / "evaluations.csv").open()) if r["success_rate"] not in ("", "nan")]
         best = best_row(rows)
         step = int(float(best["online_steps"]))
-        out = online / "best_final.json"
-        if not out.exists():  # the same evaluation as the run's own (evaluate's seed_offset), another learner
-            run_stage("evaluate.py", "evaluate", [f"run_dir={run_dir.resolve()}", f"seed={seed}", "ablation=full",
-                                                  "evaluate.episodes=5", "evaluate.mpc_episodes=0", "evaluate.video=null",
-                                                  f"evaluate.checkpoint={learner_file(online, step)}",
-                                                  f"evaluate.output={out.name}"])
-        last, chosen = json.loads((online / "final.json").read_text())["policy"], json.loads(out.read_text())["policy"]
+        final = json.loads((online / "final.json").read_text())
+        if final.get("checkpoint") == "best.pt":  # a run with eval.keep_best deployed its best: evaluate its last too
+            kept = json.loads((online / "best.json").read_text())["online_step"]
+            if kept != step:
+                raise SystemExit(f"{online}: best.json says step {kept}, the rule on evaluations.csv step {step}")
+            files = dict(best=("final.json", None), last=("last_final.json", "checkpoint"))
+        else:  # a run that deployed its last learner: evaluate the best one's snapshot
+            files = dict(best=("best_final.json", learner_file(online, step)), last=("final.json", None))
+        for name, checkpoint in files.values():
+            if checkpoint is not None and not (online / name).exists():
+                # the same evaluation as the run's own (evaluate's seed offset), another learner
+                run_stage("evaluate.py", "evaluate", [f"run_dir={run_dir.resolve()}", f"seed={seed}", "ablation=full",
+                                                      "evaluate.episodes=5", "evaluate.mpc_episodes=0",
+                                                      "evaluate.video=null", f"evaluate.checkpoint={checkpoint}",
+                                                      f"evaluate.output={name}"])
+        last, chosen = (json.loads((online / files[k][0]).read_text())["policy"] for k in ("last", "best"))
         mpc, _ = mpc_reference(run_dir, json.loads((online / "final.json").read_text()))
         drops = json.loads((online / "summary.json").read_text())["drops"]
         curve = ", ".join(f"{float(r['online_minutes']):.3g}: {int(float(r['successes']))}/{int(float(r['trials']))}"
