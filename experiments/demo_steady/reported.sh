@@ -16,4 +16,5 @@ for pair in "0 3" "4 5"; do
   wait
 done
 OMP_NUM_THREADS=2 MUJOCO_GL=egl .venv/bin/python experiments/demo_steady/select_best.py "$RUN_ROOT"/main/seed{0,3,4,5} \
-  --out experiments/demo_steady/reported --title "The main job deploying its best evaluation's learner, on the reported seeds"
+  --out experiments/demo_steady/reported --title "The main job deploying its best evaluation's learner, on the reported seeds" \
+  --note "Made by reported.sh: two runs side by side, one torch thread each (the README's job runs alone on two threads, which rounds differently: the fresh-clone row of docs/benchmarks.md is that run)."
