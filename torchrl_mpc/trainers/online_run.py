@@ -284,7 +284,7 @@ class OnlineRun:
             raise KeyError(f"keep_best ranks by {missing}, which this run's evaluation rows lack (they have "
                            f"{sorted(row)})")
         scores = {k: float(row[k]) for k in self.keep_best}
-        rank = tuple(-math.inf if math.isnan(v) else v for v in scores.values())
+        rank = _rank(scores)
         if self._best is not None and rank <= self._best["rank"]:
             return
         state = self.learner.snapshot_state(fingerprint=self.fingerprint)
@@ -315,8 +315,7 @@ class OnlineRun:
                 raise ValueError(f"{self.resume_from.path} ranked its best evaluation by {best['ranked_by']}, this run "
                                  f"by {list(self.keep_best)}: resume with the same keep_best")
             scores = {k: float(v) for k, v in best["scores"].items()}
-            self._best = dict(online_step=int(best["online_step"]), scores=scores, data=data,
-                              rank=tuple(-math.inf if math.isnan(v) else v for v in scores.values()))
+            self._best = dict(online_step=int(best["online_step"]), scores=scores, data=data, rank=_rank(scores))
         self._write_best()
 
     def finish(self, **extra: Any) -> dict:
@@ -327,3 +326,8 @@ class OnlineRun:
         summary = dict(self.summary, **extra, **counters, online_minutes=counters["online_steps"] / 600.0)
         write_json(self.out / "summary.json", summary)
         return summary
+
+
+def _rank(scores: Mapping[str, float]) -> tuple[float, ...]:
+    """The scores in ranking order, NaN lowest (a NaN metric must not win, and NaN compares as neither)."""
+    return tuple(-math.inf if math.isnan(v) else v for v in scores.values())
