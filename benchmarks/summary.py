@@ -160,7 +160,8 @@ def _realtime_load(d):
 def _fresh_clone_load(d):
     what, measured, target = _fresh_clone(d)
     return (what.replace("`fresh_clone.py`", f"`fresh_clone.py --load {d['load_processes']}`", 1)
-            + f", {d['load_processes']} CPU-bound process(es) beside it (the raw MuJoCo rate measured with them running)", measured, target)
+            + f", {d['load_processes']} CPU-bound process(es) beside it (the raw MuJoCo rate measured with them running)",
+            measured, target)
 
 
 def rule(stem: str):
