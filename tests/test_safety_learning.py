@@ -23,6 +23,8 @@ from torchrl_mpc.keys import (
     PREDICTED_OBSERVATION_KEY,
     REFUSED_ACTION_KEY,
     RISK_KEY,
+    SHIELD_CAUSE_KEY,
+    SHIELD_CAUSES,
     TRANSITION_KEYS,
 )
 from torchrl_mpc.modules import RunningQuantile, SafetyShield, make_actor, make_allegro_mpc, make_critic
@@ -303,9 +305,14 @@ def test_the_shield_warns_when_the_risk_of_the_proposed_action_is_above_its_thre
     td = shield(env.reset())
     assert bool(td["shield_intervened"]) and int(td[CONTROLLER_KEY]) == MPC and float(td[RISK_KEY]) > 0.99
     assert shield.stats["risk_interventions"] == 1 == shield.stats["interventions"]
+    assert SHIELD_CAUSES[int(td[SHIELD_CAUSE_KEY])] == "risk" and SHIELD_CAUSE_KEY in shield.spec
+    shield._lookahead = lambda *args, **kwargs: (0, 0.05)  # the twin sees a drop at once; the critic is quiet
+    shield.risk_threshold = 0.9999999
+    td = shield(env.reset())
+    assert bool(td["shield_intervened"]) and SHIELD_CAUSES[int(td[SHIELD_CAUSE_KEY])] == "lookahead"
     # above a threshold it does not reach, no warning
     calm = SafetyShield(pushing, mpc, lookahead=2, risk_critic=risky, risk_threshold=0.9999999)
-    calm._lookahead = shield._lookahead
+    calm._lookahead = lambda *args, **kwargs: (calm.lookahead, 0.05)  # the twin sees no drop
     assert not bool(calm(env.reset())["shield_intervened"]) and calm.stats["risk_interventions"] == 0
     with pytest.raises(ValueError, match="risk_threshold"):
         SafetyShield(HOLD, mpc, risk_critic=risky, risk_threshold=1.0)

@@ -70,6 +70,20 @@ def test_recording_labels_the_batch_and_counts_drops_and_misses_per_controller()
     assert second["episode_id"].unique().item() == stored["episode_id"].unique().item() + 1
 
 
+def test_recording_counts_the_shields_interventions_by_the_signal_that_started_them():
+    from torchrl_mpc.keys import SHIELD_CAUSE_KEY, SHIELD_CAUSES
+
+    learner = _learner()
+    batch = _batch(controller=[POLICY] * 4 + [MPC] * 6, intervened=[4, 6, 8])
+    cause = torch.zeros(10, dtype=torch.int64)
+    cause[[4, 6, 8]] = torch.tensor([SHIELD_CAUSES.index(c) for c in ("risk", "lookahead", "risk")])
+    batch.set(SHIELD_CAUSE_KEY, cause)
+    learner.record(batch)
+    c = learner.counters
+    assert c["shield_interventions"] == 3 and c["shield_predictor_interventions"] == 0
+    assert (c["shield_risk_interventions"], c["shield_lookahead_interventions"]) == (2, 1)
+
+
 def test_updates_train_the_critics_every_call_and_the_actor_every_actor_every_calls():
     learner = _learner(actor_every=3)
     learner.record(_batch(n=32))

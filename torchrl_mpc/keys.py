@@ -12,7 +12,8 @@ Examples:
 from __future__ import annotations
 
 __all__ = ["CONTROLLER_KEY", "MPC", "POLICY", "PREDICTED_OBSERVATION_KEY", "REFUSED_ACTION_KEY", "RISK_KEY",
-           "SHIELD_INTERVENED_KEY", "TRANSITION_KEYS", "WEIGHTS_VERSION_KEY", "controller_label"]
+           "SHIELD_CAUSES", "SHIELD_CAUSE_KEY", "SHIELD_INTERVENED_KEY", "TRANSITION_KEYS", "WEIGHTS_VERSION_KEY",
+           "controller_label"]
 
 CONTROLLER_KEY = "controller"  # on every transition: who acted
 POLICY = 0  # the learned policy
@@ -21,6 +22,8 @@ WEIGHTS_VERSION_KEY = "weights_version"  # per step: the version of the learned 
 
 # What the safety shield writes beside the action, per step, for the learner to read.
 SHIELD_INTERVENED_KEY = "shield_intervened"  # a drop was predicted: this step started a fallback chunk
+SHIELD_CAUSE_KEY = "shield_cause"  # which signal started it: an index into SHIELD_CAUSES (0 where none did)
+SHIELD_CAUSES = ("none", "predictor", "risk", "lookahead")  # in the order the shield checks them
 REFUSED_ACTION_KEY = "shield_refused_action"  # the policy's action the shield did not send (zeros elsewhere)
 PREDICTED_OBSERVATION_KEY = "shield_predicted_observation"  # the twin's observation one step after that action
 RISK_KEY = "shield_risk"  # the risk critic's drop probability for the policy's proposed action

@@ -73,6 +73,8 @@ from torchrl_mpc.keys import (
     PREDICTED_OBSERVATION_KEY,
     REFUSED_ACTION_KEY,
     RISK_KEY,
+    SHIELD_CAUSE_KEY,
+    SHIELD_CAUSES,
     SHIELD_INTERVENED_KEY,
 )
 from torchrl_mpc.modules.costs import drop_margin
@@ -83,7 +85,7 @@ from torchrl_mpc.modules.risk_quantile import RunningQuantile
 __all__ = ["SafetyShield", "FALLBACKS"]
 
 _OBS = obs_slices()
-_SHIELD_KEYS = (SHIELD_INTERVENED_KEY, "shield_hold", "shield_ms")
+_SHIELD_KEYS = (SHIELD_INTERVENED_KEY, SHIELD_CAUSE_KEY, "shield_hold", "shield_ms")
 FALLBACKS = ("mpc", "hold", "safer")
 
 
@@ -242,6 +244,7 @@ class SafetyShield(TensorDictModuleBase):
         spec = self.mpc.spec.clone()
         spec[CONTROLLER_KEY] = Bounded(POLICY, MPC, shape=(), dtype=torch.int64)
         spec["shield_intervened"] = Binary(shape=(), dtype=torch.bool)
+        spec[SHIELD_CAUSE_KEY] = Bounded(0, len(SHIELD_CAUSES) - 1, shape=(), dtype=torch.int64)
         spec["shield_hold"] = Binary(shape=(), dtype=torch.bool)
         spec["shield_ms"] = Unbounded((), dtype=torch.float32)
         if self.risk_critic is not None:
@@ -418,6 +421,7 @@ class SafetyShield(TensorDictModuleBase):
 
         controller = torch.full((n,), POLICY, dtype=torch.int64)
         intervened = torch.zeros(n, dtype=torch.bool)
+        cause = torch.zeros(n, dtype=torch.int64)  # SHIELD_CAUSES: the first signal that fired (the look-ahead runs last)
         check_ms = torch.zeros(n)
         for i in range(n):
             if bool(is_init[i]):
@@ -433,6 +437,7 @@ class SafetyShield(TensorDictModuleBase):
                 if risk is not None:
                     self.stats["risk_interventions"] += int(risky[i])
                 intervened[i] = True  # a predicted drop: the MPC takes over
+                cause[i] = SHIELD_CAUSES.index("predictor" if warns[i] else "risk" if risky[i] else "lookahead")
                 controller[i] = MPC
                 self._remaining[i] = self.chunk_length
                 self.stats["interventions"] += 1
@@ -486,6 +491,7 @@ class SafetyShield(TensorDictModuleBase):
         device = obs_all.device
         out.set(CONTROLLER_KEY, controller.to(device))
         out.set(SHIELD_INTERVENED_KEY, intervened.to(device))
+        out.set(SHIELD_CAUSE_KEY, cause.to(device))
         out.set("shield_hold", hold.to(device))
         out.set("shield_ms", decision.to(device=device, dtype=torch.float32))
         if risk is not None:

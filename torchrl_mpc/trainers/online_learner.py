@@ -37,7 +37,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_mpc.data import MixedReplayBuffer, add_next_action, refused_transitions
 from torchrl_mpc.data.refused import NEXT_OBSERVATIONS
 from torchrl_mpc.envs.task import HandTaskEnv
-from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, SHIELD_INTERVENED_KEY, TRANSITION_KEYS
+from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, SHIELD_CAUSE_KEY, SHIELD_CAUSES, SHIELD_INTERVENED_KEY, TRANSITION_KEYS
 from torchrl_mpc.persistence import (
     LEARNER_FILE,
     CheckpointError,
@@ -61,7 +61,9 @@ _ADAM_IMPL = ("foreach", "fused", "capturable")  # how an Adam steps: this learn
 # What every run counts; the drivers add their own keys (next evaluation, wall time, ...) to the same dict,
 # so that one checkpoint holds them all.
 COUNTERS = ("online_steps", "updates", "actor_updates", "drops", "mpc_drops", "episodes", "mpc_steps",
-            "misses_policy", "misses_mpc", "shield_interventions", "refused_transitions", "slipped_ticks")
+            "misses_policy", "misses_mpc", "shield_interventions", "refused_transitions", "slipped_ticks",
+            # which signal started each of the shield's interventions (SHIELD_CAUSES)
+            "shield_predictor_interventions", "shield_risk_interventions", "shield_lookahead_interventions")
 
 
 class OnlineLearner:
@@ -267,6 +269,10 @@ class OnlineLearner:
         counters["mpc_steps"] += int(by_mpc.sum())
         if SHIELD_INTERVENED_KEY in batch.keys():  # MPC chunks the shield started (their steps are MPC steps too)
             counters["shield_interventions"] += int(batch[SHIELD_INTERVENED_KEY].sum())
+        if SHIELD_CAUSE_KEY in batch.keys():
+            causes = torch.bincount(batch[SHIELD_CAUSE_KEY].reshape(-1).cpu(), minlength=len(SHIELD_CAUSES)).tolist()
+            for name, count in zip(SHIELD_CAUSES[1:], causes[1:]):
+                counters[f"shield_{name}_interventions"] += count
         missed = batch.get(("next", "deadline_missed"), None)
         if missed is not None:
             missed = missed.reshape(batch.shape)
