@@ -15,7 +15,9 @@ its plan is predicted to drop and the hold is not, else whichever keeps the obje
 
 Every step carries ``controller`` (0 policy, 1 MPC: the same tag as MPC guidance, so in training the
 shield's MPC chunks go to the replay like any MPC chunk), ``shield_intervened`` (a drop was predicted:
-this step started an MPC chunk), ``shield_hold`` (the step held the last command: the ``hold`` and
+this step started an MPC chunk), ``shield_cause`` (which signal started it, an index into
+:data:`~torchrl_mpc.keys.SHIELD_CAUSES`: the drop predictor, the risk warning or the twin's look-ahead, checked in
+that order; 0 where none did), ``shield_hold`` (the step held the last command: the ``hold`` and
 ``safer`` fallbacks; still tagged ``controller`` = MPC, the scaffolding's step and not the policy's)
 and ``shield_ms`` (the wall time of the step's decision: the
 policy, the look-ahead and, when it acts, the fallback's plan and look-aheads). :attr:`SafetyShield.stats`
