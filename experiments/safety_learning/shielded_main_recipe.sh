@@ -23,6 +23,7 @@ files="$OUT/shielded_main_recipe_v2_seed$SEED"
 mkdir -p "$files"
 for f in evaluations.csv summary.json final.json drops.csv; do cp "$RUN_DIR/online/full_seed$SEED/$f" "$files/"; done
 cp "$RUN_DIR/report.md" "$RUN_DIR/curves.png" "$files/"
+cp "$RUN_DIR/mpc_data/summary.json" "$files/mpc_data_summary.json"
 beside=()
 [ "$SEED" = 0 ] && beside=(--unshielded "$OUT/main_recipe_v2_run")
 "$PY" experiments/safety_learning/shield_share.py "$files" "${beside[@]}" --window 2 --out "$OUT/shield_share_main_recipe_v2_seed$SEED"

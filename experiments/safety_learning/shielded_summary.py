@@ -1,0 +1,66 @@
+"""One table over the shielded runs of ``shielded_main_recipe.sh`` (one folder of small files per seed).
+
+    python experiments/safety_learning/shielded_summary.py \
+        experiments/safety_learning/results/shielded_main_recipe_v2_seed{0,1,2} \
+        --out experiments/safety_learning/results/shielded_main_recipe_v2.md
+
+Per seed: the training drops and how many came with the MPC in charge, the shield's interventions (and the
+signal that started them, where the run recorded it), the MPC's share of the steps after the guidance schedule
+ended, the final policy's successes and speed beside the MPC's collection (``mpc_data_summary.json``, the run's
+``mpc_data/summary.json``). Last line: the mean training drops.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples" / "results"))
+from plots import collection_reference  # noqa: E402  (the report's reading of the MPC's collection)
+
+
+def unguided_share(rows: list[dict]) -> float | None:
+    """The MPC's share of the steps from the first evaluation with the schedule at 0 to the last (the fallback's)."""
+    start = next((r for r in rows if float(r["mpc_prob"]) == 0.0), None)
+    if start is None or start is rows[-1]:
+        return None
+    steps = float(rows[-1]["online_steps"]) - float(start["online_steps"])
+    return (float(rows[-1]["mpc_steps"]) - float(start["mpc_steps"])) / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", type=Path, nargs="+", help="folders with summary.json, final.json, evaluations.csv")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    lines = [f"# Behind the shield with every safety signal: {len(args.runs)} seeds", "",
+             f"`python experiments/safety_learning/shielded_summary.py {' '.join(map(str, args.runs))} --out {args.out}`",
+             "", "| run | seed | training drops (with the MPC in charge) | shield interventions (by signal) | MPC share "
+             "after guidance | final policy: successes, speed (deg/s) | MPC (collection): speed (deg/s) |",
+             "|---|---|---|---|---|---|---|"]
+    drops = []
+    for run in args.runs:
+        summary = json.loads((run / "summary.json").read_text())
+        final = json.loads((run / "final.json").read_text())
+        rows = list(csv.DictReader((run / "evaluations.csv").open()))
+        causes = {k: summary[f"shield_{k}_interventions"] for k in ("predictor", "risk", "lookahead")
+                  if f"shield_{k}_interventions" in summary}
+        by = ", ".join(f"{k} {v}" for k, v in causes.items()) if causes else "not recorded"
+        share = unguided_share(rows)
+        policy = final["policy"]
+        collection = run / "mpc_data_summary.json"  # the run's mpc_data/summary.json
+        mpc = collection_reference(json.loads(collection.read_text())) if collection.exists() else {}
+        speed = f"{policy['rotation_speed_deg_s']:.1f}" if policy["successes"] else "-"
+        lines.append(f"| {run.name} | {summary['seed']} | {summary['drops']} ({summary['mpc_drops']}) | "
+                     f"{summary['shield_interventions']} ({by}) | {'-' if share is None else f'{100 * share:.1f} %'} | "
+                     f"{policy['successes']}/{policy['trials']}, {speed} | "
+                     f"{mpc.get('rotation_speed_deg_s', float('nan')):.1f} |")
+        drops.append(summary["drops"])
+    args.out.write_text("\n".join(lines) + "\n")
+    print(f"mean training drops: {sum(drops) / len(drops):.2f} over {len(drops)} seeds")
+
+
+if __name__ == "__main__":
+    main()
