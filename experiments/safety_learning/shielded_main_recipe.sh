@@ -21,7 +21,7 @@ MUJOCO_GL=egl "$PY" examples/rotation/run_all.py --scale small --seed "$SEED" --
   train:shield.risk_critic=true train:shield.risk_quantile=0.99
 files="$OUT/shielded_main_recipe_v2_seed$SEED"
 mkdir -p "$files"
-for f in evaluations.csv summary.json final.json drops.csv; do cp "$RUN_DIR/online/full_seed$SEED/$f" "$files/"; done
+for f in evaluations.csv summary.json final.json drops.csv best.json; do cp "$RUN_DIR/online/full_seed$SEED/$f" "$files/"; done
 cp "$RUN_DIR/report.md" "$RUN_DIR/curves.png" "$files/"
 cp "$RUN_DIR/mpc_data/summary.json" "$files/mpc_data_summary.json"
 beside=()

@@ -38,8 +38,9 @@ def main() -> None:
     lines = [f"# Behind the shield with every safety signal: {len(args.runs)} seeds", "",
              f"`python experiments/safety_learning/shielded_summary.py {' '.join(map(str, args.runs))} --out {args.out}`",
              "", "| run | seed | training drops (with the MPC in charge) | shield interventions (by signal) | MPC share "
-             "after guidance | final policy: successes, speed (deg/s) | MPC (collection): speed (deg/s) |",
-             "|---|---|---|---|---|---|---|"]
+             "after guidance | evaluations after minute 1 that succeeded | final policy (its learner): successes, speed "
+             "(deg/s) | MPC (collection): speed (deg/s) |",
+             "|---|---|---|---|---|---|---|---|"]
     drops = []
     for run in args.runs:
         summary = json.loads((run / "summary.json").read_text())
@@ -53,9 +54,16 @@ def main() -> None:
         collection = run / "mpc_data_summary.json"  # the run's mpc_data/summary.json
         mpc = collection_reference(json.loads(collection.read_text())) if collection.exists() else {}
         speed = f"{policy['rotation_speed_deg_s']:.1f}" if policy["successes"] else "-"
+        if final.get("checkpoint") == "best.pt":  # eval.keep_best: the best periodic evaluation's learner
+            minute = json.loads((run / "best.json").read_text())["online_minutes"]
+            learner = "the starting learner" if minute == 0 else f"minute {minute:g}'s"
+        else:
+            learner = "the last"
+        later = [r for r in rows if float(r["online_minutes"]) > 1]
+        succeeded = sum(float(r["successes"]) > 0 for r in later)
         lines.append(f"| {run.name} | {summary['seed']} | {summary['drops']} ({summary['mpc_drops']}) | "
                      f"{summary['shield_interventions']} ({by}) | {'-' if share is None else f'{100 * share:.1f} %'} | "
-                     f"{policy['successes']}/{policy['trials']}, {speed} | "
+                     f"{succeeded} of {len(later)} | {policy['successes']}/{policy['trials']}, {speed} ({learner}) | "
                      f"{mpc.get('rotation_speed_deg_s', float('nan')):.1f} |")
         drops.append(summary["drops"])
     args.out.write_text("\n".join(lines) + "\n")
