@@ -49,6 +49,7 @@ from torchrl_mpc.persistence import (
     restore_buffer,
     save_learner_state,
 )
+from torchrl_mpc.persistence.generations import serialize
 from torchrl_mpc.trainers.compiled_update import CompiledUpdate, check_cudagraphs_device
 from torchrl_mpc.trainers.fingerprint import check_fingerprint
 from torchrl_mpc.trainers.rng_state import rng_state, set_rng_state
@@ -440,9 +441,10 @@ class OnlineLearner:
         risk = dict(risk_loss=self.risk_loss) if self.risk_loss is not None else {}
         return dict(actor=self.actor, sac_loss=self.loss, **risk, config=dict(fingerprint), counters=dict(self.counters))
 
-    def snapshot_state(self, *, fingerprint: Mapping) -> dict[str, Any]:
-        """What :meth:`save_snapshot` writes, as a copy (it does not change as training goes on)."""
-        return copy.deepcopy(learner_state(**self._snapshot_components(fingerprint)))
+    def snapshot_bytes(self, *, fingerprint: Mapping, **extra: Any) -> bytes:
+        """What :meth:`save_snapshot` writes (with ``extra`` entries), serialized now: it does not change as training
+        goes on."""
+        return bytes(serialize(learner_state(**self._snapshot_components(fingerprint), **extra)))
 
     def save_snapshot(self, path, *, fingerprint: Mapping) -> None:
         """The learner alone (actor, critics, targets, temperature) as one file, e.g. at 20 online minutes."""

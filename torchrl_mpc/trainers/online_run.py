@@ -15,19 +15,16 @@ checkpoint it resumes from are dropped from the CSV files before it goes on.
 """
 from __future__ import annotations
 
-import io
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from torchrl_mpc.atomic_files import write_bytes_atomic
-
 from torchrl_mpc.persistence import CheckpointError, CheckpointStore, DropLog, Generation, MetricsTable, write_json
 from torchrl_mpc.trainers.online_learner import OnlineLearner
 
@@ -287,11 +284,9 @@ class OnlineRun:
         rank = _rank(scores)
         if self._best is not None and rank <= self._best["rank"]:
             return
-        state = self.learner.snapshot_state(fingerprint=self.fingerprint)
-        state["best"] = dict(online_step=step, scores=scores, ranked_by=list(self.keep_best))
-        buffer = io.BytesIO()
-        torch.save(state, buffer)
-        self._best = dict(online_step=step, scores=scores, rank=rank, data=buffer.getvalue())
+        data = self.learner.snapshot_bytes(fingerprint=self.fingerprint,
+                                           best=dict(online_step=step, scores=scores, ranked_by=list(self.keep_best)))
+        self._best = dict(online_step=step, scores=scores, rank=rank, data=data)
         self._write_best()
 
     def _write_best(self) -> None:
@@ -310,7 +305,7 @@ class OnlineRun:
         self._best = None
         if self.resuming and BEST_FILE in self.resume_from.files:
             data = bytes(self.resume_from.read_bytes(BEST_FILE))
-            best = torch.load(io.BytesIO(data), weights_only=True)["best"]
+            best = self.resume_from.load(BEST_FILE)["best"]  # verified when the generation was opened, and cached
             if list(best["ranked_by"]) != list(self.keep_best):
                 raise ValueError(f"{self.resume_from.path} ranked its best evaluation by {best['ranked_by']}, this run "
                                  f"by {list(self.keep_best)}: resume with the same keep_best")
