@@ -54,16 +54,11 @@ def main(argv=None) -> dict:
         args.out = ROOT / "benchmarks" / "results" / ("fresh_clone.json" if not args.load else
                                                       f"fresh_clone_load{args.load}.json")
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from realtime import raw_realtime_factor
+    from realtime import busy_loops, raw_realtime_factor
 
     load = os.getloadavg()  # other work on the machine, before ours starts
-    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
-    try:
-        return _run(args, raw_realtime_factor(), load)  # the raw rate with the burners running: the emulated machine's
-    finally:
-        for burner in burners:
-            burner.kill()
-            burner.wait()
+    with busy_loops(args.load):
+        return _run(args, raw_realtime_factor(), load)  # the raw rate with the loops running: the emulated machine's
 
 
 def _run(args, raw: float, load) -> dict:

@@ -27,6 +27,7 @@ machine's raw MuJoCo rate.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -76,17 +77,11 @@ def main(argv=None) -> dict:
         f"online.total_steps={steps}", f"eval.every_steps={steps}", "eval.episodes=3",
         f"checkpoint_every_steps={max(600, steps // 2 // 50 * 50)}", *args.override,
     ]
-    # The load: busy loops, one core's worth each, for as long as the run lasts.
-    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
-    try:
+    with busy_loops(args.load):
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, str(EXAMPLES / "train_async.py"), *overrides], cwd=EXAMPLES,
                               capture_output=True, text=True)
         wall = time.perf_counter() - t0
-    finally:
-        for burner in burners:
-            burner.kill()
-            burner.wait()
     if proc.returncode != 0:
         sys.exit(f"train_async.py failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     realtime = json.loads((out_dir / "realtime.json").read_text())
@@ -127,6 +122,18 @@ def default_out(load: int) -> Path:
     the loaded results stand side by side."""
     name = "realtime.json" if load == 0 else f"realtime_load{load}.json"
     return ROOT / "benchmarks" / "results" / name
+
+
+@contextlib.contextmanager
+def busy_loops(n: int):
+    """``n`` CPU-bound processes (busy loops, one core's worth each) for as long as the block runs: the load."""
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for burner in burners:
+            burner.kill()
+            burner.wait()
 
 
 def raw_realtime_factor(seconds: float = 2.0) -> float:
