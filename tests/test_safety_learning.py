@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from torchrl_mpc.data import MixedReplayBuffer, refused_transitions
+from torchrl_mpc.data import REFUSAL_CAUSES, MixedReplayBuffer, refused_transitions
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.envs.task import obs_slices
 from torchrl_mpc.keys import (
@@ -132,6 +132,11 @@ def test_the_learner_stores_the_refusals_as_failures_beside_the_mpcs_steps(mpc):
     # off by default: the paper's learner stores the steps alone
     plain = _learner(60, 16)
     assert plain.record(rollout.clone()).shape[0] == n and plain.counters["refused_transitions"] == 0
+    # the twin's look-ahead refused these: kept when its refusals are asked for, left out when only others are
+    assert (rollout[SHIELD_CAUSE_KEY][refused] == SHIELD_CAUSES.index("lookahead")).all()
+    for causes, rows in ((["lookahead"], k), (["predictor", "risk"], 0)):
+        chosen = _learner(60, 16, learn_from_refusals=True, refusal_causes=causes)
+        assert chosen.record(rollout.clone()).shape[0] == n + rows and chosen.counters["refused_transitions"] == rows
 
 
 def test_refused_transitions_can_keep_the_observation_and_need_the_shields_keys():
@@ -147,6 +152,29 @@ def test_refused_transitions_can_keep_the_observation_and_need_the_shields_keys(
         refused_transitions(batch.exclude(PREDICTED_OBSERVATION_KEY), reward=-5.0, keys=keys)
     with pytest.raises(ValueError, match="next_observation"):
         refused_transitions(batch, reward=-5.0, next_observation="twin", keys=keys)
+
+
+def test_refused_transitions_keep_only_the_refusals_of_the_chosen_signals():
+    n = 4
+    cause = torch.tensor([SHIELD_CAUSES.index(c) for c in ("lookahead", "none", "risk", "predictor")])
+    batch = TensorDict({"observation": torch.arange(n, dtype=torch.float32)[:, None], "action": torch.zeros(n, 2),
+                        "shield_intervened": cause > 0, SHIELD_CAUSE_KEY: cause, REFUSED_ACTION_KEY: torch.ones(n, 2),
+                        PREDICTED_OBSERVATION_KEY: torch.randn(n, 1),
+                        "next": {"observation": torch.randn(n, 1), "reward": torch.zeros(n, 1)}}, [n])
+    keys = ("observation", "action", ("next", "observation"), ("next", "reward"))
+
+    def observations(causes):
+        return refused_transitions(batch, reward=-5.0, causes=causes, keys=keys)["observation"].flatten().tolist()
+
+    assert observations(None) == [0.0, 2.0, 3.0]  # every signal's refusal
+    assert observations(["lookahead"]) == [0.0] and observations(("risk", "predictor")) == [2.0, 3.0]
+    for bad in (["twin"], [], "lookahead", ["none"]):
+        with pytest.raises(ValueError, match=re.escape(f"from {REFUSAL_CAUSES}")):
+            refused_transitions(batch, reward=-5.0, causes=bad, keys=keys)
+    with pytest.raises(KeyError, match=SHIELD_CAUSE_KEY):  # a batch without the cause record cannot be filtered
+        refused_transitions(batch.exclude(SHIELD_CAUSE_KEY), reward=-5.0, causes=["risk"], keys=keys)
+    with pytest.raises(ValueError, match="refusal causes"):
+        _learner(60, 16, learn_from_refusals=True, refusal_causes=["lookahead", "oracle"])
 
 
 def _refusal_batches(obs=6, act=3, n=64, seed=0):
@@ -463,6 +491,10 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     (["shield.enabled=true", "shield.risk_critic=true", "shield.risk_threshold=1.5"], "a probability in (0, 1)"),
     (["shield.risk_critic=true", "shield.risk_gamma=1.0"], "a discount in [0, 1)"),
     (["shield.refusal_next_observation=twin"], "predicted or same"),
+    (["shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_causes=[twin]"],
+     "shield.refusal_causes=['twin'] is not allowed"),
+    (["shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_causes=lookahead"], "a list of names"),
+    (["shield.enabled=true", "shield.refusal_causes=[lookahead]"], "set shield.learn_from_refusals=true"),
     (["shield.risk_critic=yes"], "true or false"),
     (["shield.action_ema=0.5"], "shield.action_ema smooths the actions the shield sends: set shield.enabled=true"),
     (["shield.enabled=true", "shield.action_ema=0"], "the new action's weight in (0, 1] (1: no smoothing), or null"),

@@ -8,9 +8,11 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")  # quiet TorchRL's storage 
 
 import torch
 from hydra.utils import instantiate
+from omegaconf import ListConfig
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
+from torchrl_mpc.data import check_refusal_causes
 from torchrl_mpc.envs import make_env
 from torchrl_mpc.keys import CONTROLLER_KEY, TRANSITION_KEYS
 from torchrl_mpc.modules import MPCPolicy, RunningQuantile, SafetyShield
@@ -67,8 +69,8 @@ def shield_predictor_path(cfg) -> Path | None:
 
 
 # config/shield's settings that are the learner's, not the shield's (issue 29: the shield's data for the learner).
-SHIELD_LEARNER_KEYS = ("learn_from_refusals", "refusal_next_observation", "risk_critic", "risk_gamma", "risk_lr",
-                       "risk_actor_weight", "risk_budget", "risk_threshold", "risk_quantile", "risk_window")
+SHIELD_LEARNER_KEYS = ("learn_from_refusals", "refusal_next_observation", "refusal_causes", "risk_critic", "risk_gamma",
+                       "risk_lr", "risk_actor_weight", "risk_budget", "risk_threshold", "risk_quantile", "risk_window")
 
 
 def shield_settings(cfg) -> dict:
@@ -110,6 +112,14 @@ def check_safety_config(cfg) -> None:
     if sh.refusal_next_observation not in ("predicted", "same"):
         raise ValueError(f"shield.refusal_next_observation={sh.refusal_next_observation!r} is not allowed: it must be "
                          "predicted or same")
+    causes = sh.get("refusal_causes")
+    try:
+        check_refusal_causes(None if causes is None else list(causes) if isinstance(causes, ListConfig) else causes)
+    except ValueError as error:
+        raise ValueError(f"shield.refusal_causes={causes!r} is not allowed: {error}") from None
+    if causes is not None and not sh.learn_from_refusals:
+        raise ValueError("shield.refusal_causes chooses which refusals become failures: set "
+                         "shield.learn_from_refusals=true")
     require(cfg, "shield.risk_gamma", float, lambda v: 0 <= v < 1, "a discount in [0, 1)")
     require(cfg, "shield.risk_lr", float, lambda v: v > 0, "a number > 0")
     require(cfg, "shield.risk_actor_weight", float, lambda v: v >= 0, "a number >= 0")
@@ -252,7 +262,8 @@ INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async
     utd_warning=0.5, backend="process", ray_plant_resources=None, mpc_deadline=None)))
 INTRODUCED["eval"] = dict(keep_best=False)
 # Issue 29's safety learning (config/shield), off as before it existed.
-INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", risk_critic=False,
+INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", refusal_causes=None,
+                            risk_critic=False,
                             risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_budget=None,
                             risk_threshold=None, action_ema=None, risk_quantile=None, risk_window=2000)
 
@@ -461,7 +472,9 @@ def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
                          alpha_lr=opt.alpha_lr, actor_warmup_updates=opt.actor_warmup_updates,
                          actor_every=o.actor_every, utd=o.utd, device=learner_device(cfg),
                          learn_from_refusals=bool(sh.enabled and sh.learn_from_refusals),
-                         refusal_next_observation=sh.refusal_next_observation, risk_loss=risk, risk_lr=sh.risk_lr,
+                         refusal_next_observation=sh.refusal_next_observation,
+                         refusal_causes=None if sh.get("refusal_causes") is None else list(sh.refusal_causes),
+                         risk_loss=risk, risk_lr=sh.risk_lr,
                          risk_actor_weight=sh.risk_actor_weight, **learner_options(cfg))
 
 

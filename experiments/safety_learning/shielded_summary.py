@@ -1,4 +1,4 @@
-"""One table over the shielded runs of ``shielded_main_recipe.sh`` (one folder of small files per seed).
+"""One table over the runs of ``shielded_main_recipe.sh`` or ``collapse_ablation.sh`` (one folder of small files each).
 
     python experiments/safety_learning/shielded_summary.py \
         experiments/safety_learning/results/shielded_main_recipe_v2_seed{0,1,2} \
@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -34,13 +35,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", type=Path, nargs="+", help="folders with summary.json, final.json, evaluations.csv")
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--title", default="Behind the shield with every safety signal",
+                        help="the table's heading (the run count is added)")
     args = parser.parse_args()
-    lines = [f"# Behind the shield with every safety signal: {len(args.runs)} seeds", "",
-             f"`python experiments/safety_learning/shielded_summary.py {' '.join(map(str, args.runs))} --out {args.out}`",
+    title = "" if args.title == parser.get_default("title") else f" --title {shlex.quote(args.title)}"
+    lines = [f"# {args.title}: {len(args.runs)} runs", "",
+             f"`python experiments/safety_learning/shielded_summary.py {' '.join(map(str, args.runs))} --out {args.out}{title}`",
              "", "| run | seed | training drops (with the MPC in charge) | shield interventions (by signal) | MPC share "
-             "after guidance | evaluations after minute 1 that succeeded | final policy (its learner): successes, speed "
-             "(deg/s) | MPC (collection): speed (deg/s) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "after guidance | successes per evaluation (minute 0 on) | evaluations after minute 1 that succeeded | "
+             "final policy (its learner): successes, speed (deg/s) | MPC (collection): speed (deg/s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     drops = []
     for run in args.runs:
         summary = json.loads((run / "summary.json").read_text())
@@ -61,13 +65,15 @@ def main() -> None:
             learner = "the last"
         later = [r for r in rows if float(r["online_minutes"]) > 1]
         succeeded = sum(float(r["successes"]) > 0 for r in later)
+        per_eval = " ".join(f"{float(r['successes']):g}" for r in rows) + f" (of {float(rows[0]['trials']):g})"
+        share = "-" if share is None else f"{100 * share:.1f} %"
         lines.append(f"| {run.name} | {summary['seed']} | {summary['drops']} ({summary['mpc_drops']}) | "
-                     f"{summary['shield_interventions']} ({by}) | {'-' if share is None else f'{100 * share:.1f} %'} | "
+                     f"{summary['shield_interventions']} ({by}) | {share} | {per_eval} | "
                      f"{succeeded} of {len(later)} | {policy['successes']}/{policy['trials']}, {speed} ({learner}) | "
                      f"{mpc.get('rotation_speed_deg_s', float('nan')):.1f} |")
         drops.append(summary["drops"])
     args.out.write_text("\n".join(lines) + "\n")
-    print(f"mean training drops: {sum(drops) / len(drops):.2f} over {len(drops)} seeds")
+    print(f"mean training drops: {sum(drops) / len(drops):.2f} over {len(drops)} runs")
 
 
 if __name__ == "__main__":

@@ -49,17 +49,35 @@ from torchrl_mpc.keys import (
     POLICY,
     PREDICTED_OBSERVATION_KEY,
     REFUSED_ACTION_KEY,
+    SHIELD_CAUSE_KEY,
+    SHIELD_CAUSES,
     SHIELD_INTERVENED_KEY,
     TRANSITION_KEYS,
 )
 
-__all__ = ["NEXT_OBSERVATIONS", "refused_transitions"]
+__all__ = ["NEXT_OBSERVATIONS", "REFUSAL_CAUSES", "check_refusal_causes", "refused_transitions"]
 
 NEXT_OBSERVATIONS = ("predicted", "same")  # what a refused transition's next observation is
+REFUSAL_CAUSES = SHIELD_CAUSES[1:]  # the signals whose refusals can be stored (every SHIELD_CAUSES entry but "none")
+
+
+def check_refusal_causes(causes) -> tuple[str, ...] | None:
+    """``causes`` as a tuple of :data:`REFUSAL_CAUSES` names (``None``: every cause), or a ``ValueError`` naming
+    what is wrong."""
+    if causes is None:
+        return None
+    if isinstance(causes, str) or not all(isinstance(c, str) for c in causes):
+        raise ValueError(f"refusal causes must be a list of names from {REFUSAL_CAUSES} or None (every cause), "
+                         f"got {causes!r}")
+    unknown = [c for c in causes if c not in REFUSAL_CAUSES]
+    if unknown or not causes:
+        raise ValueError(f"refusal causes must be a non-empty list of names from {REFUSAL_CAUSES} or None (every "
+                         f"cause), got {list(causes)!r}")
+    return tuple(causes)
 
 
 def refused_transitions(batch: TensorDictBase, *, reward: float, next_observation: str = "predicted",
-                        keys=TRANSITION_KEYS) -> TensorDictBase:
+                        causes=None, keys=TRANSITION_KEYS) -> TensorDictBase:
     """The shield's refusals in ``batch`` as terminal failure transitions (flat, holding ``keys``).
 
     Args:
@@ -71,21 +89,33 @@ def refused_transitions(batch: TensorDictBase, *, reward: float, next_observatio
         reward: the failure's reward (the task's drop penalty, -50 for the hand tasks).
         next_observation: ``"predicted"`` (the twin's observation one step after the refused action) or
             ``"same"`` (the step's own observation; the row is terminal, so a critic never reads it).
+        causes: which of the shield's signals (:data:`REFUSAL_CAUSES`, read from ``shield_cause``) make a refusal
+            a failure row; ``None`` (the default): every one. A relative warning (the risk critic's quantile rule
+            warns on a fixed share of steps whatever the policy does) is no evidence of a drop, where the twin's
+            look-ahead is: ``causes=("lookahead",)`` keeps the predicted drops alone.
         keys: the keys of the rows (the replay's stored keys). Defaults to
             :data:`~torchrl_mpc.keys.TRANSITION_KEYS`.
 
     Returns:
-        one row per step that started a fallback chunk (zero rows when none did).
+        one row per step that started a fallback chunk by one of ``causes`` (zero rows when none did).
     """
     if next_observation not in NEXT_OBSERVATIONS:
         raise ValueError(f"next_observation must be one of {NEXT_OBSERVATIONS}, got {next_observation!r}")
+    causes = check_refusal_causes(causes)
     present = set(batch.keys(include_nested=True))
-    missing = [k for k in (SHIELD_INTERVENED_KEY, REFUSED_ACTION_KEY, PREDICTED_OBSERVATION_KEY) if k not in present]
+    needed = (SHIELD_INTERVENED_KEY, REFUSED_ACTION_KEY, PREDICTED_OBSERVATION_KEY) + (() if causes is None else
+                                                                                        (SHIELD_CAUSE_KEY,))
+    missing = [k for k in needed if k not in present]
     if missing:
         raise KeyError(f"the batch lacks {missing}: collect behind a SafetyShield(record_refused=True) to learn "
                        "from its refusals")
     flat = batch.reshape(-1)
-    rows = flat.get(SHIELD_INTERVENED_KEY).reshape(flat.shape[0], -1).any(-1).nonzero().squeeze(-1)
+    refused = flat.get(SHIELD_INTERVENED_KEY).reshape(flat.shape[0], -1).any(-1)
+    if causes is not None:
+        cause = flat.get(SHIELD_CAUSE_KEY).reshape(flat.shape[0], -1)[:, 0]
+        wanted = torch.tensor([SHIELD_CAUSES.index(c) for c in causes], device=cause.device)
+        refused &= torch.isin(cause, wanted)
+    rows = refused.nonzero().squeeze(-1)
     out = flat.select(*keys, strict=True)[rows].clone()
     m = rows.numel()
     out.set("action", flat.get(REFUSED_ACTION_KEY)[rows].to(out.get("action").dtype))

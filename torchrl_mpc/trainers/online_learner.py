@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_mpc.data import MixedReplayBuffer, add_next_action, refused_transitions
+from torchrl_mpc.data import MixedReplayBuffer, add_next_action, check_refusal_causes, refused_transitions
 from torchrl_mpc.data.refused import NEXT_OBSERVATIONS
 from torchrl_mpc.envs.task import HandTaskEnv
 from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, SHIELD_CAUSE_KEY, SHIELD_CAUSES, SHIELD_INTERVENED_KEY, TRANSITION_KEYS
@@ -90,6 +90,9 @@ class OnlineLearner:
             ``counters["refused_transitions"]``). Defaults to ``False``.
         refusal_reward (float): their reward. Defaults to the hand tasks' drop penalty (-50).
         refusal_next_observation (str): their next observation, ``"predicted"`` (the twin's) or ``"same"``.
+        refusal_causes: which of the shield's signals make a refusal a failure transition, a list of
+            :data:`~torchrl_mpc.data.REFUSAL_CAUSES` names (the batches must carry ``shield_cause``), or ``None``
+            (default): every one.
         risk_loss: a :class:`~torchrl_mpc.objectives.RiskCriticLoss` built on ``actor``, updated once per critic
             update from the same minibatch, or ``None`` (default). The replay holds no drop flag: build it with
             ``failure_reward`` (the drop penalty) unless the stored keys hold its ``failure`` key.
@@ -145,6 +148,7 @@ class OnlineLearner:
         learn_from_refusals: bool = False,
         refusal_reward: float = HandTaskEnv.drop_penalty,
         refusal_next_observation: str = "predicted",
+        refusal_causes=None,
         risk_loss=None,
         risk_lr: float = 3e-4,
         risk_actor_weight: float = 0.0,
@@ -175,6 +179,7 @@ class OnlineLearner:
                              "use them with risk_loss=None, or the eager update with a risk critic")
         self.learn_from_refusals, self.refusal_reward = bool(learn_from_refusals), float(refusal_reward)
         self.refusal_next_observation = refusal_next_observation
+        self.refusal_causes = check_refusal_causes(refusal_causes)
         self.risk_actor_weight = float(risk_actor_weight)
         self.device = torch.device(device)
         self.actor, self.loss, self.replay = actor.to(self.device), loss.to(self.device), replay
@@ -285,7 +290,8 @@ class OnlineLearner:
         transitions = batch.select(*TRANSITION_KEYS, strict=True).reshape(-1)
         if self.learn_from_refusals:
             refused = refused_transitions(batch, reward=self.refusal_reward,
-                                          next_observation=self.refusal_next_observation)
+                                          next_observation=self.refusal_next_observation,
+                                          causes=self.refusal_causes)
             counters["refused_transitions"] += refused.shape[0]
             transitions = torch.cat([transitions, refused.to(transitions.device)])
         self.replay.extend(transitions)

@@ -20,6 +20,10 @@ action_ema: null              # null: the policy's action is sent as it is; a we
 learn_from_refusals: false    # the shield records the policy's refused action and the twin's outcome, and the learner
                               # stores each as a failure (drop penalty, terminal) beside the MPC's step (needs enabled)
 refusal_next_observation: predicted  # a refusal's next observation: predicted (the twin's, one step on) or same
+refusal_causes: null          # which signals' refusals are stored as failures: a list of predictor, risk, lookahead
+                              # (the signal that started the takeover); null: every one. The risk quantile's warnings
+                              # fall on a fixed share of steps whatever the policy does: [lookahead] keeps the twin's
+                              # predicted drops alone
 risk_critic: false            # train a risk critic (RiskCriticLoss: the discounted drop probability) beside SAC
 risk_gamma: 0.9               # its discount: how far ahead a drop counts (0.9: a drop 10 steps ahead counts 0.35)
 risk_lr: 3.0e-4               # its Adam learning rate
