@@ -175,6 +175,8 @@ def test_refused_transitions_keep_only_the_refusals_of_the_chosen_signals():
         refused_transitions(batch.exclude(SHIELD_CAUSE_KEY), reward=-5.0, causes=["risk"], keys=keys)
     with pytest.raises(ValueError, match="refusal causes"):
         _learner(60, 16, learn_from_refusals=True, refusal_causes=["lookahead", "oracle"])
+    with pytest.raises(ValueError, match="refusal_reward=nan is not allowed"):
+        _learner(60, 16, learn_from_refusals=True, refusal_reward=float("nan"))
 
 
 def _refusal_batches(obs=6, act=3, n=64, seed=0):
@@ -447,6 +449,13 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     utils.check_safety_config(on)
     learner = utils.make_online_learner(on, tmp_path, None, start=False)
     assert learner.learn_from_refusals and learner.risk_actor_weight == 0.1
+    assert learner.refusal_reward == -50.0 and learner.refusal_causes is None  # every refusal, as a drop
+    chosen = _compose("shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_reward=-5",
+                      "shield.refusal_causes=[lookahead]")
+    utils.check_safety_config(chosen)
+    picky = utils.make_online_learner(chosen, tmp_path, None, start=False)
+    assert picky.refusal_reward == -5.0 and picky.refusal_causes == ("lookahead",)
+    assert "refusal_reward" not in utils.shield_settings(chosen)  # the learner's setting, not the shield's
     assert isinstance(learner.risk_loss, RiskCriticLoss) and learner.risk_loss.failure_reward == -50.0
     assert learner.risk_loss.risk_budget == 0.2 and "optim_lagrange" in learner.components()
     shield = utils.make_shield(on, learner.plant_actor, risk_network=learner.plant_risk_network)
@@ -495,6 +504,8 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
      "shield.refusal_causes=['twin'] is not allowed"),
     (["shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_causes=lookahead"], "a list of names"),
     (["shield.enabled=true", "shield.refusal_causes=[lookahead]"], "set shield.learn_from_refusals=true"),
+    (["shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_reward=low"], "a finite number"),
+    (["shield.enabled=true", "shield.refusal_reward=-5"], "set shield.learn_from_refusals=true"),
     (["shield.risk_critic=yes"], "true or false"),
     (["shield.action_ema=0.5"], "shield.action_ema smooths the actions the shield sends: set shield.enabled=true"),
     (["shield.enabled=true", "shield.action_ema=0"], "the new action's weight in (0, 1] (1: no smoothing), or null"),

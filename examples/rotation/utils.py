@@ -1,6 +1,7 @@
 """Factories shared by the rotation pipeline's stage scripts (``make_*(cfg)``, as in TorchRL's sota scripts)."""
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -69,8 +70,9 @@ def shield_predictor_path(cfg) -> Path | None:
 
 
 # config/shield's settings that are the learner's, not the shield's (issue 29: the shield's data for the learner).
-SHIELD_LEARNER_KEYS = ("learn_from_refusals", "refusal_next_observation", "refusal_causes", "risk_critic", "risk_gamma",
-                       "risk_lr", "risk_actor_weight", "risk_budget", "risk_threshold", "risk_quantile", "risk_window")
+SHIELD_LEARNER_KEYS = ("learn_from_refusals", "refusal_next_observation", "refusal_reward", "refusal_causes",
+                       "risk_critic", "risk_gamma", "risk_lr", "risk_actor_weight", "risk_budget", "risk_threshold",
+                       "risk_quantile", "risk_window")
 
 
 def shield_settings(cfg) -> dict:
@@ -112,6 +114,11 @@ def check_safety_config(cfg) -> None:
     if sh.refusal_next_observation not in ("predicted", "same"):
         raise ValueError(f"shield.refusal_next_observation={sh.refusal_next_observation!r} is not allowed: it must be "
                          "predicted or same")
+    if sh.get("refusal_reward") is not None:
+        require(cfg, "shield.refusal_reward", float, math.isfinite, "a finite number (a refusal's reward), or null")
+        if not sh.learn_from_refusals:
+            raise ValueError("shield.refusal_reward is the reward of the refusals stored as failures: set "
+                             "shield.learn_from_refusals=true")
     causes = sh.get("refusal_causes")
     try:
         check_refusal_causes(None if causes is None else list(causes) if isinstance(causes, ListConfig) else causes)
@@ -262,7 +269,8 @@ INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async
     utd_warning=0.5, backend="process", ray_plant_resources=None, mpc_deadline=None)))
 INTRODUCED["eval"] = dict(keep_best=False)
 # Issue 29's safety learning (config/shield), off as before it existed.
-INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", refusal_causes=None,
+INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", refusal_reward=None,
+                            refusal_causes=None,
                             risk_critic=False,
                             risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_budget=None,
                             risk_threshold=None, action_ema=None, risk_quantile=None, risk_window=2000)
@@ -461,6 +469,7 @@ def make_replay(cfg, offline):
 def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
     """The online stage's :class:`~torchrl_mpc.trainers.OnlineLearner`; ``start`` loads its starting learner
     (pretrained, ``init_checkpoint`` or none; a resumed run gets its state from the checkpoint instead)."""
+    from torchrl_mpc.envs.task import HandTaskEnv
     from torchrl_mpc.trainers import OnlineLearner
 
     actor, loss = make_learner(cfg)
@@ -473,6 +482,8 @@ def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
                          actor_every=o.actor_every, utd=o.utd, device=learner_device(cfg),
                          learn_from_refusals=bool(sh.enabled and sh.learn_from_refusals),
                          refusal_next_observation=sh.refusal_next_observation,
+                         refusal_reward=(HandTaskEnv.drop_penalty if sh.get("refusal_reward") is None
+                                         else float(sh.refusal_reward)),
                          refusal_causes=None if sh.get("refusal_causes") is None else list(sh.refusal_causes),
                          risk_loss=risk, risk_lr=sh.risk_lr,
                          risk_actor_weight=sh.risk_actor_weight, **learner_options(cfg))

@@ -27,6 +27,7 @@ It knows nothing of the clock or of processes: the drivers (:class:`~torchrl_mpc
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -162,6 +163,9 @@ class OnlineLearner:
                                  ("utd", utd, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"{name}={value!r} is not allowed: it must be an integer >= {low}")
+        if isinstance(refusal_reward, bool) or not isinstance(refusal_reward, (int, float)) \
+                or not math.isfinite(refusal_reward):
+            raise ValueError(f"refusal_reward={refusal_reward!r} is not allowed: it must be a finite number")
         if refusal_next_observation not in NEXT_OBSERVATIONS:
             raise ValueError(f"refusal_next_observation={refusal_next_observation!r} is not allowed: it must be one "
                              f"of {NEXT_OBSERVATIONS}")

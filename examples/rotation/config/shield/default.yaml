@@ -20,6 +20,8 @@ action_ema: null              # null: the policy's action is sent as it is; a we
 learn_from_refusals: false    # the shield records the policy's refused action and the twin's outcome, and the learner
                               # stores each as a failure (drop penalty, terminal) beside the MPC's step (needs enabled)
 refusal_next_observation: predicted  # a refusal's next observation: predicted (the twin's, one step on) or same
+refusal_reward: null          # a refusal's reward (terminal); null: the task's drop penalty (-50), a predicted drop
+                              # counted as a drop
 refusal_causes: null          # which signals' refusals are stored as failures: a list of predictor, risk, lookahead
                               # (the signal that started the takeover); null: every one. The risk quantile's warnings
                               # fall on a fixed share of steps whatever the policy does: [lookahead] keeps the twin's
