@@ -9,6 +9,10 @@
 #   lookahead_refusals  every signal on, but only the twin's look-ahead refusals are stored as failures
 #                    (shield.refusal_causes=[lookahead]): the risk warning's takeovers stay, its refusals are not data
 #   mild_refusals    every signal on, each refusal stored with a tenth of the drop penalty (shield.refusal_reward=-5)
+#   unseen_refusals  every signal on, each refusal stored with just above the drop penalty (shield.refusal_reward=-49):
+#                    the actor's critics see nearly the full penalty, but the risk critic (failures: a terminal
+#                    reward at or below the drop penalty) no longer counts refusals as drops; this parts the two
+#                    effects mild_refusals mixes
 # GAP (default hardware-v2) is the plant; a run on another one gets the plant's name in its folder.
 # The same threading as the runs it is compared with (one torch thread, two runs side by side):
 #   VARIANT=unshielded SEED=1 RUN_DIR=/work/runs/ablation/unshielded_seed1 bash experiments/safety_learning/collapse_ablation.sh
@@ -17,7 +21,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (unshielded, no_refusals, no_risk_warning, all, lookahead_refusals or mild_refusals)}
+VARIANT=${VARIANT:?set VARIANT (unshielded, no_refusals, no_risk_warning, all, lookahead_refusals, mild_refusals or unseen_refusals)}
 GAP=${GAP:-hardware-v2}
 PY=${PY:-.venv/bin/python}
 case "$VARIANT" in
@@ -33,8 +37,10 @@ case "$VARIANT" in
                                  train:shield.risk_quantile=0.99) ;;
   mild_refusals) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true train:shield.refusal_reward=-5
                             train:shield.risk_critic=true train:shield.risk_quantile=0.99) ;;
-  *) echo "VARIANT must be unshielded, no_refusals, no_risk_warning, all, lookahead_refusals or mild_refusals," \
-          "not '$VARIANT'" >&2
+  unseen_refusals) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true train:shield.refusal_reward=-49
+                              train:shield.risk_critic=true train:shield.risk_quantile=0.99) ;;
+  *) echo "VARIANT must be unshielded, no_refusals, no_risk_warning, all, lookahead_refusals, mild_refusals or" \
+          "unseen_refusals, not '$VARIANT'" >&2
      exit 2 ;;
 esac
 OUT=experiments/safety_learning/results/collapse_ablation/${VARIANT}_seed$SEED
