@@ -16,7 +16,8 @@
 # GAP (default hardware-v2) is the plant; a run on another one gets the plant's name in its folder.
 # The same threading as the runs it is compared with (one torch thread, two runs side by side):
 #   VARIANT=unshielded SEED=1 RUN_DIR=/work/runs/ablation/unshielded_seed1 bash experiments/safety_learning/collapse_ablation.sh
-# Its small files go to results/collapse_ablation/<VARIANT>_seed<SEED>/; shielded_summary.py sets them side by side.
+# Its small files go to results/collapse_ablation/<VARIANT>_seed<SEED>/ (with the shield's share per 2-minute window,
+# shield_share.md, for the shielded variants); shielded_summary.py sets them side by side.
 set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
@@ -53,3 +54,6 @@ for f in evaluations.csv summary.json final.json drops.csv best.json; do
 done
 cp "$RUN_DIR/report.md" "$RUN_DIR/curves.png" "$OUT/"
 cp "$RUN_DIR/mpc_data/summary.json" "$OUT/mpc_data_summary.json"
+if [ "$VARIANT" != unshielded ]; then
+  "$PY" experiments/safety_learning/shield_share.py "$OUT" --window 2 --out "$OUT/shield_share"
+fi
