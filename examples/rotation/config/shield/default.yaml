@@ -21,7 +21,8 @@ learn_from_refusals: false    # the shield records the policy's refused action a
                               # stores each as a failure (drop penalty, terminal) beside the MPC's step (needs enabled)
 refusal_next_observation: predicted  # a refusal's next observation: predicted (the twin's, one step on) or same
 refusal_reward: null          # a refusal's reward (terminal); null: the task's drop penalty (-50), a predicted drop
-                              # counted as a drop
+                              # counted as a drop. At the full penalty the shielded policy learned to stop rotating;
+                              # -5 (a tenth) is what experiments/safety_learning's collapse ablation chose
 refusal_causes: null          # which signals' refusals are stored as failures: a list of predictor, risk, lookahead
                               # (the signal that started the takeover); null: every one. The risk quantile's warnings
                               # fall on a fixed share of steps whatever the policy does: [lookahead] keeps the twin's
