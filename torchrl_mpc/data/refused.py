@@ -41,6 +41,8 @@ Examples:
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 from tensordict import TensorDictBase
 
@@ -66,14 +68,12 @@ def check_refusal_causes(causes) -> tuple[str, ...] | None:
     what is wrong."""
     if causes is None:
         return None
-    if isinstance(causes, str) or not all(isinstance(c, str) for c in causes):
-        raise ValueError(f"refusal causes must be a list of names from {REFUSAL_CAUSES} or None (every cause), "
-                         f"got {causes!r}")
-    unknown = [c for c in causes if c not in REFUSAL_CAUSES]
-    if unknown or not causes:
-        raise ValueError(f"refusal causes must be a non-empty list of names from {REFUSAL_CAUSES} or None (every "
-                         f"cause), got {list(causes)!r}")
-    return tuple(causes)
+    # a string is iterable too, but "risk" is a name, not a list of names
+    names = tuple(causes) if isinstance(causes, Iterable) and not isinstance(causes, str) else ()
+    if not names or any(c not in REFUSAL_CAUSES for c in names):
+        raise ValueError(f"refusal causes must be a list of names from {REFUSAL_CAUSES} (at least one) or None "
+                         f"(every cause), got {causes!r}")
+    return names
 
 
 def refused_transitions(batch: TensorDictBase, *, reward: float, next_observation: str = "predicted",
