@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictModule
 
 from torchrl_mpc.data import REFUSAL_CAUSES, MixedReplayBuffer, refused_transitions
 from torchrl_mpc.envs import make_env
-from torchrl_mpc.envs.task import obs_slices
+from torchrl_mpc.envs.task import HandTaskEnv, obs_slices
 from torchrl_mpc.keys import (
     CONTROLLER_KEY,
     MPC,
@@ -117,11 +117,11 @@ def test_the_learner_stores_the_refusals_as_failures_beside_the_mpcs_steps(mpc):
     steps, failures = stored[:n], stored[n:]
     # the steps as they were: the fallback's actions, tagged as the MPC's
     assert torch.equal(steps["action"], rollout["action"]) and torch.equal(steps[CONTROLLER_KEY], rollout[CONTROLLER_KEY])
-    # the failures: (s, a_refused, drop penalty, terminal, the twin's next observation), the policy's
+    # the failures: (s, a_refused, refusal reward, terminal, the twin's next observation), the policy's
     assert torch.equal(failures["observation"], rollout["observation"][refused])
     assert torch.equal(failures["action"], rollout[REFUSED_ACTION_KEY][refused])
     assert torch.equal(failures["next", "observation"], rollout[PREDICTED_OBSERVATION_KEY][refused])
-    assert (failures["next", "reward"] == -50.0).all() and failures["next", "terminated"].all()
+    assert (failures["next", "reward"] == learner.refusal_reward).all() and failures["next", "terminated"].all()
     assert failures["next", "done"].all() and not failures["next", "truncated"].any()
     assert (failures[CONTROLLER_KEY] == POLICY).all() and not failures["next_action_valid"].any()
     assert set(failures.keys(True, True)) == set(steps.keys(True, True))
@@ -205,12 +205,14 @@ def _q(learner, obs, action):
     return learner.loss._ensemble.forward_members(x).mean(0).squeeze(-1).detach()
 
 
-def test_a_critic_trained_on_the_refusals_lowers_its_q_for_the_refused_actions():
+@pytest.mark.parametrize("reward", [None, HandTaskEnv.drop_penalty])  # the default (a tenth of it), the penalty
+def test_a_critic_trained_on_the_refusals_lowers_its_q_for_the_refused_actions(reward):
     probe = torch.randn(128, 6, generator=torch.Generator().manual_seed(1))
     reckless, other = torch.ones(128, 3), torch.zeros(128, 3)
     q = {}
     for learns in (False, True):
-        learner = _learner(6, 3, learn_from_refusals=learns)
+        learner = _learner(6, 3, learn_from_refusals=learns, **({} if reward is None else dict(refusal_reward=reward)))
+        margin = 0.1 * abs(learner.refusal_reward)  # the ordinary steps' rewards are near 0
         before = _q(learner, probe, reckless).mean()
         for batch in _refusal_batches():
             learner.record(batch)
@@ -219,9 +221,14 @@ def test_a_critic_trained_on_the_refusals_lowers_its_q_for_the_refused_actions()
         q[learns] = _q(learner, probe, reckless).mean()
         if learns:
             assert learner.counters["refused_transitions"] > 0
-            assert q[learns] < before - 5.0  # towards the drop penalty (-50)
-            assert q[learns] < _q(learner, probe, other).mean() - 5.0  # for the refused action, not every action
-    assert q[True] < q[False] - 5.0  # the refusals, not the training alone, lowered it
+            assert q[learns] < before - margin  # towards the refusals' reward
+            assert q[learns] < _q(learner, probe, other).mean() - margin  # for the refused action, not every action
+    assert q[True] < q[False] - margin  # the refusals, not the training alone, lowered it
+
+
+def test_the_refusals_default_to_a_tenth_of_the_drop_penalty():
+    """At the full penalty the shielded policy stopped rotating (experiments/safety_learning's collapse ablation)."""
+    assert _learner(6, 3, learn_from_refusals=True).refusal_reward == HandTaskEnv.drop_penalty / 10
 
 
 # -- 2. the risk critic ---------------------------------------------------------------------------------------
@@ -449,12 +456,15 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     utils.check_safety_config(on)
     learner = utils.make_online_learner(on, tmp_path, None, start=False)
     assert learner.learn_from_refusals and learner.risk_actor_weight == 0.1
-    assert learner.refusal_reward == -50.0 and learner.refusal_causes is None  # every refusal, as a drop
-    chosen = _compose("shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_reward=-5",
+    assert learner.refusal_reward == -5.0 and learner.refusal_causes is None  # every refusal, at a tenth of a drop
+    as_drops = _compose("shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_reward=null")
+    utils.check_safety_config(as_drops)  # null: the drop penalty, as before the collapse ablation's choice
+    assert utils.make_online_learner(as_drops, tmp_path, None, start=False).refusal_reward == -50.0
+    chosen = _compose("shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_reward=-20",
                       "shield.refusal_causes=[lookahead]")
     utils.check_safety_config(chosen)
     picky = utils.make_online_learner(chosen, tmp_path, None, start=False)
-    assert picky.refusal_reward == -5.0 and picky.refusal_causes == ("lookahead",)
+    assert picky.refusal_reward == -20.0 and picky.refusal_causes == ("lookahead",)
     assert "refusal_reward" not in utils.shield_settings(chosen)  # the learner's setting, not the shield's
     assert isinstance(learner.risk_loss, RiskCriticLoss) and learner.risk_loss.failure_reward == -50.0
     assert learner.risk_loss.risk_budget == 0.2 and "optim_lagrange" in learner.components()
@@ -482,6 +492,15 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     with pytest.raises(ValueError, match="checkpoint was written with shield"):
         check_fingerprint(old, utils.resume_fingerprint(on), "ckpt", retired=utils.RETIRED,
                           introduced=utils.INTRODUCED)
+    # the refusals' reward (its default moved from null) matters only where refusals are stored
+    as_before = utils.resume_fingerprint(_compose("shield.refusal_reward=null"))
+    check_fingerprint(as_before, utils.resume_fingerprint(cfg), "ckpt", retired=utils.RETIRED,
+                      introduced=utils.INTRODUCED)
+    stored_as_drops = utils.resume_fingerprint(as_drops)
+    learns = _compose("shield.enabled=true", "shield.learn_from_refusals=true")
+    with pytest.raises(ValueError, match=r"with shield.refusal_reward=None, this run has shield.refusal_reward=-5.0 \("):
+        check_fingerprint(stored_as_drops, utils.resume_fingerprint(learns), "ckpt", retired=utils.RETIRED,
+                          introduced=utils.INTRODUCED)
 
 
 @pytest.mark.parametrize("overrides, message", [
@@ -505,7 +524,6 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     (["shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_causes=lookahead"], "a list of names"),
     (["shield.enabled=true", "shield.refusal_causes=[lookahead]"], "set shield.learn_from_refusals=true"),
     (["shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_reward=low"], "a finite number"),
-    (["shield.enabled=true", "shield.refusal_reward=-5"], "set shield.learn_from_refusals=true"),
     (["shield.risk_critic=yes"], "true or false"),
     (["shield.action_ema=0.5"], "shield.action_ema smooths the actions the shield sends: set shield.enabled=true"),
     (["shield.enabled=true", "shield.action_ema=0"], "the new action's weight in (0, 1] (1: no smoothing), or null"),

@@ -114,11 +114,8 @@ def check_safety_config(cfg) -> None:
     if sh.refusal_next_observation not in ("predicted", "same"):
         raise ValueError(f"shield.refusal_next_observation={sh.refusal_next_observation!r} is not allowed: it must be "
                          "predicted or same")
-    if sh.get("refusal_reward") is not None:
+    if sh.get("refusal_reward") is not None:  # used with learn_from_refusals only, as refusal_next_observation
         require(cfg, "shield.refusal_reward", float, math.isfinite, "a finite number (a refusal's reward), or null")
-        if not sh.learn_from_refusals:
-            raise ValueError("shield.refusal_reward is the reward of the refusals stored as failures: set "
-                             "shield.learn_from_refusals=true")
     causes = sh.get("refusal_causes")
     try:
         check_refusal_causes(None if causes is None else list(causes) if isinstance(causes, ListConfig) else causes)
@@ -269,6 +266,7 @@ INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async
     utd_warning=0.5, backend="process", ray_plant_resources=None, mpc_deadline=None)))
 INTRODUCED["eval"] = dict(keep_best=False)
 # Issue 29's safety learning (config/shield), off as before it existed.
+REFUSAL_KEYS = ("refusal_next_observation", "refusal_reward", "refusal_causes")  # used with learn_from_refusals only
 INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", refusal_reward=None,
                             refusal_causes=None,
                             risk_critic=False,
@@ -280,6 +278,10 @@ def resume_fingerprint(cfg, runner: str = "lockstep") -> dict:
     """What a resumed run must share with its checkpoint, including where its learner started from."""
     out = dict(fingerprint(cfg, RESUME_KEYS), start=dict(init_checkpoint=cfg.init_checkpoint,
                                                            pretrain_dir=cfg.pretrain_dir))
+    if not out["shield"].get("learn_from_refusals"):
+        # the refusals' settings change nothing then: fingerprinted at their neutral values, a checkpoint resumes
+        # whatever its defaults were (refusal_reward's moved from null to a tenth of the drop penalty)
+        out["shield"].update({key: INTRODUCED["shield"][key] for key in REFUSAL_KEYS})
     if runner == "async":
         out.update(runner="async", async_learning=fingerprint(cfg, ("async_learning",)))
     return out

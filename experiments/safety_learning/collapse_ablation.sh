@@ -5,7 +5,8 @@
 #                    seed collapse without any shield?
 #   no_refusals      the shield and its 0.99-quantile risk warning, but refused actions are not stored as failures
 #   no_risk_warning  the shield storing refusals as failures, but warning on the twin's look-ahead alone
-#   all              every signal on, as shielded_main_recipe.sh (now with the per-signal intervention counts)
+#   all              every signal on, as shielded_main_recipe.sh (now with the per-signal intervention counts); the
+#                    refusals at the full drop penalty (shield.refusal_reward=null), the default before this ablation
 #   lookahead_refusals  every signal on, but only the twin's look-ahead refusals are stored as failures
 #                    (shield.refusal_causes=[lookahead]): the risk warning's takeovers stay, its refusals are not data
 #   mild_refusals    every signal on, each refusal stored with a tenth of the drop penalty (shield.refusal_reward=-5)
@@ -30,11 +31,12 @@ case "$VARIANT" in
   no_refusals) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=false
                           train:shield.risk_critic=true train:shield.risk_quantile=0.99) ;;
   no_risk_warning) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true
-                              train:shield.risk_critic=true) ;;
-  all) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true
+                              train:shield.refusal_reward=null train:shield.risk_critic=true) ;;
+  all) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true train:shield.refusal_reward=null
                   train:shield.risk_critic=true train:shield.risk_quantile=0.99) ;;
   lookahead_refusals) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true
-                                 "train:shield.refusal_causes=[lookahead]" train:shield.risk_critic=true
+                                 train:shield.refusal_reward=null "train:shield.refusal_causes=[lookahead]"
+                                 train:shield.risk_critic=true
                                  train:shield.risk_quantile=0.99) ;;
   mild_refusals) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true train:shield.refusal_reward=-5
                             train:shield.risk_critic=true train:shield.risk_quantile=0.99) ;;

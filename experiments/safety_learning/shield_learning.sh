@@ -21,7 +21,7 @@ name=shield_learn_seed$SEED
 echo "== online $name $(date)"
 OMP_NUM_THREADS=1 $PY examples/rotation/train_online.py env.gap="$GAP" mpc.w_overspeed="$W" run_dir="$RUN_DIR" \
   run_name=$name seed="$SEED" online.utd="$UTD" online.actor_every="$UTD" online.total_steps="$ONLINE_STEPS" \
-  shield.enabled=true shield.learn_from_refusals=true shield.risk_critic=true
+  shield.enabled=true shield.learn_from_refusals=true shield.refusal_reward=null shield.risk_critic=true
 for split in calibration:71000 heldout:50000; do
   label=${split%%:*}; seed=${split##*:}
   out=$HERE/results/${GAP}_${name}_$label.json

@@ -18,7 +18,7 @@ mkdir -p "$RUN_DIR"
 if [ "$SEED" = 0 ] && [ ! -d "$RUN_DIR/mpc_data" ] && [ -d "$UNSHIELDED/mpc_data" ]; then cp -r "$UNSHIELDED/mpc_data" "$RUN_DIR/"; fi
 MUJOCO_GL=egl "$PY" examples/rotation/run_all.py --scale small --seed "$SEED" --run-dir "$RUN_DIR" env.gap=hardware-v2 \
   mpc.w_overspeed=1 train:online.total_steps=6000 train:shield.enabled=true train:shield.learn_from_refusals=true \
-  train:shield.risk_critic=true train:shield.risk_quantile=0.99
+  train:shield.refusal_reward=null train:shield.risk_critic=true train:shield.risk_quantile=0.99
 files="$OUT/shielded_main_recipe_v2_seed$SEED"
 mkdir -p "$files"
 for f in evaluations.csv summary.json final.json drops.csv best.json; do cp "$RUN_DIR/online/full_seed$SEED/$f" "$files/"; done

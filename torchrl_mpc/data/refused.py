@@ -86,7 +86,8 @@ def refused_transitions(batch: TensorDictBase, *, reward: float, next_observatio
             ``shield_predicted_observation``.
 
     Keyword Args:
-        reward: the failure's reward (the task's drop penalty, -50 for the hand tasks).
+        reward: the failure's reward (:class:`~torchrl_mpc.trainers.OnlineLearner` gives a tenth of the hand
+            tasks' drop penalty by default; the full penalty makes each refusal a drop to a risk critic).
         next_observation: ``"predicted"`` (the twin's observation one step after the refused action) or
             ``"same"`` (the step's own observation; the row is terminal, so a critic never reads it).
         causes: which of the shield's signals (:data:`REFUSAL_CAUSES`, read from ``shield_cause``) make a refusal

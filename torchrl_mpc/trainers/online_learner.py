@@ -89,7 +89,12 @@ class OnlineLearner:
         learn_from_refusals (bool): add the safety shield's refused actions to the online replay as terminal
             failure transitions (the batches must come from a ``SafetyShield(record_refused=True)``; counted in
             ``counters["refused_transitions"]``). Defaults to ``False``.
-        refusal_reward (float): their reward. Defaults to the hand tasks' drop penalty (-50).
+        refusal_reward (float): their reward. Defaults to a tenth of the hand tasks' drop penalty (``-5``): at the
+            full penalty (``HandTaskEnv.drop_penalty``) the refusals, many more than real drops and close to the
+            grasp's edge, taught the critics that rotating there is as bad as a drop, and the shielded policy
+            stopped rotating (``experiments/safety_learning``, the collapse ablation). A refusal above the drop
+            penalty is not a drop to a :class:`~torchrl_mpc.objectives.RiskCriticLoss` built with
+            ``failure_reward`` (the penalty).
         refusal_next_observation (str): their next observation, ``"predicted"`` (the twin's) or ``"same"``.
         refusal_causes: which of the shield's signals make a refusal a failure transition, a list of
             :data:`~torchrl_mpc.data.REFUSAL_CAUSES` names (the batches must carry ``shield_cause``), or ``None``
@@ -147,7 +152,7 @@ class OnlineLearner:
         utd: int = 8,
         device: torch.device | str = "cpu",
         learn_from_refusals: bool = False,
-        refusal_reward: float = HandTaskEnv.drop_penalty,
+        refusal_reward: float = HandTaskEnv.drop_penalty / 10,
         refusal_next_observation: str = "predicted",
         refusal_causes=None,
         risk_loss=None,
