@@ -724,6 +724,30 @@ def test_stress_report_compares_drops_per_rotation_alone_and_behind_the_shield(t
     table = (tmp_path / "r.md").read_text()
     assert "| behind the shield | 50 of 100 | 3 | 1 | 50 | 1 / 2 / 0 |" in table and "Target met: no" in table
     assert "behind the shield 12.0 s, 2 drops" in table
+    assert report["long_test_targets"]["shielded"]["met"] is False  # 50 of 100 rotations, 3 drops
+
+
+def test_stress_report_checks_the_1000_rotation_targets_of_a_long_test(tmp_path):
+    # long_test.sh's report: behind the shield no drop, alone at most 5, each at 55 deg/s or faster over 1000 rotations.
+    import json
+    import subprocess
+
+    alone = dict(rotations=1000, target_rotations=1000, drops=5, steps=60000, speed_deg_s=60.0)
+    shielded = dict(alone, drops=0, intervention_rate=0.01, mpc_share=0.02, shield={"lookahead": 10})
+    script = Path(__file__).parents[1] / "experiments" / "safety_learning" / "stress_report.py"
+
+    def targets(alone, shielded):
+        (tmp_path / "long_test.json").write_text(json.dumps(dict(consecutive=alone, consecutive_shield=shielded)))
+        proc = subprocess.run([sys.executable, str(script), str(tmp_path / "long_test.json"), "--long-test",
+                               "--out", str(tmp_path / "r")], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        assert "1000-rotation targets met" in (tmp_path / "r.md").read_text()
+        t = json.loads((tmp_path / "r.json").read_text())["consecutive"]["long_test_targets"]
+        return t["alone"]["met"], t["shielded"]["met"]
+
+    assert targets(alone, shielded) == (True, True)
+    assert targets(dict(alone, drops=6), dict(shielded, drops=1)) == (False, False)
+    assert targets(dict(alone, speed_deg_s=54.0), dict(shielded, rotations=999)) == (False, False)
 
 
 def test_the_risk_threshold_is_chosen_on_calibration_alone(monkeypatch):
