@@ -179,6 +179,35 @@ def test_refused_transitions_keep_only_the_refusals_of_the_chosen_signals():
         _learner(60, 16, learn_from_refusals=True, refusal_reward=float("nan"))
 
 
+def test_a_refusal_that_is_not_terminal_bootstraps_from_the_twins_next_observation():
+    n = 3
+    batch = TensorDict({"observation": torch.zeros(n, 1), "action": torch.zeros(n, 2),
+                        "shield_intervened": torch.tensor([True, False, True]), REFUSED_ACTION_KEY: torch.ones(n, 2),
+                        PREDICTED_OBSERVATION_KEY: torch.arange(n, dtype=torch.float32)[:, None],
+                        "next": {"observation": torch.full((n, 1), -1.0), "reward": torch.zeros(n, 1),
+                                 "done": torch.zeros(n, 1, dtype=torch.bool),
+                                 "terminated": torch.zeros(n, 1, dtype=torch.bool),
+                                 "truncated": torch.ones(n, 1, dtype=torch.bool)}}, [n])
+    keys = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+            ("next", "terminated"), ("next", "truncated"))
+    for terminal in (True, False):
+        rows = refused_transitions(batch, reward=-5.0, terminal=terminal, keys=keys)
+        assert rows["next", "observation"].flatten().tolist() == [0.0, 2.0]  # the twin's, one step on
+        assert (rows["next", "terminated"] == terminal).all() and (rows["next", "done"] == terminal).all()
+        assert not rows["next", "truncated"].any() and (rows["next", "reward"] == -5.0).all()
+    # bootstrapping from the step's own observation would count its value twice
+    with pytest.raises(ValueError, match="needs next_observation='predicted'"):
+        refused_transitions(batch, reward=-5.0, terminal=False, next_observation="same", keys=keys)
+    with pytest.raises(ValueError, match="terminal='no' is not allowed"):
+        refused_transitions(batch, reward=-5.0, terminal="no", keys=keys)
+    with pytest.raises(ValueError, match="needs refusal_next_observation='predicted'"):
+        _learner(6, 3, learn_from_refusals=True, refusal_terminal=False, refusal_next_observation="same")
+    learner = _learner(6, 3, learn_from_refusals=True, refusal_terminal=False)
+    stored = learner.record(_refusal_batches()[0])
+    failures = stored[stored.shape[0] - learner.counters["refused_transitions"]:]
+    assert failures.shape[0] > 0 and not failures["next", "terminated"].any() and not failures["next", "done"].any()
+
+
 def _refusal_batches(obs=6, act=3, n=64, seed=0):
     """Collected batches of a policy the shield stops now and then: ordinary steps (reward near 0), and on the
     shield's steps the refused action, always the same reckless one (all joints at +1)."""
@@ -464,7 +493,10 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
                       "shield.refusal_causes=[lookahead]")
     utils.check_safety_config(chosen)
     picky = utils.make_online_learner(chosen, tmp_path, None, start=False)
-    assert picky.refusal_reward == -20.0 and picky.refusal_causes == ("lookahead",)
+    assert picky.refusal_reward == -20.0 and picky.refusal_causes == ("lookahead",) and picky.refusal_terminal
+    penalty = _compose("shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_terminal=false")
+    utils.check_safety_config(penalty)
+    assert not utils.make_online_learner(penalty, tmp_path, None, start=False).refusal_terminal
     assert "refusal_reward" not in utils.shield_settings(chosen)  # the learner's setting, not the shield's
     assert isinstance(learner.risk_loss, RiskCriticLoss) and learner.risk_loss.failure_reward == -50.0
     assert learner.risk_loss.risk_budget == 0.2 and "optim_lagrange" in learner.components()
@@ -519,6 +551,9 @@ def test_the_rotation_example_wires_both_signals_and_keeps_them_off_by_default(m
     (["shield.enabled=true", "shield.risk_critic=true", "shield.risk_threshold=1.5"], "a probability in (0, 1)"),
     (["shield.risk_critic=true", "shield.risk_gamma=1.0"], "a discount in [0, 1)"),
     (["shield.refusal_next_observation=twin"], "predicted or same"),
+    (["shield.refusal_terminal=maybe"], "shield.refusal_terminal='maybe' is not allowed"),
+    (["shield.refusal_terminal=false", "shield.refusal_next_observation=same"],
+     "set shield.refusal_next_observation=predicted"),
     (["shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_causes=[twin]"],
      "shield.refusal_causes=['twin'] is not allowed"),
     (["shield.enabled=true", "shield.learn_from_refusals=true", "shield.refusal_causes=lookahead"], "a list of names"),

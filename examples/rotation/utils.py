@@ -71,6 +71,7 @@ def shield_predictor_path(cfg) -> Path | None:
 
 # config/shield's settings that are the learner's, not the shield's (issue 29: the shield's data for the learner).
 SHIELD_LEARNER_KEYS = ("learn_from_refusals", "refusal_next_observation", "refusal_reward", "refusal_causes",
+                       "refusal_terminal",
                        "risk_critic", "risk_gamma", "risk_lr", "risk_actor_weight", "risk_budget", "risk_threshold",
                        "risk_quantile", "risk_window")
 
@@ -108,12 +109,15 @@ def check_one_risk_rule(cfg) -> None:
 def check_safety_config(cfg) -> None:
     """``config/shield``'s learning settings: in range, and each with what it needs."""
     sh = cfg.shield
-    for key in ("learn_from_refusals", "risk_critic"):
+    for key in ("learn_from_refusals", "risk_critic", "refusal_terminal"):
         if not isinstance(sh[key], bool):
             raise ValueError(f"shield.{key}={sh[key]!r} is not allowed: it must be true or false")
     if sh.refusal_next_observation not in ("predicted", "same"):
         raise ValueError(f"shield.refusal_next_observation={sh.refusal_next_observation!r} is not allowed: it must be "
                          "predicted or same")
+    if not sh.refusal_terminal and sh.refusal_next_observation != "predicted":
+        raise ValueError("shield.refusal_terminal=false bootstraps from the twin's next observation: set "
+                         f"shield.refusal_next_observation=predicted (got {sh.refusal_next_observation})")
     if sh.get("refusal_reward") is not None:  # used with learn_from_refusals only, as refusal_next_observation
         require(cfg, "shield.refusal_reward", float, math.isfinite, "a finite number (a refusal's reward), or null")
     causes = sh.get("refusal_causes")
@@ -266,9 +270,10 @@ INTRODUCED = dict(mpc=dict(deadline_s=None, sub_batch=4, w_overspeed=0.0), async
     utd_warning=0.5, backend="process", ray_plant_resources=None, mpc_deadline=None)))
 INTRODUCED["eval"] = dict(keep_best=False)
 # Issue 29's safety learning (config/shield), off as before it existed.
-REFUSAL_KEYS = ("refusal_next_observation", "refusal_reward", "refusal_causes")  # used with learn_from_refusals only
+REFUSAL_KEYS = ("refusal_next_observation", "refusal_reward", "refusal_causes",  # used with learn_from_refusals only
+                "refusal_terminal")
 INTRODUCED["shield"] = dict(learn_from_refusals=False, refusal_next_observation="predicted", refusal_reward=None,
-                            refusal_causes=None,
+                            refusal_causes=None, refusal_terminal=True,
                             risk_critic=False,
                             risk_gamma=0.9, risk_lr=3.0e-4, risk_actor_weight=0.0, risk_budget=None,
                             risk_threshold=None, action_ema=None, risk_quantile=None, risk_window=2000)
@@ -483,7 +488,7 @@ def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
                          alpha_lr=opt.alpha_lr, actor_warmup_updates=opt.actor_warmup_updates,
                          actor_every=o.actor_every, utd=o.utd, device=learner_device(cfg),
                          learn_from_refusals=bool(sh.enabled and sh.learn_from_refusals),
-                         refusal_next_observation=sh.refusal_next_observation,
+                         refusal_next_observation=sh.refusal_next_observation, refusal_terminal=sh.refusal_terminal,
                          refusal_reward=(HandTaskEnv.drop_penalty if sh.get("refusal_reward") is None
                                          else float(sh.refusal_reward)),
                          refusal_causes=None if sh.get("refusal_causes") is None else list(sh.refusal_causes),

@@ -14,6 +14,9 @@
 #                    the actor's critics see nearly the full penalty, but the risk critic (failures: a terminal
 #                    reward at or below the drop penalty) no longer counts refusals as drops; this parts the two
 #                    effects mild_refusals mixes
+#   penalty_refusals every signal on, each refusal stored as mild_refusals does but not as the end of an episode
+#                    (shield.refusal_terminal=false): it bootstraps from the twin's next observation, a penalty on
+#                    the refused action alone
 # GAP (default hardware-v2) is the plant; a run on another one gets the plant's name in its folder.
 # The same threading as the runs it is compared with (one torch thread, two runs side by side):
 #   VARIANT=unshielded SEED=1 RUN_DIR=/work/runs/ablation/unshielded_seed1 bash experiments/safety_learning/collapse_ablation.sh
@@ -23,7 +26,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (unshielded, no_refusals, no_risk_warning, all, lookahead_refusals, mild_refusals or unseen_refusals)}
+VARIANT=${VARIANT:?set VARIANT (unshielded, no_refusals, no_risk_warning, all, lookahead_refusals, mild_refusals, unseen_refusals or penalty_refusals)}
 GAP=${GAP:-hardware-v2}
 PY=${PY:-.venv/bin/python}
 case "$VARIANT" in
@@ -42,8 +45,11 @@ case "$VARIANT" in
                             train:shield.risk_critic=true train:shield.risk_quantile=0.99) ;;
   unseen_refusals) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true train:shield.refusal_reward=-49
                               train:shield.risk_critic=true train:shield.risk_quantile=0.99) ;;
-  *) echo "VARIANT must be unshielded, no_refusals, no_risk_warning, all, lookahead_refusals, mild_refusals or" \
-          "unseen_refusals, not '$VARIANT'" >&2
+  penalty_refusals) overrides=(train:shield.enabled=true train:shield.learn_from_refusals=true
+                               train:shield.refusal_reward=-5 train:shield.refusal_terminal=false
+                               train:shield.risk_critic=true train:shield.risk_quantile=0.99) ;;
+  *) echo "VARIANT must be unshielded, no_refusals, no_risk_warning, all, lookahead_refusals, mild_refusals," \
+          "unseen_refusals or penalty_refusals, not '$VARIANT'" >&2
      exit 2 ;;
 esac
 OUT=experiments/safety_learning/results/collapse_ablation/${VARIANT}_seed$SEED

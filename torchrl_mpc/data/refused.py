@@ -77,8 +77,8 @@ def check_refusal_causes(causes) -> tuple[str, ...] | None:
 
 
 def refused_transitions(batch: TensorDictBase, *, reward: float, next_observation: str = "predicted",
-                        causes=None, keys=TRANSITION_KEYS) -> TensorDictBase:
-    """The shield's refusals in ``batch`` as terminal failure transitions (flat, holding ``keys``).
+                        causes=None, terminal: bool = True, keys=TRANSITION_KEYS) -> TensorDictBase:
+    """The shield's refusals in ``batch`` as failure transitions (flat, holding ``keys``; terminal by default).
 
     Args:
         batch: a labelled collector batch (the replay's ``keys`` present) from a shield with
@@ -89,11 +89,16 @@ def refused_transitions(batch: TensorDictBase, *, reward: float, next_observatio
         reward: the failure's reward (:class:`~torchrl_mpc.trainers.OnlineLearner` gives a tenth of the hand
             tasks' drop penalty by default; the full penalty makes each refusal a drop to a risk critic).
         next_observation: ``"predicted"`` (the twin's observation one step after the refused action) or
-            ``"same"`` (the step's own observation; the row is terminal, so a critic never reads it).
+            ``"same"`` (the step's own observation; a terminal row's is never read by a critic).
         causes: which of the shield's signals (:data:`REFUSAL_CAUSES`, read from ``shield_cause``) make a refusal
             a failure row; ``None`` (the default): every one. A relative warning (the risk critic's quantile rule
             warns on a fixed share of steps whatever the policy does) is no evidence of a drop, where the twin's
             look-ahead is: ``causes=("lookahead",)`` keeps the predicted drops alone.
+        terminal: the rows end their episode (``True``, the default: the refused action's value is ``reward``), or
+            not (``False``: its value is ``reward`` plus the discounted value of the next observation, a penalty on
+            the refused action that leaves the value of where it leads to the real steps; needs
+            ``next_observation="predicted"``, since bootstrapping from the step's own observation would count
+            the state's value twice).
         keys: the keys of the rows (the replay's stored keys). Defaults to
             :data:`~torchrl_mpc.keys.TRANSITION_KEYS`.
 
@@ -102,6 +107,11 @@ def refused_transitions(batch: TensorDictBase, *, reward: float, next_observatio
     """
     if next_observation not in NEXT_OBSERVATIONS:
         raise ValueError(f"next_observation must be one of {NEXT_OBSERVATIONS}, got {next_observation!r}")
+    if not isinstance(terminal, bool):
+        raise ValueError(f"terminal={terminal!r} is not allowed: it must be True or False")
+    if not terminal and next_observation != "predicted":
+        raise ValueError("terminal=False bootstraps from the refused action's next observation: it needs "
+                         f"next_observation='predicted', got {next_observation!r}")
     causes = check_refusal_causes(causes)
     present = set(batch.keys(include_nested=True))
     needed = (SHIELD_INTERVENED_KEY, REFUSED_ACTION_KEY, PREDICTED_OBSERVATION_KEY) + (() if causes is None else
@@ -124,7 +134,7 @@ def refused_transitions(batch: TensorDictBase, *, reward: float, next_observatio
     out.set(("next", "observation"), observation.to(out.get(("next", "observation")).dtype))
     nxt = out.get("next")
     nxt.set("reward", torch.full_like(nxt.get("reward"), float(reward)))
-    for key, value in (("done", True), ("terminated", True), ("truncated", False)):
+    for key, value in (("done", terminal), ("terminated", terminal), ("truncated", False)):
         if key in nxt.keys():
             nxt.set(key, torch.full_like(nxt.get(key), value))
     if ("next", "action") in out.keys(include_nested=True):

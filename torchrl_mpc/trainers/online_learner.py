@@ -96,6 +96,9 @@ class OnlineLearner:
             penalty is not a drop to a :class:`~torchrl_mpc.objectives.RiskCriticLoss` built with
             ``failure_reward`` (the penalty).
         refusal_next_observation (str): their next observation, ``"predicted"`` (the twin's) or ``"same"``.
+        refusal_terminal (bool): whether they end their episode (``True``, the default) or bootstrap from the
+            twin's next observation, a penalty on the refused action alone
+            (:func:`~torchrl_mpc.data.refused_transitions`' ``terminal``).
         refusal_causes: which of the shield's signals make a refusal a failure transition, a list of
             :data:`~torchrl_mpc.data.REFUSAL_CAUSES` names (the batches must carry ``shield_cause``), or ``None``
             (default): every one.
@@ -154,6 +157,7 @@ class OnlineLearner:
         learn_from_refusals: bool = False,
         refusal_reward: float = HandTaskEnv.drop_penalty / 10,
         refusal_next_observation: str = "predicted",
+        refusal_terminal: bool = True,
         refusal_causes=None,
         risk_loss=None,
         risk_lr: float = 3e-4,
@@ -187,7 +191,12 @@ class OnlineLearner:
             raise ValueError("compile_update and cudagraphs cover the SAC update only, not the risk critic: "
                              "use them with risk_loss=None, or the eager update with a risk critic")
         self.learn_from_refusals, self.refusal_reward = bool(learn_from_refusals), float(refusal_reward)
-        self.refusal_next_observation = refusal_next_observation
+        if not isinstance(refusal_terminal, bool):
+            raise ValueError(f"refusal_terminal={refusal_terminal!r} is not allowed: it must be True or False")
+        if not refusal_terminal and refusal_next_observation != "predicted":
+            raise ValueError("refusal_terminal=False bootstraps from the twin's next observation: it needs "
+                             f"refusal_next_observation='predicted', got {refusal_next_observation!r}")
+        self.refusal_next_observation, self.refusal_terminal = refusal_next_observation, refusal_terminal
         self.refusal_causes = check_refusal_causes(refusal_causes)
         self.risk_actor_weight = float(risk_actor_weight)
         self.device = torch.device(device)
@@ -300,7 +309,7 @@ class OnlineLearner:
         if self.learn_from_refusals:
             refused = refused_transitions(batch, reward=self.refusal_reward,
                                           next_observation=self.refusal_next_observation,
-                                          causes=self.refusal_causes)
+                                          causes=self.refusal_causes, terminal=self.refusal_terminal)
             counters["refused_transitions"] += refused.shape[0]
             transitions = torch.cat([transitions, refused.to(transitions.device)])
         self.replay.extend(transitions)

@@ -18,12 +18,16 @@ action_ema: null              # null: the policy's action is sent as it is; a we
                               # The look-ahead judges the smoothed action; in training the replay stores it (the plant's)
 # Safety that learns (all off by default: the paper's learner and the measured shield runs are unchanged).
 learn_from_refusals: false    # the shield records the policy's refused action and the twin's outcome, and the learner
-                              # stores each as a failure (refusal_reward, terminal) beside the MPC's step (needs enabled)
+                              # stores each as a failure (refusal_reward, refusal_terminal) beside the MPC's step
+                              # (needs enabled)
 refusal_next_observation: predicted  # a refusal's next observation: predicted (the twin's, one step on) or same
-refusal_reward: -5.0          # a refusal's reward (terminal; used with learn_from_refusals): a tenth of the task's drop
+refusal_reward: -5.0          # a refusal's reward (used with learn_from_refusals): a tenth of the task's drop
                               # penalty, the choice of experiments/safety_learning's collapse ablation (at the full
                               # penalty the shielded policy learned to stop rotating); null: the drop penalty (-50),
                               # a predicted drop counted as a drop (by the risk critic too), as before that choice
+refusal_terminal: true        # a refusal ends its episode (its value: refusal_reward); false: it bootstraps from the
+                              # twin's next observation (needs refusal_next_observation=predicted), a penalty on the
+                              # refused action alone that leaves the value of where it leads to the real steps
 refusal_causes: null          # which signals' refusals are stored as failures: a list of predictor, risk, lookahead
                               # (the signal that started the takeover); null: every one. The risk quantile's warnings
                               # fall on a fixed share of steps whatever the policy does: [lookahead] keeps the twin's
