@@ -86,8 +86,8 @@ class OnlineLearner:
         utd (int): critic updates per collected step that :meth:`learn` runs. Defaults to ``8`` (paper).
         device: where the networks, losses and sampled batches live. The plants act with
             :attr:`plant_actor`, a CPU copy refreshed by :meth:`sync_plant_actor` (the actor itself on CPU).
-        learn_from_refusals (bool): add the safety shield's refused actions to the online replay as terminal
-            failure transitions (the batches must come from a ``SafetyShield(record_refused=True)``; counted in
+        learn_from_refusals (bool): add the safety shield's refused actions to the online replay as failure
+            transitions (the batches must come from a ``SafetyShield(record_refused=True)``; counted in
             ``counters["refused_transitions"]``). Defaults to ``False``.
         refusal_reward (float): their reward. Defaults to a tenth of the hand tasks' drop penalty (``-5``): at the
             full penalty (``HandTaskEnv.drop_penalty``) the refusals, many more than real drops and close to the
