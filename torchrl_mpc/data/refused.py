@@ -57,7 +57,7 @@ from torchrl_mpc.keys import (
     TRANSITION_KEYS,
 )
 
-__all__ = ["NEXT_OBSERVATIONS", "REFUSAL_CAUSES", "check_refusal_causes", "refused_transitions"]
+__all__ = ["NEXT_OBSERVATIONS", "REFUSAL_CAUSES", "check_refusal_causes", "check_refusal_rows", "refused_transitions"]
 
 NEXT_OBSERVATIONS = ("predicted", "same")  # what a refused transition's next observation is
 REFUSAL_CAUSES = SHIELD_CAUSES[1:]  # the signals whose refusals can be stored (every SHIELD_CAUSES entry but "none")
@@ -74,6 +74,19 @@ def check_refusal_causes(causes) -> tuple[str, ...] | None:
         raise ValueError(f"refusal causes must be a list of names from {REFUSAL_CAUSES} (at least one) or None "
                          f"(every cause), got {causes!r}")
     return names
+
+
+def check_refusal_rows(next_observation: str, terminal: bool, *, prefix: str = "") -> None:
+    """A ``ValueError`` naming what is wrong unless ``next_observation`` and ``terminal`` make valid refusal rows
+    (``prefix`` names the arguments as the caller calls them, e.g. ``"refusal_"``)."""
+    if next_observation not in NEXT_OBSERVATIONS:
+        raise ValueError(f"{prefix}next_observation={next_observation!r} is not allowed: it must be one of "
+                         f"{NEXT_OBSERVATIONS}")
+    if not isinstance(terminal, bool):
+        raise ValueError(f"{prefix}terminal={terminal!r} is not allowed: it must be True or False")
+    if not terminal and next_observation != "predicted":
+        raise ValueError(f"{prefix}terminal=False bootstraps from the refused action's next observation: it needs "
+                         f"{prefix}next_observation='predicted', got {next_observation!r}")
 
 
 def refused_transitions(batch: TensorDictBase, *, reward: float, next_observation: str = "predicted",
@@ -105,13 +118,7 @@ def refused_transitions(batch: TensorDictBase, *, reward: float, next_observatio
     Returns:
         one row per step that started a fallback chunk by one of ``causes`` (zero rows when none did).
     """
-    if next_observation not in NEXT_OBSERVATIONS:
-        raise ValueError(f"next_observation must be one of {NEXT_OBSERVATIONS}, got {next_observation!r}")
-    if not isinstance(terminal, bool):
-        raise ValueError(f"terminal={terminal!r} is not allowed: it must be True or False")
-    if not terminal and next_observation != "predicted":
-        raise ValueError("terminal=False bootstraps from the refused action's next observation: it needs "
-                         f"next_observation='predicted', got {next_observation!r}")
+    check_refusal_rows(next_observation, terminal)
     causes = check_refusal_causes(causes)
     present = set(batch.keys(include_nested=True))
     needed = (SHIELD_INTERVENED_KEY, REFUSED_ACTION_KEY, PREDICTED_OBSERVATION_KEY) + (() if causes is None else

@@ -35,8 +35,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_mpc.data import MixedReplayBuffer, add_next_action, check_refusal_causes, refused_transitions
-from torchrl_mpc.data.refused import NEXT_OBSERVATIONS
+from torchrl_mpc.data import (MixedReplayBuffer, add_next_action, check_refusal_causes, check_refusal_rows,
+                              refused_transitions)
 from torchrl_mpc.envs.task import HandTaskEnv
 from torchrl_mpc.keys import CONTROLLER_KEY, POLICY, SHIELD_CAUSE_KEY, SHIELD_CAUSES, SHIELD_INTERVENED_KEY, TRANSITION_KEYS
 from torchrl_mpc.persistence import (
@@ -175,9 +175,7 @@ class OnlineLearner:
         if isinstance(refusal_reward, bool) or not isinstance(refusal_reward, (int, float)) \
                 or not math.isfinite(refusal_reward):
             raise ValueError(f"refusal_reward={refusal_reward!r} is not allowed: it must be a finite number")
-        if refusal_next_observation not in NEXT_OBSERVATIONS:
-            raise ValueError(f"refusal_next_observation={refusal_next_observation!r} is not allowed: it must be one "
-                             f"of {NEXT_OBSERVATIONS}")
+        check_refusal_rows(refusal_next_observation, refusal_terminal, prefix="refusal_")
         if isinstance(risk_actor_weight, bool) or not isinstance(risk_actor_weight, (int, float)) \
                 or not risk_actor_weight >= 0:
             raise ValueError(f"risk_actor_weight={risk_actor_weight!r} is not allowed: it must be a number >= 0")
@@ -191,11 +189,6 @@ class OnlineLearner:
             raise ValueError("compile_update and cudagraphs cover the SAC update only, not the risk critic: "
                              "use them with risk_loss=None, or the eager update with a risk critic")
         self.learn_from_refusals, self.refusal_reward = bool(learn_from_refusals), float(refusal_reward)
-        if not isinstance(refusal_terminal, bool):
-            raise ValueError(f"refusal_terminal={refusal_terminal!r} is not allowed: it must be True or False")
-        if not refusal_terminal and refusal_next_observation != "predicted":
-            raise ValueError("refusal_terminal=False bootstraps from the twin's next observation: it needs "
-                             f"refusal_next_observation='predicted', got {refusal_next_observation!r}")
         self.refusal_next_observation, self.refusal_terminal = refusal_next_observation, refusal_terminal
         self.refusal_causes = check_refusal_causes(refusal_causes)
         self.risk_actor_weight = float(risk_actor_weight)
