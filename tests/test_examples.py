@@ -296,6 +296,32 @@ def test_pretraining_is_skipped_when_its_learner_exists(tiny_run):
     assert named in proc.stderr + proc.stdout, proc.stderr
 
 
+def test_pretraining_refines_a_saved_learner_with_the_conservative_term(tiny_run, tmp_path):
+    """``pretrain.init_from`` starts from a saved learner (BC skipped with bc_steps=0: the actor is the file's), and
+    ``pretrain.cql_weight`` trains the critics with CQL's term, logged as cql_gap; bad values fail before any work."""
+    from torchrl_mpc.persistence import load_learner_file
+
+    tiny = ["pretrain.batch_size=32", "network.num_cells=[32,32]"]
+    source = tiny_run / "pretrain" / "learner.pt"
+    refined = ["pretrain.bc_steps=0", "pretrain.sarsa_steps=10", f"pretrain.init_from={source}",
+               "pretrain.cql_weight=1.0", "pretrain.cql_num_actions=2", "pretrain_dir=pretrain_cql", "pretrain.log_every=5"]
+    proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny, *refined)
+    assert f"pretraining starts from {source}" in proc.stdout
+    before, after = load_learner_file(source), load_learner_file(tiny_run / "pretrain_cql" / "learner.pt")
+    assert all(torch.equal(before["actor"][k], v) for k, v in after["actor"].items())  # no BC: the file's actor
+    critic = [k for k in after["sac_loss"] if k.startswith("qvalue_network_params")]
+    assert critic and any(not torch.equal(before["sac_loss"][k], after["sac_loss"][k]) for k in critic)
+    assert after["settings"]["pretrain.init_from_sha256"] and after["settings"]["pretrain.cql_weight"] == 1.0
+    logged = [f for f in (tiny_run / "pretrain_cql").rglob("*") if f.is_file() and f.suffix in (".csv", ".txt")]
+    assert any("cql_gap" in f.name or "cql_gap" in f.read_text() for f in logged), logged
+    for bad, named in ((f"pretrain.init_from={tmp_path / 'none.pt'}", "is not a file"),
+                       ("pretrain.cql_weight=-1", "pretrain.cql_weight=-1"),
+                       ("network.num_cells=[16,16]", "holds networks of")):
+        proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny, *refined, "pretrain_dir=pretrain_bad", bad,
+                   "resume=false", check=False)
+        assert proc.returncode != 0 and named in proc.stderr + proc.stdout, (bad, proc.stderr[-2000:])
+
+
 def test_resuming_with_other_env_settings_is_refused(tiny_run):
     proc = run("train_online.py", f"run_dir={tiny_run}", "online.total_steps=80", *TINY_TRAIN, "env.continuous=true",
                check=False)

@@ -15,10 +15,19 @@ loss, both optimisers, the random states and the step are committed as a checkpo
 on from there and gives the same ``learner.pt`` as an uninterrupted run (the CSV logs may repeat the rows after
 the last checkpoint). The generations are removed once ``learner.pt`` is written.
 
+``pretrain.init_from`` starts from a saved learner instead of fresh networks (its networks must be this config's):
+for example the shipped paper-scale learner refined on this run's own MPC data, with ``pretrain.bc_steps=0``.
+``pretrain.cql_weight`` adds CQL's conservative term to the critics' loss (:class:`SoftSARSALoss`; 0, the paper's,
+adds none).
+
     python examples/rotation/pretrain.py pretrain.bc_steps=12000 pretrain.sarsa_steps=50000
+    python examples/rotation/pretrain.py pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_seed0.pt \
+        pretrain.bc_steps=0 pretrain.sarsa_steps=2000 pretrain.cql_weight=1
 """
 from __future__ import annotations
 
+import hashlib
+import math
 import shutil
 import time
 from pathlib import Path
@@ -51,8 +60,14 @@ FREE = ("log_every", "checkpoint_every")
 def pretrain(cfg: DictConfig) -> dict:
     for name in ("bc_steps", "sarsa_steps"):
         require(cfg, f"pretrain.{name}", int, lambda v: v >= 0, "an integer >= 0")
-    for name in ("batch_size", "log_every", "checkpoint_every"):
+    for name in ("batch_size", "log_every", "checkpoint_every", "cql_num_actions"):
         require(cfg, f"pretrain.{name}", int, lambda v: v >= 1, "an integer >= 1")
+    require(cfg, "pretrain.cql_weight", float, lambda v: math.isfinite(v) and v >= 0,
+            "a number >= 0 (0: no conservative term, the paper's)")
+    init_from = cfg.pretrain.init_from
+    if init_from is not None and not Path(init_from).is_file():
+        raise FileNotFoundError(f"pretrain.init_from={init_from!r} is not a file: give a learner file (a pretrain "
+                                "stage's learner.pt, or examples/rotation/pretrained/<name>.pt), or null for fresh networks")
     out = Path(cfg.run_dir) / cfg.pretrain_dir
     with RunLock(out):
         return _pretrain(cfg, out)
@@ -62,6 +77,8 @@ def _settings(cfg: DictConfig, dataset_id: str) -> dict:
     """What decides the pretrained learner, flat (``pretrain.sarsa_lr``, ``network.num_cells``, ...), so that a
     mismatch names the setting."""
     pretrain = {k: v for k, v in OmegaConf.to_container(cfg.pretrain).items() if k not in FREE}
+    if pretrain.get("init_from") is not None:  # the file's content decides the result, not its name
+        pretrain["init_from_sha256"] = hashlib.sha256(Path(pretrain["init_from"]).read_bytes()).hexdigest()
     nested = dict(fingerprint(cfg), pretrain=pretrain, seed=cfg.seed, mpc_dataset=dataset_id)
     flat = {}
     for group, value in nested.items():
@@ -92,6 +109,13 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
     mpc_data, dataset_id = load_mpc_buffer(cfg.run_dir)
     torch.manual_seed(cfg.seed)
     actor, sac_loss = make_learner(cfg)
+    if p.init_from is not None:
+        start = load_learner_file(p.init_from)
+        if start.get("config") != fingerprint(cfg):
+            raise ValueError(f"pretrain.init_from={p.init_from} holds networks of {start.get('config')}, this run's "
+                             f"are {fingerprint(cfg)}: start from a learner of the same networks, or from null")
+        apply_learner_state(start, source=str(p.init_from), actor=actor, sac_loss=sac_loss)
+        print(f"pretraining starts from {p.init_from}")
     logger = make_logger(cfg, out, "pretrain")
 
     bc_data = ReplayBuffer(storage=mpc_data.storage, batch_size=p.batch_size, sampler=ReturnWeightedEpisodeSampler(
@@ -99,7 +123,8 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
     bc_loss = BCPretrainLoss(actor, action_eps=p.action_eps, std=p.bc_std)
     bc_optim = torch.optim.Adam(bc_loss.parameters(), lr=p.bc_lr)
     sarsa_data = ReplayBuffer(storage=mpc_data.storage, batch_size=p.batch_size)
-    sarsa = SoftSARSALoss(sac_loss, actor_network=actor, alpha_eff=p.alpha_eff, action_eps=p.action_eps)
+    sarsa = SoftSARSALoss(sac_loss, actor_network=actor, alpha_eff=p.alpha_eff, action_eps=p.action_eps,
+                          cql_weight=p.cql_weight, cql_num_actions=p.cql_num_actions)
     critic_optim = torch.optim.Adam(sarsa.parameters(), lr=p.sarsa_lr)
 
     # -- where a stopped pretraining left off --------------------------------------------------------
@@ -142,7 +167,7 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
                 sarsa_bar = tqdm(total=p.sarsa_steps, initial=step - p.bc_steps, desc="Soft-SARSA", unit="step")
             td = sarsa(sarsa_data.sample())
             critic_optim.zero_grad(set_to_none=True)
-            td["loss_qvalue"].backward()
+            (td["loss_qvalue"] + td["loss_cql"]).backward()
             critic_optim.step()
             sarsa.update_target_params()
             sarsa_bar.update()
@@ -150,6 +175,8 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
             if k % p.log_every == 0 or k == p.sarsa_steps - 1:
                 logger.log_scalar("loss_sarsa", td["loss_qvalue"].item(), step=step)
                 logger.log_scalar("q_mean", td["state_action_value"].mean().item(), step=step)
+                if p.cql_weight > 0:
+                    logger.log_scalar("cql_gap", td["cql_gap"].item(), step=step)
         if (step + 1) % p.checkpoint_every == 0 and step + 1 < total:
             checkpoint(step + 1)
     for bar in (bc_bar, sarsa_bar):

@@ -5,10 +5,16 @@ bootstrap uses the *recorded* next action (the MPC's, not a sample from the poli
 the frozen BC actor with a small fixed temperature ``alpha_eff``. The loss trains the very tensors the
 online :class:`~torchrl_mpc.objectives.EnsembleSACLoss` owns (critic parameters and target parameters), so
 online SAC starts from the pretrained critics without any copying.
+
+An optional conservative term (CQL, off by default as in the paper) pushes the critics down on actions the
+demonstrations do not hold, so that the SAC actor, once online, is not drawn off the data by the critics'
+extrapolation.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -16,7 +22,7 @@ from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.utils import distance_loss
 
-from torchrl_mpc.modules.actor import tanh_normal_log_prob
+from torchrl_mpc.modules.actor import tanh_normal_log_prob, tanh_normal_rsample
 from torchrl_mpc.objectives.ensemble_critic import REDUCTIONS, EnsembleCriticLoss, get_entry, next_key
 from torchrl_mpc.objectives.sac_ensemble import EnsembleSACLoss
 
@@ -52,6 +58,22 @@ class SoftSARSALoss(EnsembleCriticLoss):
     is. Truncated rows without a next action are dropped (their bootstrap is needed but unknown). The mean
     runs over the valid rows; a batch without valid rows gives a zero loss (still differentiable).
 
+    Conservative term (``cql_weight > 0``; CQL(H), Kumar et al., NeurIPS 2020, https://arxiv.org/abs/2006.04779):
+    on each valid row, with :math:`n` = ``cql_num_actions`` actions :math:`u_j` uniform on :math:`[-1, 1]^d` and
+    :math:`n` actions :math:`b_j \sim \pi_\text{BC}(\cdot | s)`, per member
+
+    .. math::
+
+        L_\text{cql} = w \, \operatorname{mean}_{e,\ \text{valid rows}} \Big[
+            \log \sum_j \big(e^{Q_e(s, u_j) + d \log 2} + e^{Q_e(s, b_j) - \log \pi_\text{BC}(b_j | s)}\big)
+            - \log 2n - Q_e(s, a) \Big]
+
+    a softmax over actions, importance-weighted by the sampling densities (the uniform's is :math:`2^{-d}`),
+    minus the value of the recorded action: it lowers the critics where the actions are not the data's and
+    raises them at the data's. It is reported as ``loss_cql`` beside ``loss_qvalue``; sum the two to train
+    (``loss_cql`` is a zero when ``cql_weight`` is 0, and nothing extra is computed). ``cql_gap`` is the bracket's
+    mean without the weight, in the critics' units: how far the softmax over other actions lies above the data's.
+
     Parameter sharing: the loss registers the SAC loss's ``qvalue_network_params`` and
     ``target_qvalue_network_params`` objects as its own, so an optimiser over ``sarsa_loss.parameters()``
     and :meth:`update_target_params` (or ``SoftUpdate(sarsa_loss, tau=...)``) update exactly the tensors
@@ -73,6 +95,9 @@ class SoftSARSALoss(EnsembleCriticLoss):
         sub_sample_len (int, optional): overrides the SAC loss's number of target members.
         reduction (str): ``"mean"`` (over the valid rows), ``"sum"`` or ``"none"`` (one value per sample,
             ``[N]``, averaged over the ensemble members, 0 on rows that do not count). Defaults to ``"mean"``.
+        cql_weight (float): weight :math:`w` of the conservative term. Defaults to ``0.0`` (none: the paper).
+        cql_num_actions (int): uniform actions, and as many BC-policy actions, per state for that term.
+            Defaults to ``4``.
 
     Examples:
         >>> import torch
@@ -95,6 +120,9 @@ class SoftSARSALoss(EnsembleCriticLoss):
         >>> sarsa.update_target_params()  # the SAC loss's target critics move too
         >>> sarsa.target_qvalue_network_params is sac.target_qvalue_network_params
         True
+        >>> conservative = SoftSARSALoss(sac, cql_weight=1.0)
+        >>> out = conservative(data)
+        >>> (out["loss_qvalue"] + out["loss_cql"]).backward()
     """
 
     @dataclass
@@ -119,7 +147,8 @@ class SoftSARSALoss(EnsembleCriticLoss):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_qvalue", "state_action_value", "target_value", "next_log_prob", "valid_fraction"]
+    out_keys = ["loss_qvalue", "loss_cql", "state_action_value", "target_value", "next_log_prob", "valid_fraction",
+                "cql_gap"]
 
     actor_network: TensorDictModule
 
@@ -133,6 +162,8 @@ class SoftSARSALoss(EnsembleCriticLoss):
         gamma: float | None = None,
         sub_sample_len: int | None = None,
         reduction: str = "mean",
+        cql_weight: float = 0.0,
+        cql_num_actions: int = 4,
     ):
         if not isinstance(sac_loss, EnsembleSACLoss):
             raise ValueError(f"sac_loss must be an EnsembleSACLoss, got {type(sac_loss).__name__}")
@@ -142,6 +173,10 @@ class SoftSARSALoss(EnsembleCriticLoss):
             raise ValueError(f"action_eps must lie in (0, 1), got {action_eps}")
         if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+        if not (isinstance(cql_weight, (int, float)) and math.isfinite(cql_weight) and cql_weight >= 0):
+            raise ValueError(f"cql_weight must be a finite number >= 0 (0: no conservative term), got {cql_weight!r}")
+        if isinstance(cql_num_actions, bool) or not isinstance(cql_num_actions, int) or cql_num_actions < 1:
+            raise ValueError(f"cql_num_actions must be an integer >= 1, got {cql_num_actions!r}")
         super().__init__()
         # The same TensorDictParams objects as the SAC loss: one set of tensors, two losses.
         self.qvalue_network_params = sac_loss.qvalue_network_params
@@ -166,6 +201,8 @@ class SoftSARSALoss(EnsembleCriticLoss):
         self.alpha_eff = alpha_eff
         self.action_eps = action_eps
         self.reduction = reduction
+        self.cql_weight = float(cql_weight)
+        self.cql_num_actions = cql_num_actions
         self.tensor_keys.action = sac_loss.tensor_keys.action
 
     @property
@@ -228,14 +265,52 @@ class SoftSARSALoss(EnsembleCriticLoss):
         return loss, {"state_action_value": q.detach(), "target_value": y, "valid": valid,
                       "next_log_prob": next_log_prob}
 
+    def cql_loss(self, tensordict: TensorDictBase, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(weighted loss, gap)``: the conservative term over the ``valid`` rows (see the class docstring).
+
+        ``gap`` is per sample (``[N]``, averaged over the members, detached); the loss follows ``reduction``.
+        """
+        action = get_entry(tensordict, self.tensor_keys.action)
+        action = action.reshape(-1, action.shape[-1])
+        n, (rows, dim) = self.cql_num_actions, action.shape
+        with torch.no_grad():  # the sampled actions are fixed points: only the critics learn here
+            loc, scale = self._policy_params(tensordict, next=False)
+            policy, policy_log_prob = tanh_normal_rsample(loc.expand(n, rows, dim), scale.expand(n, rows, dim))
+            uniform = torch.rand(n, rows, dim, dtype=action.dtype, device=action.device) * 2 - 1
+        sampled = torch.cat([uniform, policy, action.unsqueeze(0)])  # [2n + 1, N, d]; the data's last
+        # One critic call over every (state, action) pair: the state's columns repeated per sampled action.
+        blocks = self._critic_input(tensordict, action, next=False, blocks=True)
+        action_index = self._critic_in_keys.index(self.tensor_keys.action)
+        columns = [sampled if i == action_index else b.expand(2 * n + 1, *b.shape) for i, b in enumerate(blocks)]
+        x = torch.cat(columns, -1).reshape((2 * n + 1) * rows, -1)
+        q = self._ensemble.forward_members(x, matmul_dtype=self.matmul_dtype).squeeze(-1)  # [E, (2n+1) N]
+        q = q.reshape(q.shape[0], 2 * n + 1, rows)
+        log_density = torch.cat([
+            torch.full((n, rows), -dim * math.log(2.0), dtype=q.dtype, device=q.device), policy_log_prob.to(q.dtype)
+        ])
+        softmax = torch.logsumexp(q[:, : 2 * n] - log_density, dim=1) - math.log(2 * n)  # [E, N]
+        gap = torch.where(valid, (softmax - q[:, -1]).mean(0), 0.0)
+        if self.reduction == "mean":
+            loss = gap.sum() / valid.sum().clamp_min(1)
+        else:
+            loss = gap.sum() if self.reduction == "sum" else gap
+        return self.cql_weight * loss, gap.detach()
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss, meta = self.qvalue_loss(tensordict)
         valid = meta["valid"]
         n_valid = valid.sum().clamp_min(1)
+        if self.cql_weight > 0:
+            loss_cql, gap = self.cql_loss(tensordict, valid)
+            cql_gap = gap.sum() / n_valid
+        else:  # nothing computed: the paper's pretraining costs what it did
+            loss_cql, cql_gap = torch.zeros_like(loss), loss.new_zeros(())
         return TensorDict(
             {
                 "loss_qvalue": loss,
+                "loss_cql": loss_cql,
+                "cql_gap": cql_gap,
                 "state_action_value": meta["state_action_value"][:, valid].mean() if valid.any()
                 else meta["state_action_value"].new_zeros(()),
                 "target_value": meta["target_value"].sum() / n_valid,
