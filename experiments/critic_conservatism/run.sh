@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Does a conservative critic stop the policy's collapse? The testbed is collapse_ablation.sh's unshielded run on
+# hardware-like (the main job's small scale over 10 online minutes, mpc.w_overspeed=1), where every seed so far
+# stopped rotating from minute 2 to about 6. VARIANT:
+#   base      that run as it is: the shipped paper-scale learner, online from it
+#   sarsa     the shipped learner first refined on this run's own MPC data by Soft-SARSA alone (STEPS steps): the
+#             control for what the refinement itself does
+#   cql<W>    the same refinement with CQL's conservative term at weight W (pretrain.cql_weight), e.g. cql1
+# Two runs side by side, one torch thread each:
+#   VARIANT=cql1 SEED=71000 RUN_DIR=/work/runs/cql/cql1_seed71000 bash experiments/critic_conservatism/run.sh
+# Its small files go to results/<VARIANT>_seed<SEED>/.
+set -euo pipefail
+cd "$(dirname "$0")/../.."  # the repository root
+RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
+SEED=${SEED:?set SEED}
+VARIANT=${VARIANT:?set VARIANT (base, sarsa or cql<weight>)}
+STEPS=${STEPS:-1000}
+PY=${PY:-.venv/bin/python}
+refine=(--from-scratch "pretrain:pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_seed0.pt"
+        pretrain:pretrain.bc_steps=0 "pretrain:pretrain.sarsa_steps=$STEPS" pretrain:pretrain.cql_num_actions=2
+        pretrain:pretrain.log_every=100)
+case "$VARIANT" in
+  base) overrides=() ;;
+  sarsa) overrides=("${refine[@]}" pretrain:pretrain.cql_weight=0) ;;
+  cql*) weight=${VARIANT#cql}
+        [[ "$weight" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "VARIANT cql<W> needs a number W, got '$VARIANT'" >&2; exit 2; }
+        overrides=("${refine[@]}" "pretrain:pretrain.cql_weight=$weight") ;;
+  *) echo "VARIANT must be base, sarsa or cql<weight> (e.g. cql1), not '$VARIANT'" >&2; exit 2 ;;
+esac
+OUT=experiments/critic_conservatism/results/${VARIANT}_seed$SEED
+mkdir -p "$RUN_DIR" "$OUT"
+OMP_NUM_THREADS=1 MUJOCO_GL=egl "$PY" examples/rotation/run_all.py --scale small --seed "$SEED" --run-dir "$RUN_DIR" \
+  env.gap=hardware-like mpc.w_overspeed=1 train:online.total_steps=6000 train:shield.risk_critic=true \
+  evaluate:evaluate.video=null "${overrides[@]}"
+for f in evaluations.csv summary.json final.json drops.csv best.json; do
+  if [ -f "$RUN_DIR/online/full_seed$SEED/$f" ]; then cp "$RUN_DIR/online/full_seed$SEED/$f" "$OUT/"; fi
+done
+cp "$RUN_DIR/report.md" "$RUN_DIR/curves.png" "$OUT/"
+cp "$RUN_DIR/mpc_data/summary.json" "$OUT/mpc_data_summary.json"
+if [ -f "$RUN_DIR/pretrain/summary.json" ]; then cp "$RUN_DIR/pretrain/summary.json" "$OUT/pretrain_summary.json"; fi
