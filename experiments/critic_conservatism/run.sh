@@ -16,11 +16,12 @@ SEED=${SEED:?set SEED}
 VARIANT=${VARIANT:?set VARIANT (base, sarsa or cql<weight>)}
 STEPS=${STEPS:-1000}
 PY=${PY:-.venv/bin/python}
-refine=(--from-scratch "pretrain:pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_seed0.pt"
+refine=("pretrain:pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_seed0.pt"
         pretrain:pretrain.bc_steps=0 "pretrain:pretrain.sarsa_steps=$STEPS" pretrain:pretrain.cql_num_actions=2
         pretrain:pretrain.log_every=100)
+flags=(--from-scratch)  # argparse takes the flag only before the overrides
 case "$VARIANT" in
-  base) overrides=() ;;
+  base) overrides=() flags=() ;;
   sarsa) overrides=("${refine[@]}" pretrain:pretrain.cql_weight=0) ;;
   cql*) weight=${VARIANT#cql}
         [[ "$weight" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "VARIANT cql<W> needs a number W, got '$VARIANT'" >&2; exit 2; }
@@ -29,7 +30,7 @@ case "$VARIANT" in
 esac
 OUT=experiments/critic_conservatism/results/${VARIANT}_seed$SEED
 mkdir -p "$RUN_DIR" "$OUT"
-OMP_NUM_THREADS=1 MUJOCO_GL=egl "$PY" examples/rotation/run_all.py --scale small --seed "$SEED" --run-dir "$RUN_DIR" \
+OMP_NUM_THREADS=1 MUJOCO_GL=egl "$PY" examples/rotation/run_all.py --scale small --seed "$SEED" --run-dir "$RUN_DIR" "${flags[@]}" \
   env.gap=hardware-like mpc.w_overspeed=1 train:online.total_steps=6000 train:shield.risk_critic=true \
   evaluate:evaluate.video=null "${overrides[@]}"
 for f in evaluations.csv summary.json final.json drops.csv best.json; do
