@@ -271,10 +271,45 @@ def test_cql_training_lowers_other_actions_relative_to_the_data():
         assert torch.equal(p, q)
 
 
+def test_margin_term_matches_formula():
+    """The uphill neighbour by hand: a step of margin_step (rms per dimension) along the ensemble mean's action
+    gradient at the recorded action, clipped to the action box; the hinge of each member's rise, over valid rows."""
+    _, sac, sarsa = _setup(margin_weight=3.0, margin_step=0.4)
+    valid = torch.tensor([True, False, True, True, True, True])
+    data = _data(valid=valid)
+    loss, gap = sarsa.margin_loss(data, valid)
+    online = _members(sac, False)
+    obs, action = data["observation"], data["action"].clone().requires_grad_(True)
+    torch.stack([m(torch.cat([obs, action], -1)).squeeze(-1) for m in online]).mean(0).sum().backward()
+    g = action.grad
+    uphill = (data["action"] + 0.4 * g / g.pow(2).mean(-1, keepdim=True).sqrt()).clamp(-1, 1)
+    with torch.no_grad():
+        rise = torch.stack([m(torch.cat([obs, uphill], -1)).squeeze(-1) - m(torch.cat([obs, data["action"]], -1)).squeeze(-1)
+                            for m in online])
+    torch.testing.assert_close(gap[valid], rise.mean(0)[valid], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(loss.detach(), 3.0 * rise.clamp_min(0).mean(0)[valid].mean(), rtol=1e-4, atol=1e-4)
+    assert float(gap[~valid].abs().max()) == 0.0
+
+
+def test_margin_training_flattens_the_slope_uphill():
+    _, sac, sarsa = _setup(margin_weight=1.0, margin_step=0.2)
+    data = _data(n=32)
+    optim = torch.optim.Adam(sarsa.parameters(), lr=1e-2)
+    before = float(sarsa(data)["margin_gap"])
+    for _ in range(100):
+        out = sarsa(data)
+        optim.zero_grad(set_to_none=True)
+        out["loss_margin"].backward()
+        optim.step()
+    after = float(sarsa(data)["margin_gap"])
+    assert before > 0 and after < 0.25 * before, (before, after)
+
+
 @pytest.mark.parametrize("kwargs", [{"cql_weight": -1.0}, {"cql_weight": float("nan")}, {"cql_num_actions": 0},
-                                    {"cql_num_actions": 2.5}])
+                                    {"cql_num_actions": 2.5}, {"margin_weight": -1.0}, {"margin_step": 0.0},
+                                    {"margin_step": 3.0}])
 def test_cql_validation(kwargs):
-    with pytest.raises(ValueError, match="cql_"):
+    with pytest.raises(ValueError, match="cql_|margin_"):
         _setup(**kwargs)
 
 

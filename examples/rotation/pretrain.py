@@ -17,8 +17,8 @@ the last checkpoint). The generations are removed once ``learner.pt`` is written
 
 ``pretrain.init_from`` starts from a saved learner instead of fresh networks (its networks must be this config's):
 for example the shipped paper-scale learner refined on this run's own MPC data, with ``pretrain.bc_steps=0``.
-``pretrain.cql_weight`` adds CQL's conservative term to the critics' loss (:class:`SoftSARSALoss`; 0, the paper's,
-adds none).
+``pretrain.cql_weight`` adds CQL's conservative term to the critics' loss, ``pretrain.margin_weight`` the margin
+term at the critics' own uphill step (:class:`SoftSARSALoss`; 0, the paper's, adds none).
 
     python examples/rotation/pretrain.py pretrain.bc_steps=12000 pretrain.sarsa_steps=50000
     python examples/rotation/pretrain.py pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_seed0.pt \
@@ -62,8 +62,10 @@ def pretrain(cfg: DictConfig) -> dict:
         require(cfg, f"pretrain.{name}", int, lambda v: v >= 0, "an integer >= 0")
     for name in ("batch_size", "log_every", "checkpoint_every", "cql_num_actions"):
         require(cfg, f"pretrain.{name}", int, lambda v: v >= 1, "an integer >= 1")
-    require(cfg, "pretrain.cql_weight", float, lambda v: math.isfinite(v) and v >= 0,
-            "a number >= 0 (0: no conservative term, the paper's)")
+    for name in ("cql_weight", "margin_weight"):
+        require(cfg, f"pretrain.{name}", float, lambda v: math.isfinite(v) and v >= 0,
+                "a number >= 0 (0: no such term, the paper's)")
+    require(cfg, "pretrain.margin_step", float, lambda v: 0 < v <= 2, "a number in (0, 2] (action units)")
     init_from = cfg.pretrain.init_from
     if init_from is not None and not Path(init_from).is_file():
         raise FileNotFoundError(f"pretrain.init_from={init_from!r} is not a file: give a learner file (a pretrain "
@@ -124,7 +126,8 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
     bc_optim = torch.optim.Adam(bc_loss.parameters(), lr=p.bc_lr)
     sarsa_data = ReplayBuffer(storage=mpc_data.storage, batch_size=p.batch_size)
     sarsa = SoftSARSALoss(sac_loss, actor_network=actor, alpha_eff=p.alpha_eff, action_eps=p.action_eps,
-                          cql_weight=p.cql_weight, cql_num_actions=p.cql_num_actions)
+                          cql_weight=p.cql_weight, cql_num_actions=p.cql_num_actions,
+                          margin_weight=p.margin_weight, margin_step=p.margin_step)
     critic_optim = torch.optim.Adam(sarsa.parameters(), lr=p.sarsa_lr)
 
     # -- where a stopped pretraining left off --------------------------------------------------------
@@ -167,7 +170,7 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
                 sarsa_bar = tqdm(total=p.sarsa_steps, initial=step - p.bc_steps, desc="Soft-SARSA", unit="step")
             td = sarsa(sarsa_data.sample())
             critic_optim.zero_grad(set_to_none=True)
-            (td["loss_qvalue"] + td["loss_cql"]).backward()
+            (td["loss_qvalue"] + td["loss_cql"] + td["loss_margin"]).backward()
             critic_optim.step()
             sarsa.update_target_params()
             sarsa_bar.update()
@@ -175,8 +178,9 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
             if k % p.log_every == 0 or k == p.sarsa_steps - 1:
                 logger.log_scalar("loss_sarsa", td["loss_qvalue"].item(), step=step)
                 logger.log_scalar("q_mean", td["state_action_value"].mean().item(), step=step)
-                if p.cql_weight > 0:
-                    logger.log_scalar("cql_gap", td["cql_gap"].item(), step=step)
+                for term in ("cql", "margin"):
+                    if p[f"{term}_weight"] > 0:
+                        logger.log_scalar(f"{term}_gap", td[f"{term}_gap"].item(), step=step)
         if (step + 1) % p.checkpoint_every == 0 and step + 1 < total:
             checkpoint(step + 1)
     for bar in (bc_bar, sarsa_bar):

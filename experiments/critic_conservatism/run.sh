@@ -6,19 +6,23 @@
 #   sarsa     the shipped learner first refined on this run's own MPC data by Soft-SARSA alone (STEPS steps): the
 #             control for what the refinement itself does
 #   cql<W>    the same refinement with CQL's conservative term at weight W (pretrain.cql_weight), e.g. cql1
+#   margin<W> the same refinement with the margin term at weight W (pretrain.margin_weight, margin_step 0.1), e.g.
+#             margin10: no rise of the critics from a recorded action to its neighbour uphill
+# STEPS (default 1000) refinement steps at the critics' learning rate LR (default 3e-5, pretraining's).
 # Two runs side by side, one torch thread each:
 #   VARIANT=cql1 SEED=71000 RUN_DIR=/work/runs/cql/cql1_seed71000 bash experiments/critic_conservatism/run.sh
-# Its small files go to results/<VARIANT>_seed<SEED>/.
+# Its small files go to results/<VARIANT>[_steps<STEPS>][_lr<LR>]_seed<SEED>/ (STEPS and LR named where not the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (base, sarsa or cql<weight>)}
+VARIANT=${VARIANT:?set VARIANT (base, sarsa, cql<weight> or margin<weight>)}
 STEPS=${STEPS:-1000}
+LR=${LR:-3e-5}
 PY=${PY:-.venv/bin/python}
 refine=("pretrain:pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_seed0.pt"
         pretrain:pretrain.bc_steps=0 "pretrain:pretrain.sarsa_steps=$STEPS" pretrain:pretrain.cql_num_actions=2
-        pretrain:pretrain.log_every=100)
+        pretrain:pretrain.log_every=100 "pretrain:pretrain.sarsa_lr=$LR")
 flags=(--from-scratch)  # argparse takes the flag only before the overrides
 case "$VARIANT" in
   base) overrides=() flags=() ;;
@@ -26,9 +30,15 @@ case "$VARIANT" in
   cql*) weight=${VARIANT#cql}
         [[ "$weight" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "VARIANT cql<W> needs a number W, got '$VARIANT'" >&2; exit 2; }
         overrides=("${refine[@]}" "pretrain:pretrain.cql_weight=$weight") ;;
-  *) echo "VARIANT must be base, sarsa or cql<weight> (e.g. cql1), not '$VARIANT'" >&2; exit 2 ;;
+  margin*) weight=${VARIANT#margin}
+        [[ "$weight" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "VARIANT margin<W> needs a number W, got '$VARIANT'" >&2; exit 2; }
+        overrides=("${refine[@]}" "pretrain:pretrain.margin_weight=$weight" pretrain:pretrain.margin_step=0.1) ;;
+  *) echo "VARIANT must be base, sarsa, cql<weight> (e.g. cql1) or margin<weight>, not '$VARIANT'" >&2; exit 2 ;;
 esac
-OUT=experiments/critic_conservatism/results/${VARIANT}_seed$SEED
+NAME=$VARIANT
+[ "$VARIANT" = base ] || [ "$STEPS" = 1000 ] || NAME=${NAME}_steps$STEPS
+[ "$VARIANT" = base ] || [ "$LR" = 3e-5 ] || NAME=${NAME}_lr$LR
+OUT=experiments/critic_conservatism/results/${NAME}_seed$SEED
 mkdir -p "$RUN_DIR" "$OUT"
 OMP_NUM_THREADS=1 MUJOCO_GL=egl "$PY" examples/rotation/run_all.py --scale small --seed "$SEED" --run-dir "$RUN_DIR" "${flags[@]}" \
   env.gap=hardware-like mpc.w_overspeed=1 train:online.total_steps=6000 train:shield.risk_critic=true \
