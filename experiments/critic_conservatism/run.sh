@@ -8,6 +8,8 @@
 #   cql<W>    the same refinement with CQL's conservative term at weight W (pretrain.cql_weight), e.g. cql1
 #   margin<W> the same refinement with the margin term at weight W (pretrain.margin_weight, margin_step 0.1), e.g.
 #             margin10: no rise of the critics from a recorded action to its neighbour uphill
+#   ramp<N>   no refinement; the MPC's guidance over N steps (train:schedule.ramp_steps=N; the small scale's 800 ends
+#             it at minute 1.3, just before every collapse so far; the paper's is 6000), e.g. ramp6000
 # STEPS (default 1000) refinement steps at the critics' learning rate LR (default 3e-5, pretraining's).
 # Two runs side by side, one torch thread each:
 #   VARIANT=cql1 SEED=71000 RUN_DIR=/work/runs/cql/cql1_seed71000 bash experiments/critic_conservatism/run.sh
@@ -16,7 +18,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (base, sarsa, cql<weight> or margin<weight>)}
+VARIANT=${VARIANT:?set VARIANT (base, sarsa, cql<weight>, margin<weight> or ramp<steps>)}
 STEPS=${STEPS:-1000}
 LR=${LR:-3e-5}
 PY=${PY:-.venv/bin/python}
@@ -33,11 +35,17 @@ case "$VARIANT" in
   margin*) weight=${VARIANT#margin}
         [[ "$weight" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "VARIANT margin<W> needs a number W, got '$VARIANT'" >&2; exit 2; }
         overrides=("${refine[@]}" "pretrain:pretrain.margin_weight=$weight" pretrain:pretrain.margin_step=0.1) ;;
-  *) echo "VARIANT must be base, sarsa, cql<weight> (e.g. cql1) or margin<weight>, not '$VARIANT'" >&2; exit 2 ;;
+  ramp*) steps=${VARIANT#ramp}
+        [[ "$steps" =~ ^[0-9]+$ ]] || { echo "VARIANT ramp<N> needs an integer N, got '$VARIANT'" >&2; exit 2; }
+        overrides=("train:schedule.ramp_steps=$steps") flags=() ;;
+  *) echo "VARIANT must be base, sarsa, cql<weight> (e.g. cql1), margin<weight> or ramp<steps>, not '$VARIANT'" >&2
+     exit 2 ;;
 esac
 NAME=$VARIANT
-[ "$VARIANT" = base ] || [ "$STEPS" = 1000 ] || NAME=${NAME}_steps$STEPS
-[ "$VARIANT" = base ] || [ "$LR" = 3e-5 ] || NAME=${NAME}_lr$LR
+if [ "${#flags[@]}" -gt 0 ]; then  # a refinement: its steps and learning rate where not the defaults
+  [ "$STEPS" = 1000 ] || NAME=${NAME}_steps$STEPS
+  [ "$LR" = 3e-5 ] || NAME=${NAME}_lr$LR
+fi
 OUT=experiments/critic_conservatism/results/${NAME}_seed$SEED
 mkdir -p "$RUN_DIR" "$OUT"
 OMP_NUM_THREADS=1 MUJOCO_GL=egl "$PY" examples/rotation/run_all.py --scale small --seed "$SEED" --run-dir "$RUN_DIR" "${flags[@]}" \
