@@ -1,4 +1,5 @@
 """Smoke runs of the rotation pipeline's stage scripts, as subprocesses with tiny sizes."""
+import hashlib
 import json
 import re
 import shutil
@@ -296,30 +297,25 @@ def test_pretraining_is_skipped_when_its_learner_exists(tiny_run):
     assert named in proc.stderr + proc.stdout, proc.stderr
 
 
-def test_pretraining_refines_a_saved_learner_with_the_conservative_term(tiny_run, tmp_path):
-    """``pretrain.init_from`` starts from a saved learner (BC skipped with bc_steps=0: the actor is the file's), and
-    ``pretrain.cql_weight`` / ``margin_weight`` train the critics with CQL's and the margin term, logged as their gaps;
-    bad values fail before any work."""
+def test_pretraining_refines_a_saved_learner(tiny_run, tmp_path):
+    """``pretrain.init_from`` starts from a saved learner (BC skipped with bc_steps=0: the actor is the file's) and
+    fits its critics to this run's data; bad values fail before any work, and a fresh pretraining records no
+    init_from, as before the setting existed."""
     from torchrl_mpc.persistence import load_learner_file
 
     tiny = ["pretrain.batch_size=32", "network.num_cells=[32,32]"]
     source = tiny_run / "pretrain" / "learner.pt"
     refined = ["pretrain.bc_steps=0", "pretrain.sarsa_steps=10", f"pretrain.init_from={source}",
-               "pretrain.cql_weight=1.0", "pretrain.cql_num_actions=2", "pretrain.margin_weight=0.5", "pretrain_dir=pretrain_cql",
-               "pretrain.log_every=5"]
+               "pretrain_dir=pretrain_refined"]
     proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny, *refined)
     assert f"pretraining starts from {source}" in proc.stdout
-    before, after = load_learner_file(source), load_learner_file(tiny_run / "pretrain_cql" / "learner.pt")
+    before, after = load_learner_file(source), load_learner_file(tiny_run / "pretrain_refined" / "learner.pt")
     assert all(torch.equal(before["actor"][k], v) for k, v in after["actor"].items())  # no BC: the file's actor
     critic = [k for k in after["sac_loss"] if k.startswith("qvalue_network_params")]
     assert critic and any(not torch.equal(before["sac_loss"][k], after["sac_loss"][k]) for k in critic)
-    assert after["settings"]["pretrain.init_from_sha256"] and after["settings"]["pretrain.cql_weight"] == 1.0
-    logged = [f for f in (tiny_run / "pretrain_cql").rglob("*") if f.is_file() and f.suffix in (".csv", ".txt")]
-    for gap in ("cql_gap", "margin_gap"):
-        assert any(gap in f.name or gap in f.read_text() for f in logged), (gap, logged)
+    assert after["settings"]["pretrain.init_from_sha256"] == hashlib.sha256(source.read_bytes()).hexdigest()
+    assert not any(k.startswith("pretrain.init_from") for k in before["settings"])
     for bad, named in ((f"pretrain.init_from={tmp_path / 'none.pt'}", "is not a file"),
-                       ("pretrain.cql_weight=-1", "pretrain.cql_weight=-1"),
-                       ("pretrain.margin_step=0", "pretrain.margin_step=0"),
                        ("network.num_cells=[16,16]", "holds networks of")):
         proc = run("pretrain.py", f"run_dir={tiny_run}", *tiny, *refined, "pretrain_dir=pretrain_bad", bad,
                    "resume=false", check=False)

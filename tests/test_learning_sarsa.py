@@ -1,7 +1,5 @@
-"""SoftSARSALoss: the Soft-SARSA target by hand, masking, frozen BC actor, parameters shared with online SAC, and
-the optional conservative (CQL) term."""
+"""SoftSARSALoss: the Soft-SARSA target by hand, masking, frozen BC actor, parameters shared with online SAC."""
 import copy
-import math
 
 import pytest
 import torch
@@ -201,116 +199,6 @@ def test_set_keys_and_missing_mask():
     del renamed["has_next"]
     with pytest.raises(KeyError, match="AddNextAction"):
         sarsa(renamed)
-
-
-def test_cql_off_computes_nothing_and_changes_nothing():
-    _, _, plain = _setup()
-    _, _, off = _setup(cql_weight=0.0)
-    data = _data()
-    torch.manual_seed(5)
-    a = plain(data)
-    torch.manual_seed(5)
-    b = off(data)
-    torch.testing.assert_close(a["loss_qvalue"], b["loss_qvalue"])
-    assert float(b["loss_cql"]) == 0.0 and float(b["cql_gap"]) == 0.0
-
-
-def test_cql_term_matches_formula():
-    """CQL(H) by hand, from the same random draws: importance-weighted logsumexp over uniform and BC actions,
-    minus the data action's value, per member, averaged over members and valid rows."""
-    actor, sac, sarsa = _setup(cql_weight=2.5, cql_num_actions=3)
-    valid = torch.tensor([True, True, False, True, True, True])
-    data = _data(valid=valid)
-    n, rows = 3, len(data)
-    torch.manual_seed(11)
-    _, gap = sarsa.cql_loss(data, valid)
-    torch.manual_seed(11)
-    out_loss, _ = sarsa.cql_loss(data, valid)
-
-    net = actor.module[0].module
-    online = _members(sac, False)
-    torch.manual_seed(11)
-    loc, scale = net(data["observation"])
-    eps = torch.randn(n, rows, ACT)
-    pre = loc + scale * eps
-    policy = torch.tanh(pre)
-    log_pi = (torch.distributions.Normal(loc, scale).log_prob(pre) - torch.log(1 - policy.pow(2))).sum(-1)
-    uniform = torch.rand(n, rows, ACT) * 2 - 1
-    obs = data["observation"]
-    with torch.no_grad():
-        def q(member, actions):  # [k, N]
-            return torch.stack([member(torch.cat([obs, a], -1)).squeeze(-1) for a in actions])
-        per_member = []
-        for m in online:
-            scores = torch.cat([q(m, uniform) + ACT * math.log(2.0), q(m, policy) - log_pi])
-            per_member.append(torch.logsumexp(scores, 0) - math.log(2 * n) - q(m, data["action"][None])[0])
-        expected_gap = torch.stack(per_member).mean(0)
-    torch.testing.assert_close(gap[valid], expected_gap[valid], rtol=1e-4, atol=1e-4)
-    assert float(gap[~valid].abs().max()) == 0.0
-    torch.testing.assert_close(out_loss.detach(), 2.5 * expected_gap[valid].mean(), rtol=1e-4, atol=1e-4)
-
-
-def test_cql_training_lowers_other_actions_relative_to_the_data():
-    """Minimising the conservative term alone makes the recorded action the critics' best: the gap between the
-    softmax over other actions and the data action's value falls, and only the online critics get gradients."""
-    _, sac, sarsa = _setup(cql_weight=1.0)
-    data = _data(n=32)
-    optim = torch.optim.Adam(sarsa.parameters(), lr=1e-2)
-    torch.manual_seed(0)
-    before = float(sarsa(data)["cql_gap"])
-    actor_before = [p.clone() for p in sac.actor_network_params.values(True, True)]
-    for _ in range(200):
-        out = sarsa(data)
-        optim.zero_grad(set_to_none=True)
-        out["loss_cql"].backward()
-        optim.step()
-    torch.manual_seed(0)
-    after = float(sarsa(data)["cql_gap"])
-    assert after < before - 1.0, (before, after)
-    for p, q in zip(actor_before, sac.actor_network_params.values(True, True)):
-        assert torch.equal(p, q)
-
-
-def test_margin_term_matches_formula():
-    """The uphill neighbour by hand: a step of margin_step (rms per dimension) along the ensemble mean's action
-    gradient at the recorded action, clipped to the action box; the hinge of each member's rise, over valid rows."""
-    _, sac, sarsa = _setup(margin_weight=3.0, margin_step=0.4)
-    valid = torch.tensor([True, False, True, True, True, True])
-    data = _data(valid=valid)
-    loss, gap = sarsa.margin_loss(data, valid)
-    online = _members(sac, False)
-    obs, action = data["observation"], data["action"].clone().requires_grad_(True)
-    torch.stack([m(torch.cat([obs, action], -1)).squeeze(-1) for m in online]).mean(0).sum().backward()
-    g = action.grad
-    uphill = (data["action"] + 0.4 * g / g.pow(2).mean(-1, keepdim=True).sqrt()).clamp(-1, 1)
-    with torch.no_grad():
-        rise = torch.stack([m(torch.cat([obs, uphill], -1)).squeeze(-1) - m(torch.cat([obs, data["action"]], -1)).squeeze(-1)
-                            for m in online])
-    torch.testing.assert_close(gap[valid], rise.mean(0)[valid], rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(loss.detach(), 3.0 * rise.clamp_min(0).mean(0)[valid].mean(), rtol=1e-4, atol=1e-4)
-    assert float(gap[~valid].abs().max()) == 0.0
-
-
-def test_margin_training_flattens_the_slope_uphill():
-    _, sac, sarsa = _setup(margin_weight=1.0, margin_step=0.2)
-    data = _data(n=32)
-    optim = torch.optim.Adam(sarsa.parameters(), lr=1e-2)
-    before = float(sarsa(data)["margin_gap"])
-    for _ in range(100):
-        out = sarsa(data)
-        optim.zero_grad(set_to_none=True)
-        out["loss_margin"].backward()
-        optim.step()
-    after = float(sarsa(data)["margin_gap"])
-    assert before > 0 and after < 0.25 * before, (before, after)
-
-
-@pytest.mark.parametrize("kwargs", [{"cql_weight": -1.0}, {"cql_weight": float("nan")}, {"cql_num_actions": 0},
-                                    {"cql_num_actions": 2.5}, {"margin_weight": -1.0}, {"margin_step": 0.0},
-                                    {"margin_step": 3.0}])
-def test_cql_validation(kwargs):
-    with pytest.raises(ValueError, match="cql_|margin_"):
-        _setup(**kwargs)
 
 
 @pytest.mark.parametrize("kwargs", [{"alpha_eff": -1.0}, {"action_eps": 0.0}, {"sub_sample_len": 9}])

@@ -17,17 +17,14 @@ the last checkpoint). The generations are removed once ``learner.pt`` is written
 
 ``pretrain.init_from`` starts from a saved learner instead of fresh networks (its networks must be this config's):
 for example the shipped paper-scale learner refined on this run's own MPC data, with ``pretrain.bc_steps=0``.
-``pretrain.cql_weight`` adds CQL's conservative term to the critics' loss, ``pretrain.margin_weight`` the margin
-term at the critics' own uphill step (:class:`SoftSARSALoss`; 0, the paper's, adds none).
 
     python examples/rotation/pretrain.py pretrain.bc_steps=12000 pretrain.sarsa_steps=50000
     python examples/rotation/pretrain.py pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_seed0.pt \
-        pretrain.bc_steps=0 pretrain.sarsa_steps=2000 pretrain.cql_weight=1
+        pretrain.bc_steps=0 pretrain.sarsa_steps=1000 pretrain.sarsa_lr=1e-4
 """
 from __future__ import annotations
 
 import hashlib
-import math
 import shutil
 import time
 from pathlib import Path
@@ -60,12 +57,8 @@ FREE = ("log_every", "checkpoint_every")
 def pretrain(cfg: DictConfig) -> dict:
     for name in ("bc_steps", "sarsa_steps"):
         require(cfg, f"pretrain.{name}", int, lambda v: v >= 0, "an integer >= 0")
-    for name in ("batch_size", "log_every", "checkpoint_every", "cql_num_actions"):
+    for name in ("batch_size", "log_every", "checkpoint_every"):
         require(cfg, f"pretrain.{name}", int, lambda v: v >= 1, "an integer >= 1")
-    for name in ("cql_weight", "margin_weight"):
-        require(cfg, f"pretrain.{name}", float, lambda v: math.isfinite(v) and v >= 0,
-                "a number >= 0 (0: no such term, the paper's)")
-    require(cfg, "pretrain.margin_step", float, lambda v: 0 < v <= 2, "a number in (0, 2] (action units)")
     init_from = cfg.pretrain.init_from
     if init_from is not None and not Path(init_from).is_file():
         raise FileNotFoundError(f"pretrain.init_from={init_from!r} is not a file: give a learner file (a pretrain "
@@ -79,7 +72,9 @@ def _settings(cfg: DictConfig, dataset_id: str) -> dict:
     """What decides the pretrained learner, flat (``pretrain.sarsa_lr``, ``network.num_cells``, ...), so that a
     mismatch names the setting."""
     pretrain = {k: v for k, v in OmegaConf.to_container(cfg.pretrain).items() if k not in FREE}
-    if pretrain.get("init_from") is not None:  # the file's content decides the result, not its name
+    if pretrain.get("init_from") is None:  # fresh networks: recorded as before the key existed, so older runs resume
+        pretrain.pop("init_from", None)
+    else:  # the file's content decides the result, not its name
         pretrain["init_from_sha256"] = hashlib.sha256(Path(pretrain["init_from"]).read_bytes()).hexdigest()
     nested = dict(fingerprint(cfg), pretrain=pretrain, seed=cfg.seed, mpc_dataset=dataset_id)
     flat = {}
@@ -125,9 +120,7 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
     bc_loss = BCPretrainLoss(actor, action_eps=p.action_eps, std=p.bc_std)
     bc_optim = torch.optim.Adam(bc_loss.parameters(), lr=p.bc_lr)
     sarsa_data = ReplayBuffer(storage=mpc_data.storage, batch_size=p.batch_size)
-    sarsa = SoftSARSALoss(sac_loss, actor_network=actor, alpha_eff=p.alpha_eff, action_eps=p.action_eps,
-                          cql_weight=p.cql_weight, cql_num_actions=p.cql_num_actions,
-                          margin_weight=p.margin_weight, margin_step=p.margin_step)
+    sarsa = SoftSARSALoss(sac_loss, actor_network=actor, alpha_eff=p.alpha_eff, action_eps=p.action_eps)
     critic_optim = torch.optim.Adam(sarsa.parameters(), lr=p.sarsa_lr)
 
     # -- where a stopped pretraining left off --------------------------------------------------------
@@ -170,7 +163,7 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
                 sarsa_bar = tqdm(total=p.sarsa_steps, initial=step - p.bc_steps, desc="Soft-SARSA", unit="step")
             td = sarsa(sarsa_data.sample())
             critic_optim.zero_grad(set_to_none=True)
-            (td["loss_qvalue"] + td["loss_cql"] + td["loss_margin"]).backward()
+            td["loss_qvalue"].backward()
             critic_optim.step()
             sarsa.update_target_params()
             sarsa_bar.update()
@@ -178,9 +171,6 @@ def _pretrain(cfg: DictConfig, out: Path) -> dict:
             if k % p.log_every == 0 or k == p.sarsa_steps - 1:
                 logger.log_scalar("loss_sarsa", td["loss_qvalue"].item(), step=step)
                 logger.log_scalar("q_mean", td["state_action_value"].mean().item(), step=step)
-                for term in ("cql", "margin"):
-                    if p[f"{term}_weight"] > 0:
-                        logger.log_scalar(f"{term}_gap", td[f"{term}_gap"].item(), step=step)
         if (step + 1) % p.checkpoint_every == 0 and step + 1 < total:
             checkpoint(step + 1)
     for bar in (bc_bar, sarsa_bar):

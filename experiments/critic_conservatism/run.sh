@@ -1,45 +1,37 @@
 #!/usr/bin/env bash
-# Does a conservative critic stop the policy's collapse? The testbed is collapse_ablation.sh's unshielded run on
-# hardware-like (the main job's small scale over 10 online minutes, mpc.w_overspeed=1), where every seed so far
-# stopped rotating from minute 2 to about 6. VARIANT:
+# Does a critic fitted to the run's own plant, or a conservative one, stop the policy's collapse? The testbed is
+# collapse_ablation.sh's unshielded run on hardware-like (the main job's small scale over 10 online minutes,
+# mpc.w_overspeed=1), where every seed so far stopped rotating from minute 2 to about 6. VARIANT:
 #   base      that run as it is: the shipped paper-scale learner, online from it
 #   sarsa     the shipped learner first refined on this run's own MPC data by Soft-SARSA alone (STEPS steps): the
 #             control for what the refinement itself does
-#   cql<W>    the same refinement with CQL's conservative term at weight W (pretrain.cql_weight), e.g. cql1
-#   margin<W> the same refinement with the margin term at weight W (pretrain.margin_weight, margin_step 0.1), e.g.
-#             margin10: no rise of the critics from a recorded action to its neighbour uphill
+#   (cql<W> and margin<W>, the refinement with a conservative term, ran at commit 6a582b3; the terms left the library
+#   with this experiment's negative result: see README.md)
 #   ramp<N>   no refinement; the MPC's guidance over N steps (train:schedule.ramp_steps=N; the small scale's 800 ends
 #             it at minute 1.3, just before every collapse so far; the paper's is 6000), e.g. ramp6000
 # STEPS (default 1000) refinement steps at the critics' learning rate LR (default 3e-5, pretraining's).
 # Two runs side by side, one torch thread each:
-#   VARIANT=cql1 SEED=71000 RUN_DIR=/work/runs/cql/cql1_seed71000 bash experiments/critic_conservatism/run.sh
+#   VARIANT=sarsa LR=1e-4 SEED=71000 RUN_DIR=/work/runs/cql/sarsa_lr1e-4_seed71000 bash experiments/critic_conservatism/run.sh
 # Its small files go to results/<VARIANT>[_steps<STEPS>][_lr<LR>]_seed<SEED>/ (STEPS and LR named where not the defaults).
 set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (base, sarsa, cql<weight>, margin<weight> or ramp<steps>)}
+VARIANT=${VARIANT:?set VARIANT (base, sarsa or ramp<steps>)}
 STEPS=${STEPS:-1000}
 LR=${LR:-3e-5}
 PY=${PY:-.venv/bin/python}
 refine=("pretrain:pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_seed0.pt"
-        pretrain:pretrain.bc_steps=0 "pretrain:pretrain.sarsa_steps=$STEPS" pretrain:pretrain.cql_num_actions=2
-        pretrain:pretrain.log_every=100 "pretrain:pretrain.sarsa_lr=$LR")
+        pretrain:pretrain.bc_steps=0 "pretrain:pretrain.sarsa_steps=$STEPS" pretrain:pretrain.log_every=100
+        "pretrain:pretrain.sarsa_lr=$LR")
 flags=(--from-scratch)  # argparse takes the flag only before the overrides
 case "$VARIANT" in
   base) overrides=() flags=() ;;
-  sarsa) overrides=("${refine[@]}" pretrain:pretrain.cql_weight=0) ;;
-  cql*) weight=${VARIANT#cql}
-        [[ "$weight" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "VARIANT cql<W> needs a number W, got '$VARIANT'" >&2; exit 2; }
-        overrides=("${refine[@]}" "pretrain:pretrain.cql_weight=$weight") ;;
-  margin*) weight=${VARIANT#margin}
-        [[ "$weight" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "VARIANT margin<W> needs a number W, got '$VARIANT'" >&2; exit 2; }
-        overrides=("${refine[@]}" "pretrain:pretrain.margin_weight=$weight" pretrain:pretrain.margin_step=0.1) ;;
+  sarsa) overrides=("${refine[@]}") ;;
   ramp*) steps=${VARIANT#ramp}
         [[ "$steps" =~ ^[0-9]+$ ]] || { echo "VARIANT ramp<N> needs an integer N, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:schedule.ramp_steps=$steps") flags=() ;;
-  *) echo "VARIANT must be base, sarsa, cql<weight> (e.g. cql1), margin<weight> or ramp<steps>, not '$VARIANT'" >&2
-     exit 2 ;;
+  *) echo "VARIANT must be base, sarsa or ramp<steps> (e.g. ramp6000), not '$VARIANT'" >&2; exit 2 ;;
 esac
 NAME=$VARIANT
 if [ "${#flags[@]}" -gt 0 ]; then  # a refinement: its steps and learning rate where not the defaults

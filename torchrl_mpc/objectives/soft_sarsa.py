@@ -5,16 +5,10 @@ bootstrap uses the *recorded* next action (the MPC's, not a sample from the poli
 the frozen BC actor with a small fixed temperature ``alpha_eff``. The loss trains the very tensors the
 online :class:`~torchrl_mpc.objectives.EnsembleSACLoss` owns (critic parameters and target parameters), so
 online SAC starts from the pretrained critics without any copying.
-
-An optional conservative term (CQL, off by default as in the paper) pushes the critics down on actions the
-demonstrations do not hold, so that the SAC actor, once online, is not drawn off the data by the critics'
-extrapolation.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-
-import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -22,7 +16,7 @@ from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.utils import distance_loss
 
-from torchrl_mpc.modules.actor import tanh_normal_log_prob, tanh_normal_rsample
+from torchrl_mpc.modules.actor import tanh_normal_log_prob
 from torchrl_mpc.objectives.ensemble_critic import REDUCTIONS, EnsembleCriticLoss, get_entry, next_key
 from torchrl_mpc.objectives.sac_ensemble import EnsembleSACLoss
 
@@ -58,37 +52,6 @@ class SoftSARSALoss(EnsembleCriticLoss):
     is. Truncated rows without a next action are dropped (their bootstrap is needed but unknown). The mean
     runs over the valid rows; a batch without valid rows gives a zero loss (still differentiable).
 
-    Conservative term (``cql_weight > 0``; CQL(H), Kumar et al., NeurIPS 2020, https://arxiv.org/abs/2006.04779):
-    on each valid row, with :math:`n` = ``cql_num_actions`` actions :math:`u_j` uniform on :math:`[-1, 1]^d` and
-    :math:`n` actions :math:`b_j \sim \pi_\text{BC}(\cdot | s)`, per member
-
-    .. math::
-
-        L_\text{cql} = w \, \operatorname{mean}_{e,\ \text{valid rows}} \Big[
-            \log \sum_j \big(e^{Q_e(s, u_j) + d \log 2} + e^{Q_e(s, b_j) - \log \pi_\text{BC}(b_j | s)}\big)
-            - \log 2n - Q_e(s, a) \Big]
-
-    a softmax over actions, importance-weighted by the sampling densities (the uniform's is :math:`2^{-d}`),
-    minus the value of the recorded action: it lowers the critics where the actions are not the data's and
-    raises them at the data's. It is reported as ``loss_cql`` beside ``loss_qvalue``; sum the two to train
-    (``loss_cql`` is a zero when ``cql_weight`` is 0, and nothing extra is computed). ``cql_gap`` is the bracket's
-    mean without the weight, in the critics' units: how far the softmax over other actions lies above the data's.
-
-    Margin term (``margin_weight > 0``): CQL's random actions rarely lie where the SAC actor will go, along the
-    critics' own action gradient, which on the MPC data can rise steeply off the data (``experiments/
-    critic_conservatism``). With :math:`g = \nabla_a \operatorname{mean}_e Q_e(s, a)` at the recorded action and
-    :math:`a^+ = \operatorname{clip}(a + \delta\, g / \operatorname{rms}(g), -1, 1)` (:math:`\delta` =
-    ``margin_step``, the step's rms per action dimension; :math:`g` held fixed),
-
-    .. math::
-
-        L_\text{margin} = w_m \, \operatorname{mean}_{e,\ \text{valid rows}}
-            \max\big(0,\ Q_e(s, a^+) - Q_e(s, a)\big)
-
-    a hinge that stops once the recorded action is above its neighbour uphill: it flattens the slope the actor
-    would climb without lowering the critics elsewhere. Reported as ``loss_margin`` and, unweighted and without
-    the hinge, ``margin_gap`` (how far uphill the neighbour lies).
-
     Parameter sharing: the loss registers the SAC loss's ``qvalue_network_params`` and
     ``target_qvalue_network_params`` objects as its own, so an optimiser over ``sarsa_loss.parameters()``
     and :meth:`update_target_params` (or ``SoftUpdate(sarsa_loss, tau=...)``) update exactly the tensors
@@ -110,12 +73,6 @@ class SoftSARSALoss(EnsembleCriticLoss):
         sub_sample_len (int, optional): overrides the SAC loss's number of target members.
         reduction (str): ``"mean"`` (over the valid rows), ``"sum"`` or ``"none"`` (one value per sample,
             ``[N]``, averaged over the ensemble members, 0 on rows that do not count). Defaults to ``"mean"``.
-        cql_weight (float): weight :math:`w` of the conservative term. Defaults to ``0.0`` (none: the paper).
-        cql_num_actions (int): uniform actions, and as many BC-policy actions, per state for that term.
-            Defaults to ``4``.
-        margin_weight (float): weight :math:`w_m` of the margin term. Defaults to ``0.0`` (none).
-        margin_step (float): its step :math:`\delta` along the critics' action gradient (rms per action
-            dimension, in action units). Defaults to ``0.1``.
 
     Examples:
         >>> import torch
@@ -138,12 +95,6 @@ class SoftSARSALoss(EnsembleCriticLoss):
         >>> sarsa.update_target_params()  # the SAC loss's target critics move too
         >>> sarsa.target_qvalue_network_params is sac.target_qvalue_network_params
         True
-        >>> conservative = SoftSARSALoss(sac, cql_weight=1.0)
-        >>> out = conservative(data)
-        >>> (out["loss_qvalue"] + out["loss_cql"]).backward()
-        >>> flattened = SoftSARSALoss(sac, margin_weight=1.0, margin_step=0.1)
-        >>> out = flattened(data)
-        >>> (out["loss_qvalue"] + out["loss_margin"]).backward()
     """
 
     @dataclass
@@ -168,8 +119,7 @@ class SoftSARSALoss(EnsembleCriticLoss):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_qvalue", "loss_cql", "loss_margin", "state_action_value", "target_value", "next_log_prob",
-                "valid_fraction", "cql_gap", "margin_gap"]
+    out_keys = ["loss_qvalue", "state_action_value", "target_value", "next_log_prob", "valid_fraction"]
 
     actor_network: TensorDictModule
 
@@ -183,10 +133,6 @@ class SoftSARSALoss(EnsembleCriticLoss):
         gamma: float | None = None,
         sub_sample_len: int | None = None,
         reduction: str = "mean",
-        cql_weight: float = 0.0,
-        cql_num_actions: int = 4,
-        margin_weight: float = 0.0,
-        margin_step: float = 0.1,
     ):
         if not isinstance(sac_loss, EnsembleSACLoss):
             raise ValueError(f"sac_loss must be an EnsembleSACLoss, got {type(sac_loss).__name__}")
@@ -196,14 +142,6 @@ class SoftSARSALoss(EnsembleCriticLoss):
             raise ValueError(f"action_eps must lie in (0, 1), got {action_eps}")
         if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
-        if not (isinstance(cql_weight, (int, float)) and math.isfinite(cql_weight) and cql_weight >= 0):
-            raise ValueError(f"cql_weight must be a finite number >= 0 (0: no conservative term), got {cql_weight!r}")
-        if isinstance(cql_num_actions, bool) or not isinstance(cql_num_actions, int) or cql_num_actions < 1:
-            raise ValueError(f"cql_num_actions must be an integer >= 1, got {cql_num_actions!r}")
-        if not (isinstance(margin_weight, (int, float)) and math.isfinite(margin_weight) and margin_weight >= 0):
-            raise ValueError(f"margin_weight must be a finite number >= 0 (0: no margin term), got {margin_weight!r}")
-        if not (isinstance(margin_step, (int, float)) and 0 < margin_step <= 2):
-            raise ValueError(f"margin_step must lie in (0, 2] (action units, rms per dimension), got {margin_step!r}")
         super().__init__()
         # The same TensorDictParams objects as the SAC loss: one set of tensors, two losses.
         self.qvalue_network_params = sac_loss.qvalue_network_params
@@ -228,10 +166,6 @@ class SoftSARSALoss(EnsembleCriticLoss):
         self.alpha_eff = alpha_eff
         self.action_eps = action_eps
         self.reduction = reduction
-        self.cql_weight = float(cql_weight)
-        self.cql_num_actions = cql_num_actions
-        self.margin_weight = float(margin_weight)
-        self.margin_step = float(margin_step)
         self.tensor_keys.action = sac_loss.tensor_keys.action
 
     @property
@@ -294,86 +228,14 @@ class SoftSARSALoss(EnsembleCriticLoss):
         return loss, {"state_action_value": q.detach(), "target_value": y, "valid": valid,
                       "next_log_prob": next_log_prob}
 
-    def cql_loss(self, tensordict: TensorDictBase, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(weighted loss, gap)``: the conservative term over the ``valid`` rows (see the class docstring).
-
-        ``gap`` is per sample (``[N]``, averaged over the members, detached); the loss follows ``reduction``.
-        """
-        action = get_entry(tensordict, self.tensor_keys.action)
-        action = action.reshape(-1, action.shape[-1])
-        n, (rows, dim) = self.cql_num_actions, action.shape
-        with torch.no_grad():  # the sampled actions are fixed points: only the critics learn here
-            loc, scale = self._policy_params(tensordict, next=False)
-            policy, policy_log_prob = tanh_normal_rsample(loc.expand(n, rows, dim), scale.expand(n, rows, dim))
-            uniform = torch.rand(n, rows, dim, dtype=action.dtype, device=action.device) * 2 - 1
-        sampled = torch.cat([uniform, policy, action.unsqueeze(0)])  # [2n + 1, N, d]; the data's last
-        # One critic call over every (state, action) pair: the state's columns repeated per sampled action.
-        blocks = self._critic_input(tensordict, action, next=False, blocks=True)
-        action_index = self._critic_in_keys.index(self.tensor_keys.action)
-        columns = [sampled if i == action_index else b.expand(2 * n + 1, *b.shape) for i, b in enumerate(blocks)]
-        x = torch.cat(columns, -1).reshape((2 * n + 1) * rows, -1)
-        q = self._ensemble.forward_members(x, matmul_dtype=self.matmul_dtype).squeeze(-1)  # [E, (2n+1) N]
-        q = q.reshape(q.shape[0], 2 * n + 1, rows)
-        log_density = torch.cat([
-            torch.full((n, rows), -dim * math.log(2.0), dtype=q.dtype, device=q.device), policy_log_prob.to(q.dtype)
-        ])
-        softmax = torch.logsumexp(q[:, : 2 * n] - log_density, dim=1) - math.log(2 * n)  # [E, N]
-        gap = torch.where(valid, (softmax - q[:, -1]).mean(0), 0.0)
-        if self.reduction == "mean":
-            loss = gap.sum() / valid.sum().clamp_min(1)
-        else:
-            loss = gap.sum() if self.reduction == "sum" else gap
-        return self.cql_weight * loss, gap.detach()
-
-    def margin_loss(self, tensordict: TensorDictBase, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(weighted loss, gap)``: the margin term over the ``valid`` rows (see the class docstring).
-
-        ``gap`` is ``mean_e Q_e(s, a+) - Q_e(s, a)`` per sample (``[N]``, detached, 0 on rows that do not count).
-        """
-        action = get_entry(tensordict, self.tensor_keys.action)
-        action = action.reshape(-1, action.shape[-1]).detach()
-        with torch.enable_grad():  # the uphill direction, from detached critics: a fixed point, not a path
-            probe = action.clone().requires_grad_(True)
-            q_probe = self._ensemble.forward_members(
-                self._critic_input(tensordict, probe, next=False), self._critic_params(detach=True),
-                matmul_dtype=self.matmul_dtype)
-            (grad,) = torch.autograd.grad(q_probe.mean(0).sum(), probe)
-        rms = grad.pow(2).mean(-1, keepdim=True).sqrt().clamp_min(1e-12)
-        uphill = (action + self.margin_step * grad / rms).clamp(-1.0, 1.0)
-        rows = action.shape[0]
-        x = self._critic_input(tensordict, torch.cat([action, uphill]), next=False, blocks=True)
-        x = [b if b.shape[0] == 2 * rows else b.repeat(2, 1) for b in x]
-        q = self._ensemble.forward_members(x, matmul_dtype=self.matmul_dtype).squeeze(-1)  # [E, 2N]
-        rise = q[:, rows:] - q[:, :rows]
-        hinge = torch.where(valid, rise.clamp_min(0.0).mean(0), 0.0)
-        if self.reduction == "mean":
-            loss = hinge.sum() / valid.sum().clamp_min(1)
-        else:
-            loss = hinge.sum() if self.reduction == "sum" else hinge
-        return self.margin_weight * loss, torch.where(valid, rise.mean(0), 0.0).detach()
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss, meta = self.qvalue_loss(tensordict)
         valid = meta["valid"]
         n_valid = valid.sum().clamp_min(1)
-        if self.cql_weight > 0:
-            loss_cql, gap = self.cql_loss(tensordict, valid)
-            cql_gap = gap.sum() / n_valid
-        else:  # nothing computed: the paper's pretraining costs what it did
-            loss_cql, cql_gap = torch.zeros_like(loss), loss.new_zeros(())
-        if self.margin_weight > 0:
-            loss_margin, gap = self.margin_loss(tensordict, valid)
-            margin_gap = gap.sum() / n_valid
-        else:
-            loss_margin, margin_gap = torch.zeros_like(loss), loss.new_zeros(())
         return TensorDict(
             {
                 "loss_qvalue": loss,
-                "loss_cql": loss_cql,
-                "cql_gap": cql_gap,
-                "loss_margin": loss_margin,
-                "margin_gap": margin_gap,
                 "state_action_value": meta["state_action_value"][:, valid].mean() if valid.any()
                 else meta["state_action_value"].new_zeros(()),
                 "target_value": meta["target_value"].sum() / n_valid,

@@ -23,11 +23,8 @@ pretrain:
   sarsa_steps: 50000          # Soft-SARSA gradient steps (paper: 50,000)
   sarsa_lr: 3.0e-5            # Adam learning rate of the critics (no warm-up)
   alpha_eff: 0.02             # fixed entropy temperature of the Soft-SARSA backup
-  cql_weight: 0.0             # CQL's conservative term on the critics (SoftSARSALoss; 0: none, the paper's)
-  cql_num_actions: 4          # uniform actions, and as many from the BC actor, per state for that term
-  margin_weight: 0.0          # the margin term: no rise from the recorded action to its uphill neighbour (0: none)
-  margin_step: 0.1            # that neighbour's step along the critics' action gradient (rms per joint, action units)
-  init_from: null             # a learner file to start from (null: fresh networks), e.g. a shipped pretrained/<name>.pt
+  init_from: null             # a learner file to start from (null: fresh networks), e.g. a shipped pretrained/<name>.pt,
+                              # refined on this run's MPC data with bc_steps=0
   log_every: 500              # steps between metric rows
   checkpoint_every: 2000      # steps between crash-safe checkpoints (<pretrain_dir>/checkpoint): a rerun resumes
 
