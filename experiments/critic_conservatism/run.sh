@@ -9,6 +9,8 @@
 #   with this experiment's negative result: see README.md)
 #   ramp<N>   no refinement; the MPC's guidance over N steps (train:schedule.ramp_steps=N; the small scale's 800 ends
 #             it at minute 1.3, just before every collapse so far; the paper's is 6000), e.g. ramp6000
+#   clr<X>    no refinement; the critics' online learning rate X (train:optim.critic_lr=X; the small scale's is 9e-5,
+#             three times the paper's 3e-5), e.g. clr3e-5
 # STEPS (default 1000) refinement steps at the critics' learning rate LR (default 3e-5, pretraining's).
 # Two runs side by side, one torch thread each:
 #   VARIANT=sarsa LR=1e-4 SEED=71000 RUN_DIR=/work/runs/cql/sarsa_lr1e-4_seed71000 bash experiments/critic_conservatism/run.sh
@@ -17,7 +19,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (base, sarsa or ramp<steps>)}
+VARIANT=${VARIANT:?set VARIANT (base, sarsa, ramp<steps> or clr<rate>)}
 STEPS=${STEPS:-1000}
 LR=${LR:-3e-5}
 PY=${PY:-.venv/bin/python}
@@ -31,7 +33,11 @@ case "$VARIANT" in
   ramp*) steps=${VARIANT#ramp}
         [[ "$steps" =~ ^[0-9]+$ ]] || { echo "VARIANT ramp<N> needs an integer N, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:schedule.ramp_steps=$steps") flags=() ;;
-  *) echo "VARIANT must be base, sarsa or ramp<steps> (e.g. ramp6000), not '$VARIANT'" >&2; exit 2 ;;
+  clr*) rate=${VARIANT#clr}
+        [[ "$rate" =~ ^[0-9.]+(e-?[0-9]+)?$ ]] || { echo "VARIANT clr<X> needs a number X, got '$VARIANT'" >&2; exit 2; }
+        overrides=("train:optim.critic_lr=$rate") flags=() ;;
+  *) echo "VARIANT must be base, sarsa, ramp<steps> (e.g. ramp6000) or clr<rate> (e.g. clr3e-5), not '$VARIANT'" >&2
+     exit 2 ;;
 esac
 NAME=$VARIANT
 if [ "${#flags[@]}" -gt 0 ]; then  # a refinement: its steps and learning rate where not the defaults
