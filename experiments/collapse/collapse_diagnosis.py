@@ -47,6 +47,33 @@ def q_values(loss, observations: torch.Tensor, actions: torch.Tensor) -> torch.T
     return loss._ensemble.forward_members(x, loss._critic_params(detach=True)).squeeze(-1).mean(0)
 
 
+def named_learners(parser: argparse.ArgumentParser, items: list[str], *, minimum: int = 1,
+                   files_only: bool = False) -> dict[str, str]:
+    """``NAME=PATH`` arguments as ``{name: path}``, each path present (a file, or also a checkpoint/ directory unless
+    ``files_only``); anything else stops with ``parser.error`` naming it."""
+    named = dict(item.split("=", 1) for item in items if "=" in item)
+    if len(named) != len(items) or len(named) < minimum:
+        parser.error(f"give {'two or more ' if minimum >= 2 else ''}learners as NAME=PATH, got {items}")
+    for name, path in named.items():
+        if files_only and not Path(path).is_file():
+            parser.error(f"learner {name}: {path} is not a file")
+        if not Path(path).exists():
+            parser.error(f"learner {name}: {path} does not exist")
+    return named
+
+
+def mpc_states(parser: argparse.ArgumentParser, run_dir: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(observations, MPC actions)`` of every step in ``run_dir``'s MPC dataset (one torch thread from here on);
+    a missing or damaged dataset stops with ``parser.error``."""
+    try:
+        buffer, _ = load_mpc_buffer(run_dir)
+    except (FileNotFoundError, CheckpointError) as error:
+        parser.error(str(error))
+    torch.set_num_threads(1)
+    data = buffer[: len(buffer)]
+    return data["observation"], data["action"]
+
+
 def online_replay(path: Path, learners: dict) -> dict:
     """Per controller (policy 0, MPC 1): rows, reward per step, drops, full rotations, and each learner's mean Q
     at the recorded actions on those states."""
@@ -77,19 +104,8 @@ def main() -> None:
                              "what each controller collected, and each learner's Q on those states")
     parser.add_argument("--out", type=Path, default=HERE / "diagnosis.json")
     args = parser.parse_args()
-    named = dict(item.split("=", 1) for item in args.learners if "=" in item)
-    if len(named) != len(args.learners) or len(named) < 2:
-        parser.error(f"give two or more learners as NAME=PATH, got {args.learners}")
-    for name, path in named.items():
-        if not Path(path).exists():
-            parser.error(f"learner {name}: {path} does not exist")
-    try:
-        buffer, _ = load_mpc_buffer(args.mpc_data)
-    except (FileNotFoundError, CheckpointError) as error:
-        parser.error(str(error))
-    torch.set_num_threads(1)
-    data = buffer[: len(buffer)]
-    obs, mpc_action = data["observation"], data["action"]
+    named = named_learners(parser, args.learners, minimum=2)
+    obs, mpc_action = mpc_states(parser, args.mpc_data)
 
     learners = {name: load(Path(path)) for name, path in named.items()}
     actions = {name: mean_action(actor, obs) for name, (actor, _) in learners.items()}

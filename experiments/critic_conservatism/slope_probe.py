@@ -22,9 +22,9 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "collapse"))
-from collapse_diagnosis import load, mean_action  # noqa: E402  (the same learner loading as the collapse study)
+from collapse_diagnosis import load, mean_action, mpc_states, named_learners  # noqa: E402  (as the collapse study)
 
-from torchrl_mpc.persistence import CheckpointError, load_mpc_buffer, mpc_dataset_path, write_json  # noqa: E402
+from torchrl_mpc.persistence import mpc_dataset_path, write_json  # noqa: E402
 
 STEPS = (0.05, 0.1, 0.2)
 
@@ -60,19 +60,8 @@ def main() -> None:
     parser.add_argument("--mpc-data", type=Path, required=True, help="a run_dir with mpc_data/dataset")
     parser.add_argument("--out", type=Path, required=True, help="output path without suffix (.json and .md)")
     args = parser.parse_args()
-    named = dict(item.split("=", 1) for item in args.learners if "=" in item)
-    if len(named) != len(args.learners):
-        parser.error(f"give learners as NAME=PATH, got {args.learners}")
-    for name, path in named.items():
-        if not Path(path).is_file():
-            parser.error(f"learner {name}: {path} is not a file")
-    try:
-        buffer, _ = load_mpc_buffer(args.mpc_data)
-    except (FileNotFoundError, CheckpointError) as error:
-        parser.error(str(error))
-    torch.set_num_threads(1)
-    data = buffer[: len(buffer)]
-    obs, mpc_action = data["observation"], data["action"]
+    named = named_learners(parser, args.learners, files_only=True)
+    obs, mpc_action = mpc_states(parser, args.mpc_data)
     reference = None
     rows = {}
     for name, path in named.items():
