@@ -11,6 +11,8 @@
 #             it at minute 1.3, just before every collapse so far; the paper's is 6000), e.g. ramp6000
 #   clr<X>    no refinement; the critics' online learning rate X (train:optim.critic_lr=X; the small scale's is 9e-5,
 #             three times the paper's 3e-5), e.g. clr3e-5
+#   aw<N>     no refinement; the actor's learning-rate warm-up over N actor updates (train:optim.actor_warmup_updates=N;
+#             the small scale's 88900; the paper's 200000, a learning rate 2.25 times lower at every update), e.g. aw200000
 #   ent<X>    no refinement; SAC's entropy target X (train:sac.target_entropy=X; the small scale starts the online
 #             std at 0.05 but keeps the paper's target -16, the entropy of std 0.135, so the temperature rises and
 #             widens the noise during the run; -32 is std 0.05's, exploration=low_noise's), e.g. ent-32
@@ -22,7 +24,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (base, sarsa, ramp<steps>, clr<rate> or ent<target>)}
+VARIANT=${VARIANT:?set VARIANT (base, sarsa, ramp<steps>, clr<rate>, aw<updates> or ent<target>)}
 STEPS=${STEPS:-1000}
 LR=${LR:-3e-5}
 PY=${PY:-.venv/bin/python}
@@ -39,10 +41,13 @@ case "$VARIANT" in
   clr*) rate=${VARIANT#clr}
         [[ "$rate" =~ ^[0-9.]+(e-?[0-9]+)?$ ]] || { echo "VARIANT clr<X> needs a number X, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:optim.critic_lr=$rate") flags=() ;;
+  aw*) updates=${VARIANT#aw}
+        [[ "$updates" =~ ^[0-9]+$ ]] || { echo "VARIANT aw<N> needs an integer N, got '$VARIANT'" >&2; exit 2; }
+        overrides=("train:optim.actor_warmup_updates=$updates") flags=() ;;
   ent*) target=${VARIANT#ent}
         [[ "$target" =~ ^-?[0-9.]+$ ]] || { echo "VARIANT ent<X> needs a number X, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:sac.target_entropy=$target") flags=() ;;
-  *) echo "VARIANT must be base, sarsa, ramp<steps> (e.g. ramp6000), clr<rate> (e.g. clr3e-5) or ent<target> (e.g. ent-32), not '$VARIANT'" >&2
+  *) echo "VARIANT must be base, sarsa, ramp<steps> (e.g. ramp6000), clr<rate> (e.g. clr3e-5), aw<updates> (e.g. aw200000) or ent<target> (e.g. ent-32), not '$VARIANT'" >&2
      exit 2 ;;
 esac
 NAME=$VARIANT
