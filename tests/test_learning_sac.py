@@ -47,7 +47,7 @@ def _members(loss, target):
     return net.to_modules()
 
 
-def _expected(actor, loss, data, seed, alpha, gamma=0.995, sub=2, target_entropy=-float(ACT), backup_entropy=True):
+def _expected(actor, loss, data, seed, alpha, gamma=0.995, sub=2, target_entropy=-float(ACT)):
     """The loss terms from the formulas, with plain nn.Sequential critics and torch.distributions."""
     net = actor.module[0].module
     online, target = _members(loss, False), _members(loss, True)
@@ -66,7 +66,7 @@ def _expected(actor, loss, data, seed, alpha, gamma=0.995, sub=2, target_entropy
     q_next = torch.stack([target[int(e)](torch.cat([data["next", "observation"], na], -1)).squeeze(-1)
                           for e in members])
     done = data["next", "terminated"].float().squeeze(-1)
-    y = data["next", "reward"].squeeze(-1) + gamma * (1 - done) * (q_next.min(0).values - backup_entropy * alpha * nlogp)
+    y = data["next", "reward"].squeeze(-1) + gamma * (1 - done) * (q_next.min(0).values - alpha * nlogp)
     q = torch.stack([m(torch.cat([data["observation"], data["action"]], -1)).squeeze(-1) for m in online])
     loss_q = (q - y).pow(2).mean()
     loss_alpha = (-alpha * (logp + target_entropy)).mean()
@@ -85,21 +85,6 @@ def test_loss_values_match_formulas(terminated):
         torch.testing.assert_close(out[key], expected[key].detach(), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(out["alpha"], torch.tensor(0.05))
     torch.testing.assert_close(out["target_value"], expected["target"].mean().detach(), rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize("alpha", [0.05, 2.0])
-def test_target_without_the_entropy_backup_is_the_members_minimum(alpha):
-    actor, _, loss = _setup(backup_entropy=False, alpha_init=alpha)
-    data = _data(terminated=torch.tensor([[False], [True], [False], [False], [True], [False]]))
-    torch.manual_seed(11)
-    out = loss(data)
-    expected = _expected(actor, loss, data, seed=11, alpha=alpha, backup_entropy=False)
-    torch.testing.assert_close(out["target_value"], expected["target"].mean().detach(), rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(out["loss_qvalue"], expected["loss_qvalue"].detach(), rtol=1e-5, atol=1e-5)
-    # The temperature still shapes the actor (its loss keeps alpha * log pi) but no longer the critics' target.
-    torch.testing.assert_close(out["loss_actor"], expected["loss_actor"].detach(), rtol=1e-5, atol=1e-5)
-    soft = _expected(actor, loss, data, seed=11, alpha=alpha)  # with the entropy term: the test can tell them apart
-    assert not torch.allclose(soft["target"], expected["target"])
 
 
 def test_target_of_terminated_rows_is_reward():

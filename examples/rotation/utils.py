@@ -189,8 +189,7 @@ def make_learner(cfg, action_dim: int = 16):
     critic = make_critic(observation_dim, action_dim, num_cells=tuple(n.num_cells), ensemble_size=n.ensemble_size)
     s = cfg.sac
     loss = EnsembleSACLoss(actor, critic, gamma=s.gamma, tau=s.tau, alpha_init=s.alpha_init,
-                           target_entropy=s.target_entropy, sub_sample_len=s.sub_sample_len,
-                           backup_entropy=s.get("backup_entropy", True))
+                           target_entropy=s.target_entropy, sub_sample_len=s.sub_sample_len)
     return actor, loss
 
 
@@ -240,9 +239,6 @@ def fingerprint(cfg, keys=("network", "sac")) -> dict:
         out[key] = OmegaConf.to_container(value) if isinstance(value, (DictConfig, ListConfig)) else value
     if "online" in out:
         out["online"].pop("total_steps")
-    if out.get("sac", {}).get("backup_entropy") is True:
-        # Learners written before the setting existed backed the entropy up: at its default, leave it out so they match.
-        out["sac"].pop("backup_entropy")
     return out
 
 
@@ -455,13 +451,10 @@ def start_learner(cfg, run_dir: Path, actor, sac_loss) -> None:
     else:
         return
     state = load_learner_file(start_from)
-    # The target entropy and the entropy backup are the online stage's own: pretraining never uses them, so a
-    # starting learner may differ there (or predate backup_entropy).
-    saved, mine = state.get("config", {}), fingerprint(cfg)
-    if "sac" in saved:
-        own = {key: mine["sac"][key] for key in ("target_entropy", "backup_entropy") if key in mine["sac"]}
-        saved = dict(saved, sac=dict({k: v for k, v in saved["sac"].items() if k != "backup_entropy"}, **own))
-    check_fingerprint(saved, mine, start_from)
+    # The target entropy is the online stage's own: pretraining never uses it, so a starting learner may differ there.
+    saved = state.get("config", {})
+    saved = dict(saved, sac=dict(saved["sac"], target_entropy=cfg.sac.target_entropy)) if "sac" in saved else saved
+    check_fingerprint(saved, fingerprint(cfg), start_from)
     target_entropy = sac_loss.target_entropy.clone()  # this run's (the loaded state holds the starting learner's)
     apply_learner_state(state, source=str(start_from), actor=actor, sac_loss=sac_loss)
     sac_loss.target_entropy.copy_(target_entropy)
@@ -490,11 +483,6 @@ def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
     if start:
         start_learner(cfg, run_dir, actor, loss)
     o, opt, sh = cfg.online, cfg.optim, cfg.shield
-    if o.get("fixed_std"):
-        # No gradient reaches the std head, so Adam leaves it (its weight stays 0: a constant std, set_constant_std).
-        from torchrl_mpc.modules.actor import _find_actor_net
-        for p in _find_actor_net(actor).log_std_head.parameters():
-            p.requires_grad_(False)
     risk = make_risk_loss(cfg, actor) if sh.risk_critic else None  # a resumed run gets its state from the checkpoint
     return OnlineLearner(actor, loss, make_replay(cfg, offline), actor_lr=opt.actor_lr, critic_lr=opt.critic_lr,
                          alpha_lr=opt.alpha_lr, actor_warmup_updates=opt.actor_warmup_updates,

@@ -13,11 +13,9 @@
 #             three times the paper's 3e-5), e.g. clr3e-5
 #   aw<N>     no refinement; the actor's learning-rate warm-up over N actor updates (train:optim.actor_warmup_updates=N;
 #             the small scale's 88900; the paper's 200000, a learning rate 2.25 times lower at every update), e.g. aw200000
-#   fixedstd  no refinement; the actor's std head is not trained online (train:online.fixed_std=true): the
-#             exploration noise stays at the small scale's start_std 0.05 (branch exp/fixed-std)
-#   nobackup  no refinement; the critics' target without SAC's entropy term (train:sac.backup_entropy=false): at the
-#             small scale's std 0.05 the policy's log-prob is about +31, so the term costs alpha * 31, about 1.6 a
-#             step, more than the MPC's mean reward (branch exp/backup-entropy)
+#   (fixedstd, the actor's std head not trained online, and nobackup, the critics' target without SAC's entropy
+#   term, ran with online.fixed_std and sac.backup_entropy, which left the library with their negative result:
+#   reproduce them at commit 0769361, see README.md)
 #   ent<X>    no refinement; SAC's entropy target X (train:sac.target_entropy=X; the small scale starts the online
 #             std at 0.05 but keeps the paper's target -16, the entropy of std 0.135, so the temperature rises and
 #             widens the noise during the run; -32 is std 0.05's, exploration=low_noise's), e.g. ent-32
@@ -49,8 +47,6 @@ case "$VARIANT" in
   aw*) updates=${VARIANT#aw}
         [[ "$updates" =~ ^[0-9]+$ ]] || { echo "VARIANT aw<N> needs an integer N, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:optim.actor_warmup_updates=$updates") flags=() ;;
-  fixedstd) overrides=(train:online.fixed_std=true) flags=() ;;
-  nobackup) overrides=(train:sac.backup_entropy=false) flags=() ;;
   ent*) target=${VARIANT#ent}
         [[ "$target" =~ ^-?[0-9.]+$ ]] || { echo "VARIANT ent<X> needs a number X, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:sac.target_entropy=$target") flags=() ;;

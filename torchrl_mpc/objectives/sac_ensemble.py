@@ -84,11 +84,6 @@ class EnsembleSACLoss(EnsembleCriticLoss):
         loss_function (str): critic distance, ``"l2"``, ``"l1"`` or ``"smooth_l1"``. Defaults to
             ``"l2"``.
         tau (float): Polyak factor used by :meth:`update_target_params`. Defaults to ``0.01`` (the paper).
-        backup_entropy (bool): keep the entropy term :math:`-\alpha \log\pi(a'|s')` in the critics' target
-            (soft SAC). ``False`` backs up :math:`\min_j Q_j(s', a')` alone, as jaxrl's and RLPD's
-            ``backup_entropy=False`` do: the temperature then shapes the actor only, not the values, so a
-            low-entropy policy (``log_prob`` far above 0) does not turn into a per-step cost that makes ending
-            an episode look good. Defaults to ``True`` (the paper's SAC).
         reduction (str): ``"mean"``, ``"sum"`` or ``"none"`` over the batch, as in every loss of this
             package: ``"none"`` gives one value per sample (``[N]``; the critic loss averaged over the
             ensemble members), ``"sum"`` their sum, ``"mean"`` their mean. Defaults to ``"mean"``.
@@ -183,7 +178,6 @@ class EnsembleSACLoss(EnsembleCriticLoss):
         max_alpha: float | None = None,
         loss_function: str = "l2",
         tau: float = 0.01,
-        backup_entropy: bool = True,
         reduction: str = "mean",
         matmul_dtype: torch.dtype | None = None,
     ):
@@ -215,7 +209,6 @@ class EnsembleSACLoss(EnsembleCriticLoss):
         self.gamma = gamma
         self.sub_sample_len = sub_sample_len
         self.tau = tau
-        self.backup_entropy = bool(backup_entropy)
         self.matmul_dtype = None if matmul_dtype == torch.float32 else matmul_dtype
         self.loss_function = loss_function
         self.reduction = reduction
@@ -287,9 +280,7 @@ class EnsembleSACLoss(EnsembleCriticLoss):
         x = self._critic_input(tensordict, next_action, next=True)
         q_next = self._ensemble.forward_members(x, self._critic_params(target=True, members=members),
                                                 matmul_dtype=self.matmul_dtype)
-        next_value = q_next.squeeze(-1).min(0).values
-        if self.backup_entropy:
-            next_value = next_value - self.alpha * next_log_prob
+        next_value = q_next.squeeze(-1).min(0).values - self.alpha * next_log_prob
         reward = get_entry(tensordict, next_key(self.tensor_keys.reward)).reshape(-1)
         terminated = get_entry(tensordict, next_key(self.tensor_keys.terminated)).reshape(-1)
         return reward + self.gamma * (~terminated.bool()).to(reward.dtype) * next_value

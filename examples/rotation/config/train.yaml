@@ -35,7 +35,6 @@ online:
   batch_size: 256             # transitions per minibatch (paper)
   # start_std (set by config/exploration): reset the starting learner's constant std to this before online learning
   # (null: keep the pretrained one, pretrain.bc_std = the paper's 0.3)
-  fixed_std: false            # true: the std head is not trained online (the exploration noise stays the starting one)
   offline_ratio: 0.3          # share of each minibatch from the MPC buffer (when R is on)
   learning_starts: 256        # online rows needed before updates start when R is off
   replay_capacity: 1000000    # online buffer rows (paper: 1M)
