@@ -16,6 +16,8 @@
 #   (fixedstd, the actor's std head not trained online, and nobackup, the critics' target without SAC's entropy
 #   term, ran with online.fixed_std and sac.backup_entropy, which left the library with their negative result:
 #   reproduce them at commit 0769361, see README.md)
+#   or<X>     no refinement; the MPC buffer's share of each minibatch X (train:online.offline_ratio=X; the paper's 0.3;
+#             RLPD's symmetric sampling is 0.5), e.g. or0.5
 #   ent<X>    no refinement; SAC's entropy target X (train:sac.target_entropy=X; the small scale starts the online
 #             std at 0.05 but keeps the paper's target -16, the entropy of std 0.135, so the temperature rises and
 #             widens the noise during the run; -32 is std 0.05's, exploration=low_noise's), e.g. ent-32
@@ -27,7 +29,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (base, sarsa, ramp<steps>, clr<rate>, aw<updates> or ent<target>)}
+VARIANT=${VARIANT:?set VARIANT (base, sarsa, ramp<steps>, clr<rate>, aw<updates>, or<share> or ent<target>)}
 STEPS=${STEPS:-1000}
 LR=${LR:-3e-5}
 PY=${PY:-.venv/bin/python}
@@ -47,10 +49,13 @@ case "$VARIANT" in
   aw*) updates=${VARIANT#aw}
         [[ "$updates" =~ ^[0-9]+$ ]] || { echo "VARIANT aw<N> needs an integer N, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:optim.actor_warmup_updates=$updates") flags=() ;;
+  or*) ratio=${VARIANT#or}
+        [[ "$ratio" =~ ^0?\.[0-9]+$ ]] || { echo "VARIANT or<X> needs a share X in (0, 1), got '$VARIANT'" >&2; exit 2; }
+        overrides=("train:online.offline_ratio=$ratio") flags=() ;;
   ent*) target=${VARIANT#ent}
         [[ "$target" =~ ^-?[0-9.]+$ ]] || { echo "VARIANT ent<X> needs a number X, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:sac.target_entropy=$target") flags=() ;;
-  *) echo "VARIANT must be base, sarsa, ramp<steps> (e.g. ramp6000), clr<rate> (e.g. clr3e-5), aw<updates> (e.g. aw200000) or ent<target> (e.g. ent-32), not '$VARIANT'" >&2
+  *) echo "VARIANT must be base, sarsa, ramp<steps> (e.g. ramp6000), clr<rate> (e.g. clr3e-5), aw<updates> (e.g. aw200000), or<share> (e.g. or0.5) or ent<target> (e.g. ent-32), not '$VARIANT'" >&2
      exit 2 ;;
 esac
 NAME=$VARIANT
