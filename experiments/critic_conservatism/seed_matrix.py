@@ -21,7 +21,8 @@ from pathlib import Path
 from summary import longest_zero_stretch
 
 FULL_RUN_MINUTES = 10.0
-ALIASES = {"hardware-like_unshielded": "base"}  # collapse_ablation.sh's unshielded run is run.sh's base
+ALIASES = {"hardware-like_unshielded": "base",  # collapse_ablation.sh's unshielded run is run.sh's base
+           "clr9.00001e-5": "control (critic lr x 1.00001)"}  # run.sh's control: no intended effect
 
 
 def main() -> None:
@@ -55,7 +56,7 @@ def main() -> None:
              "71000+, held-out seeds 0-2.", "",
              "| variant | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---|" + "---|" * len(seeds),
              "| minute 0 (successes of 3) | " + " | ".join(f"{minute0[s]:g}" for s in seeds) + " |"]
-    for variant in sorted(cells, key=lambda v: (v != "base", v)):
+    for variant in sorted(cells, key=lambda v: (v != "base", not v.startswith("control"), v)):
         lines.append(f"| {variant} | " + " | ".join(cells[variant].get(s, "-") for s in seeds) + " |")
     levels = ", ".join(f"{level:g} of 3 at minute 0: {sum(v) / len(v):.1f} minutes over {len(v)} runs"
                        for level, v in sorted(by_level.items()))
