@@ -22,7 +22,8 @@ from summary import longest_zero_stretch
 
 FULL_RUN_MINUTES = 10.0
 ALIASES = {"hardware-like_unshielded": "base",  # collapse_ablation.sh's unshielded run is run.sh's base
-           "clr9.00001e-5": "control (critic lr x 1.00001)"}  # run.sh's control: no intended effect
+           "clr9.00001e-5": "control (critic lr x 1.00001)",  # run.sh's controls: no intended effect
+           "clr8.99999e-5": "control (critic lr x 0.99999)"}
 
 
 def main() -> None:
