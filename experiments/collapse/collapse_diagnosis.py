@@ -62,15 +62,20 @@ def named_learners(parser: argparse.ArgumentParser, items: list[str], *, minimum
     return named
 
 
-def mpc_states(parser: argparse.ArgumentParser, run_dir: Path) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(observations, MPC actions)`` of every step in ``run_dir``'s MPC dataset (one torch thread from here on);
-    a missing or damaged dataset stops with ``parser.error``."""
+def mpc_steps(parser: argparse.ArgumentParser, run_dir: Path) -> TensorDict:
+    """Every step of ``run_dir``'s MPC dataset, one TensorDict (one torch thread from here on); a missing or damaged
+    dataset stops with ``parser.error``."""
     try:
         buffer, _ = load_mpc_buffer(run_dir)
     except (FileNotFoundError, CheckpointError) as error:
         parser.error(str(error))
     torch.set_num_threads(1)
-    data = buffer[: len(buffer)]
+    return buffer[: len(buffer)]
+
+
+def mpc_states(parser: argparse.ArgumentParser, run_dir: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(observations, MPC actions)`` of every step in ``run_dir``'s MPC dataset (:func:`mpc_steps`)."""
+    data = mpc_steps(parser, run_dir)
     return data["observation"], data["action"]
 
 

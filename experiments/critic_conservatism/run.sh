@@ -10,9 +10,9 @@
 #   ramp<N>   no refinement; the MPC's guidance over N steps (train:schedule.ramp_steps=N; the small scale's 800 ends
 #             it at minute 1.3, just before every collapse so far; the paper's is 6000), e.g. ramp6000
 #   clr<X>    no refinement; the critics' online learning rate X (train:optim.critic_lr=X; the small scale's is 9e-5,
-#             three times the paper's 3e-5), e.g. clr3e-5; clr9.00001e-5 is the control: a change with no intended
-#             effect (1.00001 times the small scale's rate; clr8.99999e-5 the same below it), which measures how far a run moves
-#             from base by chance
+#             three times the paper's 3e-5), e.g. clr3e-5; clr9.00001e-5 is the control: a change with no
+#             intended effect (1.00001 times the small scale's rate; clr8.99999e-5 the same below it), which
+#             measures how far a run moves from base by chance
 #   aw<N>     no refinement; the actor's learning-rate warm-up over N actor updates (train:optim.actor_warmup_updates=N;
 #             the small scale's 88900; the paper's 200000, a learning rate 2.25 times lower at every update), e.g. aw200000
 #   (fixedstd, the actor's std head not trained online, and nobackup, the critics' target without SAC's entropy

@@ -21,12 +21,12 @@ from tensordict import TensorDict
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "collapse"))
-from collapse_diagnosis import load, mpc_states  # noqa: E402  (as the collapse study)
+from collapse_diagnosis import load, mpc_steps  # noqa: E402  (as the collapse study)
 
 from torchrl_mpc.envs.task import HandTaskEnv  # noqa: E402
 from torchrl_mpc.modules import set_constant_std  # noqa: E402
 from torchrl_mpc.modules.actor import tanh_normal_rsample  # noqa: E402
-from torchrl_mpc.persistence import load_mpc_buffer, mpc_dataset_path, write_json  # noqa: E402
+from torchrl_mpc.persistence import mpc_dataset_path, write_json  # noqa: E402
 
 STDS = (0.3, 0.135, 0.05)  # the paper's BC std, SAC's entropy target -16 here, the small scale's start_std
 ALPHAS = (("the online temperature's start (sac.alpha_init)", 0.05),
@@ -51,10 +51,9 @@ def main() -> None:
     args = parser.parse_args()
     if not args.learner.is_file():
         parser.error(f"--learner {args.learner} is not a file")
-    observations, _ = mpc_states(parser, args.mpc_data)
+    steps = mpc_steps(parser, args.mpc_data)  # read once: the states to sample at and the rewards to compare with
+    observations, reward = steps["observation"], steps["next", "reward"].reshape(-1)
     torch.manual_seed(0)
-    buffer, _ = load_mpc_buffer(args.mpc_data)
-    reward = buffer[: len(buffer)]["next", "reward"].reshape(-1)
     actor, _ = load(args.learner)
     rows = []
     for std in STDS:
