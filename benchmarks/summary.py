@@ -164,6 +164,18 @@ def _fresh_clone_load(d):
             measured, target)
 
 
+def _threads(d):
+    load = d["load_processes"]
+    by = ", ".join(f"{n} thread(s) {ms:.1f} ms" for n, ms in d["update_ms_by_threads"].items())
+    picks = d["tuner_picks"]
+    return (f"`threads.py{f' --load {load}' if load else ''}`: {d['what']}"
+            + (f", {load} CPU-bound process(es) beside it" if load else ", idle")
+            + f" (raw MuJoCo {d['raw_mujoco_realtime_factor']:g}x real time)",
+            f"{by}; `learner.threads=auto` picked {d['auto_pick']} in {round(d['auto_pick_share'] * len(picks))} of "
+            f"{len(picks)} tries (a pick took {min(p['seconds'] for p in picks):.1f}-{max(p['seconds'] for p in picks):.1f} s), "
+            f"{d['auto_speedup']:.2f}x torch's default of {d['default_threads']}", "-")
+
+
 def rule(stem: str):
     """The row rule of a results file (``realtime_load<N>`` shares the real-time one, ``fresh_clone_load<N>`` the
     fresh clone's)."""
@@ -171,6 +183,8 @@ def rule(stem: str):
         return _realtime_load
     if re.fullmatch(r"fresh_clone_load\d+", stem):
         return _fresh_clone_load
+    if re.fullmatch(r"threads(_load\d+)?", stem):
+        return _threads
     return RULES.get(stem)
 
 

@@ -54,6 +54,10 @@ def make_plant(cfg: DictConfig, plant: int):
 
 
 def check_async_config(cfg: DictConfig, run_dir: Path) -> None:
+    if cfg.learner.threads is not None:
+        raise ValueError(f"learner.threads={cfg.learner.threads!r} is train_online.py's: train_async.py sets its learner's "
+                         "threads with async_learning.learner_threads and learner_threads_with_mpc; leave learner.threads "
+                         "null here")
     check_train_config(cfg, run_dir)
     if cfg.env.clock != "wall":
         raise ValueError(f"train_async.py runs the plants on the clock: env.clock must be wall, got {cfg.env.clock!r} "

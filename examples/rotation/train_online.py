@@ -34,7 +34,8 @@ from torchrl_mpc.evaluation import LiveView
 from torchrl_mpc.persistence import CheckpointStore, RunLock, load_mpc_buffer
 from torchrl_mpc.runtime import configure_cpu_learner
 from torchrl_mpc.trainers import LockstepRunner, prepare_run_dir
-from utils import check_train_config, make_mpc, make_online_learner, make_online_run, make_schedule, make_shield, make_train_env
+from utils import (check_train_config, learner_threads, make_mpc, make_online_learner, make_online_run, make_schedule,
+                   make_shield, make_train_env)
 
 
 def train(cfg: DictConfig) -> dict:
@@ -62,7 +63,7 @@ def train(cfg: DictConfig) -> dict:
         runner = LockstepRunner(run, env, policy=policy, mpc=mpc if a.guidance else None,
                                 schedule=make_schedule(cfg) if a.guidance else None,
                                 frames_per_batch=cfg.online.frames_per_batch, total_steps=cfg.online.total_steps,
-                                seed=cfg.seed, viewer=viewer)
+                                seed=cfg.seed, viewer=viewer, num_threads=learner_threads(cfg))
         try:
             return runner.run()
         finally:

@@ -331,6 +331,24 @@ def learner_options(cfg) -> dict:
     return options
 
 
+def learner_threads(cfg) -> int | str | None:
+    """``learner.threads`` as :class:`~torchrl_mpc.trainers.LockstepRunner`'s ``num_threads``, checked: null, an
+    integer >= 1 or ``auto`` (only on a CPU learner: it times the CPU update)."""
+    from omegaconf import OmegaConf
+
+    value = OmegaConf.select(cfg, "learner.threads", default=None)
+    if value is None:
+        return None
+    if value == "auto":
+        if learner_device(cfg).type != "cpu":
+            raise ValueError(f"learner.threads=auto times a CPU learner's update; with learner.device="
+                             f"{str(cfg.learner.device)!r} give an integer or null")
+        return value
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"learner.threads={value!r} is not allowed: it must be null, an integer >= 1 or auto")
+    return value
+
+
 def replay_device(cfg) -> torch.device | None:
     """Where the replay's rows live: ``learner.device`` with ``learner.replay_on_device`` (off CPU), else as built."""
     from omegaconf import OmegaConf
@@ -393,6 +411,7 @@ def check_train_config(cfg, run_dir: Path) -> None:
     check_env_config(cfg)
     check_safety_config(cfg)
     learner_options(cfg)
+    learner_threads(cfg)
     replay_device(cfg)
     ChunkSchedule(p0=cfg.schedule.p0, ramp_steps=cfg.schedule.ramp_steps, chunk_length=cfg.schedule.chunk_length)
     o, a = cfg.online, cfg.ablation

@@ -5,7 +5,8 @@
 - :class:`OnlineRun`: what a run keeps on disk beside it (the evaluation curve, drop rows, checkpoint
   generations, snapshots) and when;
 - :class:`LockstepRunner`: collect, learn, repeat on one plant that waits (bit-exact, resumable);
-- :class:`AsyncRunner`: plants in worker processes that never wait, the learner beside them (a rig's way).
+- :class:`AsyncRunner`: plants in worker processes that never wait, the learner beside them (a rig's way);
+- :class:`ThreadTuner`: the learner's thread count, picked by timing its update on this machine now.
 
 Both drivers collect through :class:`~torchrl_mpc.collectors.ScaffoldedCollector` and accept a
 :class:`~torchrl_mpc.modules.SafetyShield` as the acting policy. ``examples/rotation/train_online.py`` and
@@ -18,9 +19,11 @@ from torchrl_mpc.trainers.online_learner import ONLINE_EPISODE_OFFSET, OnlineLea
 from torchrl_mpc.trainers.online_run import Evaluate, OnlineRun
 from torchrl_mpc.trainers.rng_state import rng_state, set_rng_state
 from torchrl_mpc.trainers.run_dir import prepare_run_dir
+from torchrl_mpc.trainers.thread_tuning import ThreadTuner, fastest_num_threads
 from torchrl_mpc.trainers.stop_signals import (StopRequested, disarm_sigterm, interrupted, restore_default_sigint,
                                                sigint_ignored, stop_on_sigterm)
 
 __all__ = ["AsyncRunner", "Evaluate", "LockstepRunner", "MPCActivity", "ONLINE_EPISODE_OFFSET", "OnlineLearner",
            "OnlineRun", "PlantStats", "StopRequested", "check_fingerprint", "disarm_sigterm", "interrupted",
-           "prepare_run_dir", "restore_default_sigint", "rng_state", "set_rng_state", "sigint_ignored", "stop_on_sigterm"]
+           "ThreadTuner", "fastest_num_threads", "prepare_run_dir", "restore_default_sigint", "rng_state", "set_rng_state",
+           "sigint_ignored", "stop_on_sigterm"]

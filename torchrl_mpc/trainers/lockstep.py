@@ -8,12 +8,14 @@ parameters as an uninterrupted one.
 """
 from __future__ import annotations
 
+import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from torchrl_mpc.collectors import ChunkSchedule, ScaffoldedCollector
 from torchrl_mpc.modules.risk_quantile import RunningQuantile
 from torchrl_mpc.trainers.online_run import OnlineRun
+from torchrl_mpc.trainers.thread_tuning import ThreadTuner
 
 __all__ = ["LockstepRunner"]
 
@@ -37,6 +39,11 @@ class LockstepRunner:
         viewer: a live view fed every collected batch (``log_batch(batch)``), e.g. a
             :class:`~torchrl_mpc.evaluation.LiveView`; ``None`` (default): none. A viewer that fails is dropped
             with a message, never the run. The caller closes it.
+        num_threads: the learner's torch intra-op threads: ``None`` (default) leaves torch's setting, an integer
+            sets it, ``"auto"`` re-picks it at every checkpoint interval's start by timing the learner's update
+            at 1 and at all cores (:class:`~torchrl_mpc.trainers.ThreadTuner`: on cores that other processes
+            share, one thread can be the faster). Every pick goes into the summary (``learner_threads``); picks
+            differ with the machine's load, so pin an integer for bit-exact reruns.
 
     Examples:
         >>> import tempfile, torch
@@ -74,6 +81,7 @@ class LockstepRunner:
         total_steps: int,
         seed: int = 0,
         viewer=None,
+        num_threads: int | str | None = None,
     ):
         if (mpc is None) != (schedule is None):
             raise ValueError("mpc and schedule go together: both for MPC guidance, neither for the policy alone")
@@ -86,6 +94,14 @@ class LockstepRunner:
         self.run_, self.env, self.frames_per_batch, self.total_steps, self.seed = run, env, frames_per_batch, total_steps, seed
         self.viewer = viewer
         learner = run.learner
+        if num_threads == "auto":
+            self.tuner = ThreadTuner(learner)
+        elif num_threads is None or (isinstance(num_threads, int) and not isinstance(num_threads, bool) and num_threads >= 1):
+            self.tuner = None
+            if num_threads is not None:
+                torch.set_num_threads(num_threads)
+        else:
+            raise ValueError(f"num_threads={num_threads!r} is not allowed: it must be None, an integer >= 1 or 'auto'")
         # One collector for the run, restarted at every checkpoint; its mixture (schedule step, chunk draws)
         # carries on across the restarts and is checkpointed with the learner as "schedule".
         # Unbounded (total_frames=-1): TorchRL closes the env of a collector that reaches its total, and the
@@ -112,6 +128,13 @@ class LockstepRunner:
             print(f"LockstepRunner: the live view failed ({type(err).__name__}: {err}); going on without it")
             self.viewer = None
 
+    def _tune(self, online_step: int) -> None:
+        pick = self.tuner.maybe_tune(online_step)
+        if pick is not None:
+            times = ", ".join(f"{n}: {ms:.1f}" for n, ms in pick["ms"].items())
+            print(f"LockstepRunner: learner threads {pick['num_threads']} at online step {online_step} "
+                  f"(ms per critic update by thread count: {times})")
+
     def run(self) -> dict:
         """Run to ``total_steps`` and return the summary (``summary.json``)."""
         run, learner = self.run_, self.run_.learner
@@ -124,12 +147,16 @@ class LockstepRunner:
                 self.env.set_seed(self.seed + counters["online_steps"])  # the step count seeds the plant: resume-exact
                 self.collector.restart()  # a fresh episode for every checkpoint interval
                 learner.new_collector()
+                if self.tuner is not None:
+                    self.tuner.request()  # a stop point: the machine's load may have changed since the last pick
                 collected = 0
                 for batch in self.collector:
                     previous = counters["online_steps"]
                     run.record(batch)
                     if self.viewer is not None:
                         self._view(batch)
+                    if self.tuner is not None:
+                        self._tune(counters["online_steps"])
                     learner.learn(batch.numel())
                     run.after_steps(previous, self.row_extra)
                     collected += batch.numel()
@@ -139,4 +166,6 @@ class LockstepRunner:
         finally:
             for error in self.collector.shutdown():
                 print(f"LockstepRunner: {error}")
+        if self.tuner is not None:
+            return run.finish(learner_threads=self.tuner.picks)
         return run.finish()

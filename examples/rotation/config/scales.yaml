@@ -9,10 +9,11 @@ small:                        # the README's main job (its outcome on 6 seeds: e
   # 4 online minutes at UTD 2 with the critic lr x3 and a shorter actor warm-up: the former demo's summed step sizes
   # (6 minutes at UTD 4) in a third of its updates, chosen on calibration seed 70003 (experiments/demo_budget);
   # evaluated every online minute; the learner of the best evaluation is the one deployed (eval.keep_best: the
-  # run can end inside the dip that experiments/collapse describes; experiments/demo_steady)
+  # run can end inside the dip that experiments/collapse describes; experiments/demo_steady); the learner's threads
+  # timed at every checkpoint (a newcomer's machine may be busy: benchmarks/threads.py)
   train: [online.total_steps=2400, online.utd=2, online.actor_every=2, online.start_std=0.05, optim.critic_lr=9e-5,
           optim.actor_warmup_updates=88900, eval.every_steps=600, eval.episodes=3, schedule.ramp_steps=800,
-          checkpoint_every_steps=400, eval.keep_best=true]
+          checkpoint_every_steps=400, eval.keep_best=true, learner.threads=auto]
   # no MPC episodes here: the report sets the policy beside the MPC's own collection on the same plant (its 5
   # demonstrations above), which saves the main job a third of its evaluation
   evaluate: [evaluate.episodes=5, evaluate.mpc_episodes=0, evaluate.video=final_policy.mp4, evaluate.checkpoint=best.pt]

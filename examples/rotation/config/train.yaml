@@ -77,6 +77,11 @@ learner:
   replay_on_device: true      # the replay's rows on learner.device, so a CUDA learner samples without a host copy
                               # (online.replay_capacity rows in the device's memory); no effect with device=cpu
   compile: false              # torch.compile the update's steps (slow first updates; not with shield.risk_critic)
+  threads: null               # train_online.py: the learner's torch intra-op threads: null (torch's default, one per
+                              # core), an integer, or auto (re-picked at every checkpoint by timing the update at 1
+                              # and at all cores: on cores other processes share, one thread can be the faster;
+                              # picks follow the load, so pin an integer for bit-exact reruns). train_async.py sets
+                              # its own: async_learning.learner_threads
   cudagraphs: false           # record the update as CUDA graphs and replay them (CUDA only: an error with device=cpu;
                               # not with shield.risk_critic). The GPU path is unverified until scripts/gpu_check.sh
                               # has run on a machine with CUDA (docs/guide.md, "The learner on a GPU")

@@ -1,0 +1,193 @@
+"""The learner's torch intra-op thread count, picked by timing the learner's own update on this machine now.
+
+Why: on an idle machine an update with one thread per core is faster than with one thread. With other
+processes on the same cores it is the other way round: at every parallel region the threads wait for one
+that the OS has descheduled, and one thread is faster, by far more than the lost core would cost
+(``benchmarks/threads.py`` times both, idle and with busy processes beside it). No fixed count is right
+on both machines, so :class:`ThreadTuner` measures: a few critic updates of a copy of the learner at each
+candidate count, interleaved, and the fastest mean wins.
+
+A different thread count changes the order of the update's floating-point sums, so a run whose picks
+differ from another's differs from it in the last bits (and, as training amplifies them, beyond): pin a
+count where bit-exact reruns matter.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+__all__ = ["ThreadTuner", "critic_update_workload", "default_thread_candidates", "fastest_num_threads"]
+
+
+def default_thread_candidates() -> tuple[int, ...]:
+    """1, the powers of two below the cores this process may run on, and that core count."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    counts = {1, cores}
+    n = 2
+    while n < cores:
+        counts.add(n)
+        n *= 2
+    return tuple(sorted(counts))
+
+
+def _check_candidates(candidates: Sequence[int]) -> tuple[int, ...]:
+    candidates = tuple(candidates)
+    bad = [n for n in candidates if isinstance(n, bool) or not isinstance(n, int) or n < 1]
+    if not candidates or bad:
+        raise ValueError(f"candidates={candidates!r} is not allowed: it must be a non-empty sequence of integers >= 1")
+    return tuple(dict.fromkeys(candidates))  # order kept, repeats dropped
+
+
+def fastest_num_threads(workload: Callable[[], Any], candidates: Sequence[int] | None = None, *, rounds: int = 5,
+                        calls: int = 2, warmup: int = 1) -> dict:
+    """Time ``workload`` at each candidate ``torch.set_num_threads`` count and leave torch at the fastest.
+
+    The counts take turns, round after round, so that a change of load on the machine hits them all alike;
+    each count's time is its mean over every timed call (on shared cores the slow calls are the cost, so no
+    median hides them). Ties go to the fewer threads.
+
+    Args:
+        workload: what to time (called ``len(candidates) * (warmup + rounds * calls)`` times).
+        candidates: thread counts to try. Defaults to :func:`default_thread_candidates`.
+
+    Keyword Args:
+        rounds (int): turns per count. Defaults to 5.
+        calls (int): calls per turn. Defaults to 2.
+        warmup (int): untimed calls per count first. Defaults to 1.
+
+    Returns:
+        ``{"num_threads": fastest, "ms": {count: milliseconds per call}}``.
+
+    Examples:
+        >>> import torch
+        >>> x = torch.randn(128, 128)
+        >>> pick = fastest_num_threads(lambda: x @ x, candidates=(1,), rounds=1, calls=1)
+        >>> pick["num_threads"], torch.get_num_threads()
+        (1, 1)
+    """
+    candidates = _check_candidates(default_thread_candidates() if candidates is None else candidates)
+    for name, value, low in (("rounds", rounds, 1), ("calls", calls, 1), ("warmup", warmup, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name}={value!r} is not allowed: it must be an integer >= {low}")
+    for n in candidates:
+        torch.set_num_threads(n)
+        for _ in range(warmup):
+            workload()
+    times: dict[int, list[float]] = {n: [] for n in candidates}
+    for _ in range(rounds):
+        for n in candidates:
+            torch.set_num_threads(n)
+            start = time.perf_counter()
+            for _ in range(calls):
+                workload()
+            times[n].append((time.perf_counter() - start) / calls)
+    ms = {n: 1000.0 * statistics.fmean(t) for n, t in times.items()}
+    best = min(sorted(ms), key=ms.__getitem__)  # sorted first: a tie goes to the fewer threads
+    torch.set_num_threads(best)
+    return dict(num_threads=best, ms=ms)
+
+
+def critic_update_workload(learner) -> Callable[[], None] | None:
+    """One critic update of a copy of ``learner``'s loss, on one sample of its replay, as a timing workload.
+
+    The learner, its replay and the random state are left as they were: the copy has its own Adam, and the
+    sample is drawn, like every call's target critics, with the random state forked. ``None`` while the
+    replay cannot sample yet.
+
+    Args:
+        learner: an :class:`~torchrl_mpc.trainers.OnlineLearner` (anything with ``loss``, an
+            :class:`~torchrl_mpc.objectives.EnsembleSACLoss`-like ``qvalue_loss``, ``replay`` and ``device``).
+    """
+    replay = learner.replay
+    can_sample = getattr(replay, "can_sample", None)
+    if not (can_sample() if can_sample is not None else len(replay) > 0):
+        return None
+    with torch.random.fork_rng(devices=[]):
+        batch = replay.sample().to(learner.device)
+    loss = copy.deepcopy(learner.loss)
+    optimizer = torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=1e-6)
+
+    def update() -> None:
+        with torch.random.fork_rng(devices=[]):
+            loss_q, _ = loss.qvalue_loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss_q.backward()
+        optimizer.step()
+
+    return update
+
+
+class ThreadTuner:
+    """Re-picks a CPU learner's thread count with :func:`fastest_num_threads` whenever :meth:`request` asks.
+
+    A driver requests a pick at its stop points (a checkpoint interval's start) and calls :meth:`maybe_tune`
+    before each batch of updates; the pick runs there, at the first call whose replay can sample, and leaves
+    the learner and the random state untouched (:func:`critic_update_workload`). :attr:`picks` keeps every
+    pick with the online step it was made at.
+
+    Args:
+        learner: the :class:`~torchrl_mpc.trainers.OnlineLearner` (on CPU).
+        candidates: thread counts to try. Defaults to :func:`default_thread_candidates`.
+
+    Keyword Args:
+        rounds (int), calls (int): as in :func:`fastest_num_threads`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_mpc.data import MixedReplayBuffer
+        >>> from torchrl_mpc.modules import make_actor, make_critic
+        >>> from torchrl_mpc.objectives import EnsembleSACLoss
+        >>> from torchrl_mpc.trainers import OnlineLearner
+        >>> actor = make_actor(4, 2, num_cells=(8,))
+        >>> loss = EnsembleSACLoss(actor, make_critic(4, 2, num_cells=(8,), ensemble_size=2), target_entropy=-2.0)
+        >>> learner = OnlineLearner(actor, loss, MixedReplayBuffer(None, offline_ratio=0.0, batch_size=4),
+        ...                         actor_lr=3e-4, critic_lr=3e-5, alpha_lr=1e-4)
+        >>> tuner = ThreadTuner(learner, candidates=(1,))
+        >>> tuner.maybe_tune(online_step=0) is None  # nothing to sample yet: the pick waits
+        True
+        >>> n = 8
+        >>> learner.replay.extend(TensorDict({
+        ...     "observation": torch.randn(n, 4), "action": torch.rand(n, 2),
+        ...     "next_action_valid": torch.ones(n, dtype=torch.bool),
+        ...     "next": {"observation": torch.randn(n, 4), "action": torch.rand(n, 2), "reward": torch.randn(n, 1),
+        ...              "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n]))
+        ... # doctest: +ELLIPSIS
+        tensor(...)
+        >>> tuner.maybe_tune(online_step=8)["num_threads"], tuner.maybe_tune(online_step=16)  # one pick per request
+        (1, None)
+    """
+
+    def __init__(self, learner, candidates: Sequence[int] | None = None, *, rounds: int = 5, calls: int = 2):
+        if torch.device(learner.device).type != "cpu":
+            raise ValueError(f"ThreadTuner times a CPU learner's update; this learner is on {learner.device}: "
+                             "set the thread count yourself (torch.set_num_threads)")
+        self.learner, self.rounds, self.calls = learner, rounds, calls
+        self.candidates = _check_candidates(default_thread_candidates() if candidates is None else candidates)
+        self.pending = True
+        self.picks: list[dict] = []
+
+    def request(self) -> None:
+        """Pick again at the next :meth:`maybe_tune` that can sample."""
+        self.pending = True
+
+    def maybe_tune(self, online_step: int) -> dict | None:
+        """Pick now if one is requested and the replay can sample; returns the pick (``None``: no pick)."""
+        if not self.pending:
+            return None
+        workload = critic_update_workload(self.learner)
+        if workload is None:
+            return None
+        with torch.random.fork_rng(devices=[]):
+            result = fastest_num_threads(workload, self.candidates, rounds=self.rounds, calls=self.calls)
+        self.pending = False
+        pick = dict(online_step=int(online_step), num_threads=result["num_threads"],
+                    ms={str(n): round(ms, 2) for n, ms in result["ms"].items()})
+        self.picks.append(pick)
+        return pick
