@@ -9,6 +9,8 @@ the times it records the machine's speed (the plant's MuJoCo model stepped alone
     python benchmarks/fresh_clone.py                 # both commands (about half an hour on a small machine)
     python benchmarks/fresh_clone.py --only tests    # reruns that row; the other one stays as it was
     python benchmarks/fresh_clone.py --only main_job --load 2   # a machine about half as fast: two busy loops beside it
+    python benchmarks/fresh_clone.py --only main_job --load 2 --main-job-args train:learner.threads=null \
+        --out /tmp/threads_null.json                    # the same with torch's default threads (an A/B)
 
 With ``--load N`` (N CPU-bound processes for as long as it runs, as ``benchmarks/realtime.py --load`` does) the raw
 MuJoCo rate is measured with them running, so the file says how slow the emulated machine was; it writes
@@ -47,6 +49,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", type=Path, default=None,
                         help="default: benchmarks/results/fresh_clone.json, or fresh_clone_load<N>.json with --load N")
     parser.add_argument("--load", type=int, default=0, help="CPU-bound processes to run beside it (0: none)")
+    parser.add_argument("--main-job-args", default="",
+                        help="appended to the README's main-job command, for an A/B on the same machine (e.g. "
+                             "'train:learner.threads=null': torch's default threads); its row records the command run")
     args = parser.parse_args(argv)
     if args.load < 0:
         parser.error(f"--load {args.load} is not allowed: it must be >= 0")
@@ -72,6 +77,8 @@ def _run(args, raw: float, load) -> dict:
         for name, command in zip(NAMES, readme_commands((clone / "README.md").read_text())):
             if args.only and name != args.only:
                 continue
+            if name == "main_job" and args.main_job_args:
+                command = f"{command} {args.main_job_args}"
             t0 = time.perf_counter()
             proc = subprocess.run(["bash", "-c", command], cwd=clone, capture_output=True, text=True)
             minutes = (time.perf_counter() - t0) / 60

@@ -12,7 +12,9 @@ median over blocks is reported.
 Also timed, same weights, same blocks: our loss on networks with ``torch.tanh`` (``torch_tanh_update_ms``: what
 our tanh, ``2 sigmoid(2x) - 1``, is worth; stock ``REDQLoss`` runs on ``torch.tanh`` networks, as a TorchRL user
 builds them) and, unless ``--no-compile``, our update with its loss under ``torch.compile`` (TorchInductor;
-``compiled_update_ms``, ``compiled_speedup``; the compile, about 20 s, is left out). ``learner_update_ms``: the
+``compiled_update_ms``, ``compiled_speedup``; the compile, about 20 s, is left out), also with bfloat16 matmuls
+(``compiled_bf16_update_ms``, ``compiled_bf16_speedup``: ``learner.compile=true learner.matmul_dtype=bfloat16``;
+``cpu_bf16_matmuls`` says whether this CPU multiplies bfloat16 natively). ``learner_update_ms``: the
 learner itself, ``OnlineLearner.update`` (the paper's schedule: a critic update per call, the actor every 8th,
 sampling from a 30/70 mixed replay included) eager and with ``compile_update=True`` (``learner.compile=true``).
 
@@ -400,6 +402,8 @@ def main(argv=None) -> dict:
     }
     if not args.no_compile:
         learners["ours_compiled"] = build_ours(copy.deepcopy(actor), copy.deepcopy(critic), fused, compile=True)
+        learners["ours_compiled_bf16"] = build_ours(copy.deepcopy(actor), copy.deepcopy(critic), fused, torch.bfloat16,
+                                                    compile=True)
     batches = make_batches(8, args.batch_size)
     # The learner itself (OnlineLearner.update: a critic update per call, the actor every 8th, sampling from a
     # 30/70 mixed replay included), eager and with learner.compile=true: what a run's updates cost.
@@ -426,6 +430,10 @@ def main(argv=None) -> dict:
         "roofline": {k: round(v, 3) for k, v in roof.items()},
         "compiled_update_ms": None if args.no_compile else round(compiled, 3),
         "compiled_speedup": None if args.no_compile else round(stock / compiled, 3),
+        # learner.compile=true with learner.matmul_dtype=bfloat16 (fast only on CPUs with AVX512-BF16 or AMX)
+        "compiled_bf16_update_ms": None if args.no_compile else round(timings["ours_compiled_bf16"]["median_ms"], 3),
+        "compiled_bf16_speedup": None if args.no_compile else round(stock / timings["ours_compiled_bf16"]["median_ms"], 3),
+        "cpu_bf16_matmuls": bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()),
         "torch_tanh_update_ms": round(timings["ours_torch_tanh"]["median_ms"], 3),
         # OnlineLearner.update at the paper's schedule (actor every 8), sampling included
         "learner_update_ms": {name: round(t["median_ms"], 3) for name, t in learner_timings.items()},
@@ -475,6 +483,9 @@ def main(argv=None) -> dict:
         f"{name} {ms:.2f} ms" for name, ms in result["learner_update_ms"].items()))
     if compiled is not None:
         print(f"torch.compile'd update: {compiled:.2f} ms ({stock / compiled:.2f}x stock; eager {ours:.2f} ms)")
+        cbf16 = result["compiled_bf16_update_ms"]
+        print(f"torch.compile'd update, bf16 matmuls: {cbf16:.2f} ms ({stock / cbf16:.2f}x stock; this CPU "
+              f"{'has' if result['cpu_bf16_matmuls'] else 'lacks'} native bfloat16 matmuls)")
     print(f"update_ms: {ours:.2f} stock_ms: {stock:.2f} speedup: {stock / ours:.2f} "
           f"roofline_fraction: {roofline_fraction:.2f}" + (
               "" if compiled is None else f" compiled_update_ms: {compiled:.2f} compiled_speedup: {stock / compiled:.2f}"))

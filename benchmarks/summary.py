@@ -136,6 +136,9 @@ RULES = {
         f"roofline fraction {d['roofline_fraction']:.2f}" + (
             "" if d["compiled_update_ms"] is None else
             f"; `torch.compile` {d['compiled_update_ms']:.1f} ms ({d['stock_ms'] / d['compiled_update_ms']:.2f}x)") + (
+            "" if d.get("compiled_bf16_update_ms") is None else
+            f"; `torch.compile` with bf16 matmuls {d['compiled_bf16_update_ms']:.1f} ms ({d['compiled_bf16_speedup']:.2f}x; "
+            f"native bf16 matmuls: {'yes' if d['cpu_bf16_matmuls'] else 'no'})") + (
             "" if d.get("torch_tanh_update_ms") is None else f"; with `torch.tanh` {d['torch_tanh_update_ms']:.1f} ms") + (
             "" if not d.get("learner_update_ms") else "; `OnlineLearner.update` (actor every 8, sampling included) "
             + ", ".join(f"{k} {v:.1f} ms" for k, v in d["learner_update_ms"].items())),

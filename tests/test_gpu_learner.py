@@ -335,3 +335,20 @@ def test_cuda_learner_benchmark_runs_end_to_end(tmp_path):
     summary = json.loads(proc.stdout[proc.stdout.index("{"):proc.stdout.index("\n}") + 2])
     assert summary["device"].startswith("cuda") and set(summary["learner_updates_per_s"]) == {"eager", "cudagraphs"}
 
+
+
+def test_the_config_sets_the_critics_matmul_dtype_and_refuses_emulated_bfloat16(monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    import utils
+
+    assert utils.learner_matmul_dtype(_compose()) is None  # float32: the paper's
+    monkeypatch.setattr(utils, "cpu_has_bf16_matmuls", lambda: True)
+    cfg = _compose("learner.matmul_dtype=bfloat16")
+    assert utils.learner_matmul_dtype(cfg) is torch.bfloat16
+    _, loss = utils.make_learner(cfg, matmul_dtype=utils.learner_matmul_dtype(cfg))
+    assert loss.matmul_dtype is torch.bfloat16
+    with pytest.raises(ValueError, match="learner.matmul_dtype='float16' is not allowed: it must be one of"):
+        utils.learner_matmul_dtype(_compose("learner.matmul_dtype=float16"))
+    monkeypatch.setattr(utils, "cpu_has_bf16_matmuls", lambda: False)
+    with pytest.raises(ValueError, match="would emulate bfloat16 matmuls"):
+        utils.learner_matmul_dtype(cfg)

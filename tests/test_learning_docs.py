@@ -34,6 +34,16 @@ def test_learner_benchmark_quick():
     assert out.stdout.strip().splitlines()[-1].startswith("update_ms: ")
 
 
+def test_threads_benchmark_quick_times_every_count_and_writes_nothing(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "threads.py"), "--quick", "--out",
+                          str(tmp_path / "threads.json")], capture_output=True, text=True, timeout=600, cwd=root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    last = out.stdout.strip().splitlines()[-1].split()
+    assert last[0::2] == ["load:", "fastest_threads:", "auto_pick:", "auto_ms:", "default_ms:", "auto_speedup:"]
+    assert not (tmp_path / "threads.json").exists()  # --quick numbers are not results
+
+
 def test_shield_benchmark_runs_on_the_evaluation_config(tmp_path):
     """benchmarks/shield.py builds its shield from config/shield as the scripts do (its learner keys excluded)."""
     root = Path(__file__).resolve().parents[1]

@@ -173,10 +173,11 @@ def label_episode(td: TensorDictBase, *, controller: int, episode_id: int) -> Te
 
 
 # -- learner ----------------------------------------------------------------------------------
-def make_learner(cfg, action_dim: int = 16):
+def make_learner(cfg, action_dim: int = 16, *, matmul_dtype: torch.dtype | None = None):
     """Actor, critic ensemble and the online SAC loss (which owns critics, targets and alpha).
 
-    The observation size is the task's (``cfg.env.task``: 60 for rotation, 61 with the reorientation goal).
+    The observation size is the task's (``cfg.env.task``: 60 for rotation, 61 with the reorientation goal);
+    ``matmul_dtype`` is the loss's (:func:`learner_matmul_dtype`).
     """
     from torchrl_mpc.envs import TASKS
     from torchrl_mpc.modules import make_actor, make_critic
@@ -189,7 +190,7 @@ def make_learner(cfg, action_dim: int = 16):
     critic = make_critic(observation_dim, action_dim, num_cells=tuple(n.num_cells), ensemble_size=n.ensemble_size)
     s = cfg.sac
     loss = EnsembleSACLoss(actor, critic, gamma=s.gamma, tau=s.tau, alpha_init=s.alpha_init,
-                           target_entropy=s.target_entropy, sub_sample_len=s.sub_sample_len)
+                           target_entropy=s.target_entropy, sub_sample_len=s.sub_sample_len, matmul_dtype=matmul_dtype)
     return actor, loss
 
 
@@ -331,6 +332,31 @@ def learner_options(cfg) -> dict:
     return options
 
 
+MATMUL_DTYPES = dict(float32=None, bfloat16=torch.bfloat16)
+
+
+def learner_matmul_dtype(cfg) -> torch.dtype | None:
+    """``learner.matmul_dtype`` as :class:`~torchrl_mpc.objectives.EnsembleSACLoss`'s ``matmul_dtype``, checked
+    (``float32``, the paper's, or ``bfloat16``: the critics' hidden-layer matmuls in bfloat16). A CPU learner
+    without bfloat16 matmul units (AVX512-BF16 or AMX) would emulate them, far slower: that is refused."""
+    from omegaconf import OmegaConf
+
+    name = OmegaConf.select(cfg, "learner.matmul_dtype", default="float32")
+    if name not in MATMUL_DTYPES:
+        raise ValueError(f"learner.matmul_dtype={name!r} is not allowed: it must be one of {sorted(MATMUL_DTYPES)}")
+    dtype = MATMUL_DTYPES[name]
+    if dtype is torch.bfloat16 and learner_device(cfg).type == "cpu" and not cpu_has_bf16_matmuls():
+        raise ValueError("learner.matmul_dtype=bfloat16 on this CPU would emulate bfloat16 matmuls (it has neither "
+                         "AVX512-BF16 nor AMX), making the update far slower: use learner.matmul_dtype=float32")
+    return dtype
+
+
+def cpu_has_bf16_matmuls() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX tiles), as torch reports it."""
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(bool(probe()) for probe in probes if probe is not None)
+
+
 def learner_threads(cfg) -> int | str | None:
     """``learner.threads`` as :class:`~torchrl_mpc.trainers.LockstepRunner`'s ``num_threads``, checked: null, an
     integer >= 1 or ``auto`` (only on a CPU learner: it times the CPU update)."""
@@ -412,6 +438,7 @@ def check_train_config(cfg, run_dir: Path) -> None:
     check_safety_config(cfg)
     learner_options(cfg)
     learner_threads(cfg)
+    learner_matmul_dtype(cfg)
     replay_device(cfg)
     ChunkSchedule(p0=cfg.schedule.p0, ramp_steps=cfg.schedule.ramp_steps, chunk_length=cfg.schedule.chunk_length)
     o, a = cfg.online, cfg.ablation
@@ -498,7 +525,7 @@ def make_online_learner(cfg, run_dir: Path, offline, *, start: bool):
     from torchrl_mpc.envs.task import HandTaskEnv
     from torchrl_mpc.trainers import OnlineLearner
 
-    actor, loss = make_learner(cfg)
+    actor, loss = make_learner(cfg, matmul_dtype=learner_matmul_dtype(cfg))
     if start:
         start_learner(cfg, run_dir, actor, loss)
     o, opt, sh = cfg.online, cfg.optim, cfg.shield

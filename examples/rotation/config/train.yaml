@@ -77,6 +77,10 @@ learner:
   replay_on_device: true      # the replay's rows on learner.device, so a CUDA learner samples without a host copy
                               # (online.replay_capacity rows in the device's memory); no effect with device=cpu
   compile: false              # torch.compile the update's steps (slow first updates; not with shield.risk_critic)
+  matmul_dtype: float32       # float32 (the paper's) or bfloat16: the critics' hidden-layer matmuls in bfloat16 (fp32
+                              # weights, LayerNorm, losses), faster on CPUs with AVX512-BF16 or AMX (refused on
+                              # others, which would emulate it); benchmarks/learner.py times it, tests/test_learning_sac.py
+                              # bounds its loss against fp32's
   threads: null               # train_online.py: the learner's torch intra-op threads: null (torch's default, one per
                               # core), an integer, or auto (re-picked at every checkpoint by timing the update at 1
                               # and at all cores: on cores other processes share, one thread can be the faster;
