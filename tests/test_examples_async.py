@@ -128,8 +128,8 @@ def test_a_failing_learner_stops_the_plants_and_commits_its_checkpoint(tiny_run,
     make_learner = utils.make_learner
     calls = {"n": 0}
 
-    def failing_learner(cfg):
-        actor, loss = make_learner(cfg)
+    def failing_learner(cfg, *args, **kwargs):
+        actor, loss = make_learner(cfg, *args, **kwargs)
         qvalue_loss = loss.qvalue_loss
 
         def fail_on_the_third(batch):
