@@ -53,10 +53,23 @@ def test_bad_tuning_settings_are_refused_before_any_call(kwargs, message):
     assert not calls
 
 
-def test_the_default_candidates_run_from_one_thread_to_every_core():
+def test_the_default_candidates_run_from_one_thread_to_every_core_and_hold_torchs_default():
     counts = default_thread_candidates()
     assert counts[0] == 1 and list(counts) == sorted(set(counts))
-    assert counts[-1] == (len(__import__("os").sched_getaffinity(0)))
+    assert len(__import__("os").sched_getaffinity(0)) in counts
+    assert thread_tuning._TORCH_DEFAULT_THREADS in counts
+
+
+def test_a_failing_workload_leaves_torch_at_its_thread_count():
+    torch.set_num_threads(1)
+
+    def fail_at_two():
+        if torch.get_num_threads() == 2:
+            raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        fastest_num_threads(fail_at_two, candidates=(1, 2))
+    assert torch.get_num_threads() == 1
 
 
 def test_the_workload_leaves_the_learner_its_replay_and_the_random_state_untouched():
@@ -72,6 +85,11 @@ def test_the_workload_leaves_the_learner_its_replay_and_the_random_state_untouch
     assert torch.equal(torch.get_rng_state(), state)
     assert len(learner.replay) == rows
     assert all(torch.equal(a, b) for a, b in zip(params, learner.loss.parameters()))
+    assert all(p.grad is None for p in learner.loss.parameters())
+    # ...while the timed work is a whole critic update: its Adam step moved the clones of the critics' weights
+    critics = list(learner.loss.qvalue_network_params.values(True, True))
+    assert len(workload.shadow) == len(critics)
+    assert any(not torch.equal(w, c) for w, c in zip(workload.shadow, critics))
 
 
 def test_the_tuner_picks_once_per_request_and_waits_for_a_replay_it_can_sample():

@@ -39,11 +39,12 @@ class LockstepRunner:
         viewer: a live view fed every collected batch (``log_batch(batch)``), e.g. a
             :class:`~torchrl_mpc.evaluation.LiveView`; ``None`` (default): none. A viewer that fails is dropped
             with a message, never the run. The caller closes it.
-        num_threads: the learner's torch intra-op threads: ``None`` (default) leaves torch's setting, an integer
+        num_threads: the process's torch intra-op threads: ``None`` (default) leaves torch's setting, an integer
             sets it, ``"auto"`` re-picks it at every checkpoint interval's start by timing the learner's update
-            at 1 and at all cores (:class:`~torchrl_mpc.trainers.ThreadTuner`: on cores that other processes
-            share, one thread can be the faster). Every pick goes into the summary (``learner_threads``); picks
-            differ with the machine's load, so pin an integer for bit-exact reruns.
+            at 1, at torch's default count and at all cores (with the powers of two between:
+            :class:`~torchrl_mpc.trainers.ThreadTuner`; on cores that other processes share, one thread can be
+            the faster). This process's picks go into the summary (``learner_threads``; a resumed run's, those
+            since it resumed); picks differ with the machine's load, so pin an integer for bit-exact reruns.
 
     Examples:
         >>> import tempfile, torch

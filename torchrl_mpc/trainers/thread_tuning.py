@@ -4,8 +4,9 @@ Why: on an idle machine an update with one thread per core is faster than with o
 processes on the same cores it is the other way round: at every parallel region the threads wait for one
 that the OS has descheduled, and one thread is faster, by far more than the lost core would cost
 (``benchmarks/threads.py`` times both, idle and with busy processes beside it). No fixed count is right
-on both machines, so :class:`ThreadTuner` measures: a few critic updates of a copy of the learner at each
-candidate count, interleaved, and the fastest mean wins.
+on both machines, so :class:`ThreadTuner` measures: a few critic updates' work at each candidate count,
+interleaved, and the fastest mean wins. The count is the process's (``torch.set_num_threads``): whatever else runs
+torch in it (the plant's actor, say) gets it too.
 
 A different thread count changes the order of the update's floating-point sums, so a run whose picks
 differ from another's differs from it in the last bits (and, as training amplifies them, beyond): pin a
@@ -13,7 +14,6 @@ count where bit-exact reruns matter.
 """
 from __future__ import annotations
 
-import copy
 import os
 import statistics
 import time
@@ -25,10 +25,14 @@ import torch
 __all__ = ["ThreadTuner", "critic_update_workload", "default_thread_candidates", "fastest_num_threads"]
 
 
+# torch's own count, read when this module is first imported (before anything here changes it)
+_TORCH_DEFAULT_THREADS = torch.get_num_threads()
+
+
 def default_thread_candidates() -> tuple[int, ...]:
-    """1, the powers of two below the cores this process may run on, and that core count."""
+    """1, torch's default count, the powers of two below the cores this process may run on, and that core count."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    counts = {1, cores}
+    counts = {1, cores, _TORCH_DEFAULT_THREADS}
     n = 2
     while n < cores:
         counts.add(n)
@@ -75,30 +79,56 @@ def fastest_num_threads(workload: Callable[[], Any], candidates: Sequence[int] |
     for name, value, low in (("rounds", rounds, 1), ("calls", calls, 1), ("warmup", warmup, 0)):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name}={value!r} is not allowed: it must be an integer >= {low}")
-    for n in candidates:
-        torch.set_num_threads(n)
-        for _ in range(warmup):
-            workload()
+    before = torch.get_num_threads()
     times: dict[int, list[float]] = {n: [] for n in candidates}
-    for _ in range(rounds):
+    try:
         for n in candidates:
             torch.set_num_threads(n)
-            start = time.perf_counter()
-            for _ in range(calls):
+            for _ in range(warmup):
                 workload()
-            times[n].append((time.perf_counter() - start) / calls)
+        for _ in range(rounds):
+            for n in candidates:
+                torch.set_num_threads(n)
+                start = time.perf_counter()
+                for _ in range(calls):
+                    workload()
+                times[n].append((time.perf_counter() - start) / calls)
+    except BaseException:
+        torch.set_num_threads(before)  # a failed workload leaves torch as it found it
+        raise
     ms = {n: 1000.0 * statistics.fmean(t) for n, t in times.items()}
     best = min(sorted(ms), key=ms.__getitem__)  # sorted first: a tie goes to the fewer threads
     torch.set_num_threads(best)
     return dict(num_threads=best, ms=ms)
 
 
-def critic_update_workload(learner) -> Callable[[], None] | None:
-    """One critic update of a copy of ``learner``'s loss, on one sample of its replay, as a timing workload.
+class _CriticStep:
+    """One critic update's work on the learner's own loss, without changing it: the loss and its gradients with
+    respect to the critics (``torch.autograd.grad``: no ``.grad`` is written), then an Adam step on clones of the
+    critics' weights (:attr:`shadow`)."""
 
-    The learner, its replay and the random state are left as they were: the copy has its own Adam, and the
-    sample is drawn, like every call's target critics, with the random state forked. ``None`` while the
-    replay cannot sample yet.
+    def __init__(self, loss, batch):
+        self.loss, self.batch = loss, batch
+        self.params = list(loss.qvalue_network_params.values(True, True))
+        self.shadow = [p.detach().clone() for p in self.params]
+        self.optimizer = torch.optim.Adam(self.shadow, lr=1e-6)
+
+    def __call__(self) -> None:
+        with torch.random.fork_rng(devices=[]):  # the loss draws its target critics
+            loss_q, _ = self.loss.qvalue_loss(self.batch)
+        grads = torch.autograd.grad(loss_q, self.params, allow_unused=True)
+        for weight, grad in zip(self.shadow, grads):
+            weight.grad = grad
+        self.optimizer.step()
+
+
+def critic_update_workload(learner) -> Callable[[], None] | None:
+    """One critic update's work (the loss, its backward, an Adam step) on one sample of ``learner``'s replay, as a
+    timing workload: the eager update, whatever ``compile_update`` says.
+
+    The learner, its replay and the random state are left as they were: the gradients go to no ``.grad``, the
+    Adam step to clones of the critics' weights, and the sample is drawn, like every call's target critics,
+    with the random state forked. ``None`` while the replay cannot sample yet.
 
     Args:
         learner: an :class:`~torchrl_mpc.trainers.OnlineLearner` (anything with ``loss``, an
@@ -110,17 +140,7 @@ def critic_update_workload(learner) -> Callable[[], None] | None:
         return None
     with torch.random.fork_rng(devices=[]):
         batch = replay.sample().to(learner.device)
-    loss = copy.deepcopy(learner.loss)
-    optimizer = torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=1e-6)
-
-    def update() -> None:
-        with torch.random.fork_rng(devices=[]):
-            loss_q, _ = loss.qvalue_loss(batch)
-        optimizer.zero_grad(set_to_none=True)
-        loss_q.backward()
-        optimizer.step()
-
-    return update
+    return _CriticStep(learner.loss, batch)
 
 
 class ThreadTuner:
@@ -129,7 +149,7 @@ class ThreadTuner:
     A driver requests a pick at its stop points (a checkpoint interval's start) and calls :meth:`maybe_tune`
     before each batch of updates; the pick runs there, at the first call whose replay can sample, and leaves
     the learner and the random state untouched (:func:`critic_update_workload`). :attr:`picks` keeps every
-    pick with the online step it was made at.
+    pick this process made, with the online step it was made at.
 
     Args:
         learner: the :class:`~torchrl_mpc.trainers.OnlineLearner` (on CPU).

@@ -81,11 +81,11 @@ learner:
                               # weights, LayerNorm, losses), faster on CPUs with AVX512-BF16 or AMX (refused on
                               # others, which would emulate it); benchmarks/learner.py times it, tests/test_learning_sac.py
                               # bounds its loss against fp32's
-  threads: null               # train_online.py: the learner's torch intra-op threads: null (torch's default, one per
-                              # core), an integer, or auto (re-picked at every checkpoint by timing the update at 1
-                              # and at all cores: on cores other processes share, one thread can be the faster;
-                              # picks follow the load, so pin an integer for bit-exact reruns). train_async.py sets
-                              # its own: async_learning.learner_threads
+  threads: null               # train_online.py: the process's torch intra-op threads: null (torch's default), an
+                              # integer, or auto (re-picked at every checkpoint by timing the update at 1, at torch's
+                              # default and at all cores: on cores other processes share, one thread can be the
+                              # faster; picks follow the load, so pin an integer for bit-exact reruns). train_async.py
+                              # sets its own: async_learning.learner_threads
   cudagraphs: false           # record the update as CUDA graphs and replay them (CUDA only: an error with device=cpu;
                               # not with shield.risk_critic). The GPU path is unverified until scripts/gpu_check.sh
                               # has run on a machine with CUDA (docs/guide.md, "The learner on a GPU")
