@@ -78,7 +78,8 @@ from torchrl_mpc.modules.activation import SigmoidTanh
 from torchrl_mpc.modules.actor import make_actor
 from torchrl_mpc.modules.critic import EnsembleMLP, make_critic
 from torchrl_mpc.objectives import EnsembleSACLoss, SoftSARSALoss
-from torchrl_mpc.runtime import configure_cpu_learner
+from torchrl_mpc.persistence import write_json
+from torchrl_mpc.runtime import configure_cpu_learner, cpu_has_bf16_matmuls
 
 REALTIME_MS = 1000.0 / (10 * 8)  # 10 Hz control x update-to-data ratio 8
 OBS_DIM, ACT_DIM = 60, 16
@@ -433,7 +434,7 @@ def main(argv=None) -> dict:
         # learner.compile=true with learner.matmul_dtype=bfloat16 (fast only on CPUs with AVX512-BF16 or AMX)
         "compiled_bf16_update_ms": None if args.no_compile else round(timings["ours_compiled_bf16"]["median_ms"], 3),
         "compiled_bf16_speedup": None if args.no_compile else round(stock / timings["ours_compiled_bf16"]["median_ms"], 3),
-        "cpu_bf16_matmuls": bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()),
+        "cpu_bf16_matmuls": cpu_has_bf16_matmuls(),
         "torch_tanh_update_ms": round(timings["ours_torch_tanh"]["median_ms"], 3),
         # OnlineLearner.update at the paper's schedule (actor every 8), sampling included
         "learner_update_ms": {name: round(t["median_ms"], 3) for name, t in learner_timings.items()},
@@ -460,10 +461,7 @@ def main(argv=None) -> dict:
         "what": "ms per full online update (actor + 10 critics + alpha + Adam + Polyak), paper sizes",
     }
     if not args.quick:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        os.replace(tmp, args.out)
+        write_json(args.out, result)  # crash-safe: a temporary sibling, then a rename
     print(json.dumps({k: v for k, v in result.items() if k != "timings"}, indent=2))
     if other_busy is not None and other_busy > 0.1:
         print(f"WARNING: other processes used {other_busy:.0%} of the CPU while timing; with 2 intra-op "

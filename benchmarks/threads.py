@@ -32,6 +32,7 @@ from realtime import busy_loops, raw_realtime_factor  # noqa: E402
 
 from torchrl_mpc.modules import make_actor, make_critic  # noqa: E402
 from torchrl_mpc.objectives import EnsembleSACLoss  # noqa: E402
+from torchrl_mpc.persistence import write_json  # noqa: E402
 from torchrl_mpc.runtime import configure_cpu_learner  # noqa: E402
 from torchrl_mpc.trainers import OnlineLearner, ThreadTuner  # noqa: E402
 from torchrl_mpc.trainers.thread_tuning import default_thread_candidates  # noqa: E402
@@ -103,10 +104,7 @@ def main(argv=None) -> dict:
         what="ms per OnlineLearner.update (paper sizes, actor every 8, sampling included) by torch thread count",
     )
     if not args.quick:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        os.replace(tmp, args.out)
+        write_json(args.out, result)  # crash-safe: a temporary sibling, then a rename
     print(json.dumps({k: v for k, v in result.items() if k != "timings"}, indent=2))
     print(f"load: {args.load} fastest_threads: {fastest} auto_pick: {auto} auto_ms: {auto_ms:.2f} "
           f"default_ms: {default_ms:.2f} auto_speedup: {default_ms / auto_ms:.2f}")

@@ -23,7 +23,7 @@ import sys
 
 import torch
 
-__all__ = ["configure_cpu_learner", "release_free_memory"]
+__all__ = ["configure_cpu_learner", "cpu_has_bf16_matmuls", "release_free_memory"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -84,3 +84,15 @@ def release_free_memory() -> bool:
         return bool(libc.malloc_trim(0))
     except (OSError, AttributeError):  # not glibc
         return False
+
+
+def cpu_has_bf16_matmuls() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX tiles), as torch reports it: where it
+    does not, bfloat16 matmuls are emulated and far slower than float32's.
+
+    Examples:
+        >>> isinstance(cpu_has_bf16_matmuls(), bool)
+        True
+    """
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(bool(probe()) for probe in probes if probe is not None)

@@ -18,6 +18,7 @@ from torchrl_mpc.envs import make_env
 from torchrl_mpc.keys import CONTROLLER_KEY, TRANSITION_KEYS
 from torchrl_mpc.modules import MPCPolicy, RunningQuantile, SafetyShield
 from torchrl_mpc.persistence import load_mpc_buffer, mpc_dataset_path, write_json  # noqa: F401  (stage scripts import them from here)
+from torchrl_mpc.runtime import cpu_has_bf16_matmuls
 
 
 def make_train_env(cfg, seed_offset: int = 0, continuous: bool = False, on_clock: bool = False):
@@ -349,12 +350,6 @@ def learner_matmul_dtype(cfg) -> torch.dtype | None:
         raise ValueError("learner.matmul_dtype=bfloat16 on this CPU would emulate bfloat16 matmuls (it has neither "
                          "AVX512-BF16 nor AMX), making the update far slower: use learner.matmul_dtype=float32")
     return dtype
-
-
-def cpu_has_bf16_matmuls() -> bool:
-    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX tiles), as torch reports it."""
-    probes = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
-    return any(bool(probe()) for probe in probes if probe is not None)
 
 
 def learner_threads(cfg) -> int | str | None:
