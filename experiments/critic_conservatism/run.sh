@@ -23,6 +23,9 @@
 #   ent<X>    no refinement; SAC's entropy target X (train:sac.target_entropy=X; the small scale starts the online
 #             std at 0.05 but keeps the paper's target -16, the entropy of std 0.135, so the temperature rises and
 #             widens the noise during the run; -32 is std 0.05's, exploration=low_noise's), e.g. ent-32
+#   continuous  no refinement; training episodes go on after each full rotation until a drop or the 90 s cap
+#             (train:env.continuous=true), so the learner meets the states after a rotation that the 1000-rotation
+#             test meets (issue 29: the long test's drops come from them; see ../long_run_drops)
 # STEPS (default 1000) refinement steps at the critics' learning rate LR (default 3e-5, pretraining's).
 # Two runs side by side, one torch thread each:
 #   VARIANT=sarsa LR=1e-4 SEED=71000 RUN_DIR=/work/runs/cql/sarsa_lr1e-4_seed71000 bash experiments/critic_conservatism/run.sh
@@ -31,7 +34,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."  # the repository root
 RUN_DIR=$(realpath -m "${RUN_DIR:?set RUN_DIR (outside the repository)}")
 SEED=${SEED:?set SEED}
-VARIANT=${VARIANT:?set VARIANT (base, sarsa, ramp<steps>, clr<rate>, aw<updates>, or<share> or ent<target>)}
+VARIANT=${VARIANT:?set VARIANT (base, continuous, sarsa, ramp<steps>, clr<rate>, aw<updates>, or<share> or ent<target>)}
 STEPS=${STEPS:-1000}
 LR=${LR:-3e-5}
 PY=${PY:-.venv/bin/python}
@@ -41,6 +44,7 @@ refine=("pretrain:pretrain.init_from=$PWD/examples/rotation/pretrained/hex45_see
 flags=(--from-scratch)  # argparse takes the flag only before the overrides
 case "$VARIANT" in
   base) overrides=() flags=() ;;
+  continuous) overrides=(train:env.continuous=true) flags=() ;;
   sarsa) overrides=("${refine[@]}") ;;
   ramp*) steps=${VARIANT#ramp}
         [[ "$steps" =~ ^[0-9]+$ ]] || { echo "VARIANT ramp<N> needs an integer N, got '$VARIANT'" >&2; exit 2; }
@@ -57,7 +61,7 @@ case "$VARIANT" in
   ent*) target=${VARIANT#ent}
         [[ "$target" =~ ^-?[0-9.]+$ ]] || { echo "VARIANT ent<X> needs a number X, got '$VARIANT'" >&2; exit 2; }
         overrides=("train:sac.target_entropy=$target") flags=() ;;
-  *) echo "VARIANT must be base, sarsa, ramp<steps> (e.g. ramp6000), clr<rate> (e.g. clr3e-5), aw<updates> (e.g. aw200000), or<share> (e.g. or0.5) or ent<target> (e.g. ent-32), not '$VARIANT'" >&2
+  *) echo "VARIANT must be base, continuous, sarsa, ramp<steps> (e.g. ramp6000), clr<rate> (e.g. clr3e-5), aw<updates> (e.g. aw200000), or<share> (e.g. or0.5) or ent<target> (e.g. ent-32), not '$VARIANT'" >&2
      exit 2 ;;
 esac
 NAME=$VARIANT
