@@ -20,6 +20,7 @@ import argparse
 import copy
 import json
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -99,6 +100,7 @@ def main(argv=None) -> dict:
         default_threads=default_threads, update_ms_by_threads=ms, fastest_threads=fastest,
         tuner_picks=picks, auto_pick=auto, auto_pick_share=round(chosen.count(auto) / len(chosen), 3),
         auto_ms=auto_ms, default_ms=default_ms, auto_speedup=round(default_ms / auto_ms, 3),
+        pick_seconds_median=round(statistics.median(p["seconds"] for p in picks), 3),
         timings=timings, quick=args.quick, torch=torch.__version__, cpu_count=os.cpu_count(),
         date=time.strftime("%Y-%m-%d"),
         what="ms per OnlineLearner.update (paper sizes, actor every 8, sampling included) by torch thread count",
@@ -107,7 +109,8 @@ def main(argv=None) -> dict:
         write_json(args.out, result)  # crash-safe: a temporary sibling, then a rename
     print(json.dumps({k: v for k, v in result.items() if k != "timings"}, indent=2))
     print(f"load: {args.load} fastest_threads: {fastest} auto_pick: {auto} auto_ms: {auto_ms:.2f} "
-          f"default_ms: {default_ms:.2f} auto_speedup: {default_ms / auto_ms:.2f}")
+          f"default_ms: {default_ms:.2f} auto_speedup: {default_ms / auto_ms:.2f} "
+          f"pick_seconds_median: {result['pick_seconds_median']:.2f}")
     return result
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -42,9 +43,46 @@ def test_the_counts_take_turns_and_each_is_timed_as_asked():
     assert seen == [2, 1] + [2, 2, 2, 1, 1, 1] * 2
 
 
+class _FakeClock:
+    """time.perf_counter for thread_tuning: each workload call advances it by ms_by_threads[thread count] ms."""
+
+    def __init__(self, ms_by_threads):
+        self.now, self.ms, self.calls = 0.0, ms_by_threads, 0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def workload(self) -> None:
+        self.now += self.ms[torch.get_num_threads()] / 1000.0
+        self.calls += 1
+
+
+@pytest.mark.parametrize("ms, margin, rounds_run", [
+    ({1: 10.0, 2: 20.0}, 1.25, 2),    # 2x behind: clear after the second round
+    ({1: 10.0, 2: 11.0}, 1.25, 5),    # 10 % behind: not clear, every round runs
+    ({1: 10.0, 2: 20.0}, None, 5),    # no early stop asked for
+])
+def test_the_rounds_stop_early_once_one_count_is_clearly_fastest(monkeypatch, ms, margin, rounds_run):
+    clock = _FakeClock(ms)
+    monkeypatch.setattr(thread_tuning, "time", SimpleNamespace(perf_counter=clock.perf_counter))
+    pick = fastest_num_threads(clock.workload, candidates=(1, 2), rounds=5, calls=2, warmup=1,
+                               min_rounds=2, clear_margin=margin)
+    assert pick["num_threads"] == 1 and pick["rounds"] == rounds_run
+    assert clock.calls == 2 * (1 + rounds_run * 2)  # per count: the warm-up, then 2 calls a round
+    assert pick["ms"] == pytest.approx(ms)
+
+
+def test_no_early_stop_before_min_rounds(monkeypatch):
+    clock = _FakeClock({1: 10.0, 2: 50.0})
+    monkeypatch.setattr(thread_tuning, "time", SimpleNamespace(perf_counter=clock.perf_counter))
+    assert fastest_num_threads(clock.workload, candidates=(1, 2), rounds=5, calls=1, min_rounds=4)["rounds"] == 4
+    assert fastest_num_threads(clock.workload, candidates=(1, 2), rounds=3, calls=1, min_rounds=4)["rounds"] == 3
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(candidates=()), "candidates"), (dict(candidates=(0, 1)), "candidates"), (dict(candidates=(1.5,)), "candidates"),
     (dict(rounds=0), "rounds"), (dict(calls=True), "calls"), (dict(warmup=-1), "warmup"),
+    (dict(min_rounds=0), "min_rounds"), (dict(clear_margin=1.0), "clear_margin"), (dict(clear_margin=True), "clear_margin"),
 ])
 def test_bad_tuning_settings_are_refused_before_any_call(kwargs, message):
     calls = []
@@ -99,6 +137,7 @@ def test_the_tuner_picks_once_per_request_and_waits_for_a_replay_it_can_sample()
     learner.record(_batch(20))
     pick = tuner.maybe_tune(online_step=20)
     assert pick["online_step"] == 20 and pick["num_threads"] in (1, 2) and set(pick["ms"]) == {"1", "2"}
+    assert pick["rounds"] == 1 and pick["seconds"] >= 0.0
     assert tuner.maybe_tune(online_step=30) is None  # no new request
     tuner.request()
     assert tuner.maybe_tune(online_step=40)["online_step"] == 40 and len(tuner.picks) == 2

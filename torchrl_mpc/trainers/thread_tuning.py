@@ -49,12 +49,14 @@ def _check_candidates(candidates: Sequence[int]) -> tuple[int, ...]:
 
 
 def fastest_num_threads(workload: Callable[[], Any], candidates: Sequence[int] | None = None, *, rounds: int = 5,
-                        calls: int = 2, warmup: int = 1) -> dict:
+                        calls: int = 2, warmup: int = 1, min_rounds: int = 2, clear_margin: float | None = 1.25) -> dict:
     """Time ``workload`` at each candidate ``torch.set_num_threads`` count and leave torch at the fastest.
 
     The counts take turns, round after round, so that a change of load on the machine hits them all alike;
     each count's time is its mean over every timed call (on shared cores the slow calls are the cost, so no
-    median hides them). Ties go to the fewer threads.
+    median hides them). Ties go to the fewer threads. The rounds stop early, from round ``min_rounds`` on, once
+    one count is clearly the fastest (every other count's mean at least ``clear_margin`` times its own): on a busy
+    machine the slow counts' calls are what a pick costs, and a count that far behind does not catch up.
 
     Args:
         workload: what to time (called ``len(candidates) * (warmup + rounds * calls)`` times).
@@ -64,9 +66,12 @@ def fastest_num_threads(workload: Callable[[], Any], candidates: Sequence[int] |
         rounds (int): turns per count. Defaults to 5.
         calls (int): calls per turn. Defaults to 2.
         warmup (int): untimed calls per count first. Defaults to 1.
+        min_rounds (int): rounds before an early stop can come (with fewer ``rounds`` none does). Defaults to 2.
+        clear_margin (float or None): the lead (a factor > 1 on the mean time) that stops the rounds early;
+            ``None``: every round runs. Defaults to 1.25.
 
     Returns:
-        ``{"num_threads": fastest, "ms": {count: milliseconds per call}}``.
+        ``{"num_threads": fastest, "ms": {count: milliseconds per call}, "rounds": rounds run}``.
 
     Examples:
         >>> import torch
@@ -79,6 +84,12 @@ def fastest_num_threads(workload: Callable[[], Any], candidates: Sequence[int] |
     for name, value, low in (("rounds", rounds, 1), ("calls", calls, 1), ("warmup", warmup, 0)):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name}={value!r} is not allowed: it must be an integer >= {low}")
+    if isinstance(min_rounds, bool) or not isinstance(min_rounds, int) or min_rounds < 1:
+        raise ValueError(f"min_rounds={min_rounds!r} is not allowed: it must be an integer >= 1")
+    if clear_margin is not None and (isinstance(clear_margin, bool) or not isinstance(clear_margin, (int, float))
+                                     or not clear_margin > 1.0):
+        raise ValueError(f"clear_margin={clear_margin!r} is not allowed: it must be a factor > 1 (the fastest "
+                         "count's lead that stops the rounds early) or None (every round runs)")
     before = torch.get_num_threads()
     times: dict[int, list[float]] = {n: [] for n in candidates}
     try:
@@ -86,20 +97,28 @@ def fastest_num_threads(workload: Callable[[], Any], candidates: Sequence[int] |
             torch.set_num_threads(n)
             for _ in range(warmup):
                 workload()
-        for _ in range(rounds):
+        for done in range(1, rounds + 1):
             for n in candidates:
                 torch.set_num_threads(n)
                 start = time.perf_counter()
                 for _ in range(calls):
                     workload()
                 times[n].append((time.perf_counter() - start) / calls)
+            if clear_margin is not None and done >= min_rounds and _clear_lead(times, clear_margin):
+                break
     except BaseException:
         torch.set_num_threads(before)  # a failed workload leaves torch as it found it
         raise
     ms = {n: 1000.0 * statistics.fmean(t) for n, t in times.items()}
     best = min(sorted(ms), key=ms.__getitem__)  # sorted first: a tie goes to the fewer threads
     torch.set_num_threads(best)
-    return dict(num_threads=best, ms=ms)
+    return dict(num_threads=best, ms=ms, rounds=done)
+
+
+def _clear_lead(times: dict[int, list[float]], margin: float) -> bool:
+    """Whether one count's mean time is at least ``margin`` times below every other count's."""
+    means = sorted(statistics.fmean(t) for t in times.values())
+    return len(means) == 1 or means[1] >= margin * means[0]
 
 
 class _CriticStep:
@@ -204,10 +223,12 @@ class ThreadTuner:
         workload = critic_update_workload(self.learner)
         if workload is None:
             return None
+        start = time.perf_counter()
         with torch.random.fork_rng(devices=[]):
             result = fastest_num_threads(workload, self.candidates, rounds=self.rounds, calls=self.calls)
         self.pending = False
         pick = dict(online_step=int(online_step), num_threads=result["num_threads"],
-                    ms={str(n): round(ms, 2) for n, ms in result["ms"].items()})
+                    ms={str(n): round(ms, 2) for n, ms in result["ms"].items()}, rounds=result["rounds"],
+                    seconds=round(time.perf_counter() - start, 3))
         self.picks.append(pick)
         return pick
