@@ -37,7 +37,8 @@ def run_seed(run_dir: Path) -> int:
     return int(runs[0].name.removeprefix("full_seed"))
 
 
-def long_test(run_dir: Path, gap: str, rotations: int, max_steps: int, checkpoint: str) -> dict:
+def long_test(run_dir: Path, gap: str, rotations: int, max_steps: int, checkpoint: str,
+              seed_offset: int | None = None) -> dict:
     seed = run_seed(run_dir)
     with initialize_config_dir(str(ROOT / "examples" / "rotation" / "config"), version_base="1.3"):
         cfg = compose("evaluate", [f"run_dir={run_dir}", f"seed={seed}", f"env.gap={gap}", "ablation=full",
@@ -45,14 +46,16 @@ def long_test(run_dir: Path, gap: str, rotations: int, max_steps: int, checkpoin
     actor, sac_loss = make_learner(cfg)
     load_learner_state(Path(cfg.run_dir) / "online" / cfg.run_name / checkpoint, actor=actor, sac_loss=sac_loss)
     e = cfg.evaluate
-    env = make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + e.seed_offset + 1,
+    offset = e.seed_offset + 1 if seed_offset is None else seed_offset
+    env = make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + offset,
                    continuous=True, max_episode_steps=max_steps)
     start = time.perf_counter()
     out = evaluate_consecutive(env, actor, rotations=rotations, max_steps=max_steps,
                                stall_steps=e.consecutive_stall_steps)
     for key in ("rotation_durations_s", "rotation_completed_at_s"):  # thousands of numbers; the per-run figures stay
         out.pop(key, None)
-    return dict(run_dir=str(run_dir), seed=seed, gap=gap, checkpoint=checkpoint, wall_s=time.perf_counter() - start,
+    return dict(run_dir=str(run_dir), seed=seed, gap=gap, checkpoint=checkpoint, plant_seed=cfg.seed + offset,
+                wall_s=time.perf_counter() - start,
                 **out)
 
 
@@ -64,6 +67,8 @@ def main() -> None:
     parser.add_argument("--rotations", type=int, default=1000)
     parser.add_argument("--max-steps", type=int, default=200000)
     parser.add_argument("--checkpoint", default="best.pt")
+    parser.add_argument("--seed-offset", type=int, default=None,
+                        help="the plant's seed is the run's plus this (default: evaluate.py's consecutive test's, 20001)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     names = args.names or [d.name for d in args.run_dirs]
@@ -77,7 +82,7 @@ def main() -> None:
         path = args.out / f"{name}.json"
         if path.exists():
             continue
-        result = long_test(run_dir.resolve(), args.gap, args.rotations, args.max_steps, args.checkpoint)
+        result = long_test(run_dir.resolve(), args.gap, args.rotations, args.max_steps, args.checkpoint, args.seed_offset)
         write_json(path, result)
         print(name, {k: result[k] for k in ("rotations", "drops", "stalls", "steps", "speed_deg_s", "wall_s")},
               flush=True)
