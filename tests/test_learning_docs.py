@@ -40,7 +40,8 @@ def test_threads_benchmark_quick_times_every_count_and_writes_nothing(tmp_path):
                           str(tmp_path / "threads.json")], capture_output=True, text=True, timeout=600, cwd=root)
     assert out.returncode == 0, out.stderr[-2000:]
     last = out.stdout.strip().splitlines()[-1].split()
-    assert last[0::2] == ["load:", "fastest_threads:", "auto_pick:", "auto_ms:", "default_ms:", "auto_speedup:"]
+    assert last[0::2] == ["load:", "fastest_threads:", "auto_pick:", "auto_ms:", "default_ms:", "auto_speedup:",
+                            "pick_seconds_median:"]
     assert not (tmp_path / "threads.json").exists()  # --quick numbers are not results
 
 
