@@ -11,7 +11,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 RUNS = {"auto": HERE.parents[1] / "benchmarks" / "results" / "fresh_clone_load2.json",
         "default threads (learner.threads=null)": HERE / "default_threads.json",
-        "auto, again": HERE / "auto_rerun.json"}
+        "auto, again": HERE / "auto_rerun.json",
+        "auto, the probe stopping early": HERE / "auto_early_stop.json"}
 
 
 def online_stage(lines: list[str]) -> str:
