@@ -84,11 +84,7 @@ def main(argv=None) -> dict:
         load = os.getloadavg()
         timings = time_blocks({str(n): _at_threads(update, n) for n in candidates}, [None], warmup=8,
                               blocks=args.blocks, block_len=args.block_len)
-        picks = []
-        for _ in range(args.picks):
-            start = time.perf_counter()
-            pick = ThreadTuner(learner).maybe_tune(online_step=0)
-            picks.append(dict(pick, seconds=round(time.perf_counter() - start, 3)))
+        picks = [ThreadTuner(learner).maybe_tune(online_step=0) for _ in range(args.picks)]  # each times itself
     torch.set_num_threads(default_threads)
     ms = {n: round(t["median_ms"], 3) for n, t in timings.items()}
     fastest = int(min(ms, key=ms.__getitem__))

@@ -75,9 +75,9 @@ def main() -> None:
     if len(names) != len(args.run_dirs):
         raise ValueError(f"--names gives {len(names)} names for {len(args.run_dirs)} run directories")
     for run_dir in args.run_dirs:  # bad input fails before any long test
-        run_seed(run_dir)
-        if not (run_dir / "online" / f"full_seed{run_seed(run_dir)}" / args.checkpoint).exists():
-            raise FileNotFoundError(f"no {args.checkpoint} in {run_dir}/online/full_seed{run_seed(run_dir)}")
+        run = run_dir / "online" / f"full_seed{run_seed(run_dir)}"
+        if not (run / args.checkpoint).exists():
+            raise FileNotFoundError(f"no {args.checkpoint} in {run}")
     for run_dir, name in zip(args.run_dirs, names):
         path = args.out / f"{name}.json"
         if path.exists():

@@ -65,7 +65,8 @@ def main() -> None:
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
     cfg, actor, shield = build(args.run_dir.resolve(), args.seed, args.gap, args.overrides)
-    policy = actor if args.alone else shield
+    shielded = not args.alone
+    policy = shield if shielded else actor
     e = cfg.evaluate
     env = make_env(cfg.env.task, obj=cfg.env.obj, gap=cfg.env.gap, seed=cfg.seed + e.seed_offset + 1,
                    continuous=True, max_episode_steps=e.consecutive_max_steps)
@@ -88,7 +89,6 @@ def main() -> None:
                 since = 0
             dropped = bool(nxt["done"].any()) and bool(nxt["dropped"])
             stalled = since >= e.consecutive_stall_steps
-            shielded = not args.alone
             writer.writerow(dict(step=step, run=run, controller=int(td["controller"]) if shielded else 0,
                                  intervened=int(td["shield_intervened"]) if shielded else 0,
                                  cause=SHIELD_CAUSES[int(td["shield_cause"])]

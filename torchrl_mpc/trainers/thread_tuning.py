@@ -220,10 +220,10 @@ class ThreadTuner:
         """Pick now if one is requested and the replay can sample; returns the pick (``None``: no pick)."""
         if not self.pending:
             return None
+        start = time.perf_counter()  # the pick's whole cost: the replay's sample and the timing rounds
         workload = critic_update_workload(self.learner)
         if workload is None:
             return None
-        start = time.perf_counter()
         with torch.random.fork_rng(devices=[]):
             result = fastest_num_threads(workload, self.candidates, rounds=self.rounds, calls=self.calls)
         self.pending = False
